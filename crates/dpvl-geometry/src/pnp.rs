@@ -146,7 +146,7 @@ pub fn epnp(
         .flatten()
         .flat_map(|b| [b, gauss_newton_betas(&l, &rho, b)])
     {
-        if let Some(pose) = pose_from_betas(&betas, &null, &alphas, points_3d) {
+        for pose in poses_from_betas(&betas, &null, &alphas, points_3d) {
             let err = reprojection_error(&pose, points_3d, points_2d, cam);
             if err.is_finite() && best.as_ref().is_none_or(|(e, _)| err < *e) {
                 best = Some((err, pose));
@@ -282,8 +282,7 @@ fn gauss_newton_betas(l: &Mat6x10, rho: &[f64; 6], mut b: [f64; 4]) -> [f64; 4] 
             break;
         };
         let next: [f64; 4] = std::array::from_fn(|i| b[i] + delta[i]);
-        let next_r = rho - l * beta_products(&next);
-        if !next_r.norm().is_finite() || next_r.norm() >= r.norm() {
+        if !next.iter().all(|v| v.is_finite()) {
             break;
         }
         b = next;
@@ -291,12 +290,12 @@ fn gauss_newton_betas(l: &Mat6x10, rho: &[f64; 6], mut b: [f64; 4]) -> [f64; 4] 
     b
 }
 
-fn pose_from_betas(
+fn poses_from_betas(
     betas: &[f64; 4],
     null: &[Vec12; 4],
     alphas: &[[f64; 4]],
     points_3d: &[Vector3<f64>],
-) -> Option<Pose> {
+) -> Vec<Pose> {
     let x: Vec12 = (0..4).map(|i| null[i] * betas[i]).sum();
     let control_c: [Vector3<f64>; 4] =
         std::array::from_fn(|j| Vector3::new(x[3 * j], x[3 * j + 1], x[3 * j + 2]));
@@ -311,8 +310,14 @@ fn pose_from_betas(
     procrustes(points_3d, &pc)
 }
 
-/// The rigid transform that best maps `src` onto `dst` (Horn / Umeyama, without scale).
-fn procrustes(src: &[Vector3<f64>], dst: &[Vector3<f64>]) -> Option<Pose> {
+/// Rotations and translations that best map `src` onto `dst` (Horn / Kabsch, no scale).
+///
+/// When the best orthogonal fit is a reflection, `dst` is (nearly) a mirror image of the
+/// object: far from the camera, noise easily flips the depth order of the estimated camera
+/// points (the Necker ambiguity of weak perspective). Then two rotations are returned: the
+/// proper Kabsch fit, and the fit with the depth axis mirrored back (what OpenCV's EPnP does);
+/// the caller keeps whichever reprojects better.
+fn procrustes(src: &[Vector3<f64>], dst: &[Vector3<f64>]) -> Vec<Pose> {
     let n = src.len() as f64;
     let cs = src.iter().sum::<Vector3<f64>>() / n;
     let cd = dst.iter().sum::<Vector3<f64>>() / n;
@@ -321,14 +326,24 @@ fn procrustes(src: &[Vector3<f64>], dst: &[Vector3<f64>]) -> Option<Pose> {
         h += (d - cd) * (s - cs).transpose();
     }
     let svd = h.svd(true, true);
-    let (u, vt) = (svd.u?, svd.v_t?);
-    let mut fix = Matrix3::identity();
-    if (u * vt).determinant() < 0.0 {
-        fix[(2, 2)] = -1.0;
-    }
-    let r = u * fix * vt;
-    let pose = Pose::new(r, cd - r * cs);
-    pose.is_finite().then_some(pose)
+    let (Some(u), Some(vt)) = (svd.u, svd.v_t) else {
+        return vec![];
+    };
+    let uv = u * vt;
+    let rotations = if uv.determinant() < 0.0 {
+        let mirror = Matrix3::from_diagonal(&Vector3::new(1.0, 1.0, -1.0));
+        let k = svd.singular_values.imin();
+        let mut fix = Matrix3::identity();
+        fix[(k, k)] = -1.0;
+        vec![u * fix * vt, mirror * uv]
+    } else {
+        vec![uv]
+    };
+    rotations
+        .into_iter()
+        .map(|r| Pose::new(r, cd - r * cs))
+        .filter(Pose::is_finite)
+        .collect()
 }
 
 /// Mean reprojection error in pixels; infinite when a point falls behind the camera.
