@@ -104,10 +104,16 @@ def main():
 
     if args.compare:
         cv_us = time_opencv(cases, args.repeats)
+        rv = np.zeros(3)
+        start = time.perf_counter()
+        for _ in range(10000):
+            cv2.Rodrigues(rv)
+        overhead_us = (time.perf_counter() - start) / 10000 * 1e6
         res = subprocess.run([args.compare, "bench", "pnp", "--cases", str(FIXTURE), "--json"],
                              check=True, capture_output=True, text=True)
         ours = json.loads(res.stdout)
-        print(f"OpenCV {cv2.__version__} EPnP: {cv_us:.2f} us/call (Python call included)")
+        print(f"OpenCV {cv2.__version__} EPnP: {cv_us:.2f} us/call (Python call included; "
+              f"a trivial cv2.Rodrigues call costs {overhead_us:.2f} us)")
         for name in ("epnp", "epnp_refined"):
             o = ours[name]
             print(f"dpvl {name}: {o['us_per_call']:.2f} us/call, ratio to OpenCV {o['us_per_call'] / cv_us:.3f}; "

@@ -60,6 +60,17 @@ fn parse_id(path: &Path, key: &str, what: &str) -> Result<u32> {
 /// Reads `models_info.json`.
 pub fn read_models_info(path: &Path) -> Result<ModelsInfo> {
     let raw: BTreeMap<String, RawModelInfo> = read_json(path)?;
+    models_info_from_raw(raw, path)
+}
+
+/// Parses the text of a `models_info.json`; `name` only labels errors.
+pub fn parse_models_info(text: &str, name: &str) -> Result<ModelsInfo> {
+    let raw = serde_json::from_str(text)
+        .map_err(|e| DataError::new(name, format!("malformed JSON: {e}")))?;
+    models_info_from_raw(raw, Path::new(name))
+}
+
+fn models_info_from_raw(raw: BTreeMap<String, RawModelInfo>, path: &Path) -> Result<ModelsInfo> {
     let mut out = BTreeMap::new();
     for (key, r) in raw {
         let id = parse_id(path, &key, "object")?;

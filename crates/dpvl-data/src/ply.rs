@@ -47,6 +47,11 @@ impl Mesh {
         read_ply_from(&mut BufReader::new(file)).map_err(|m| DataError::new(path, m))
     }
 
+    /// Parses PLY bytes held in memory (an embedded model); `name` only labels errors.
+    pub fn parse_ply(bytes: &[u8], name: &str) -> Result<Mesh> {
+        read_ply_from(&mut std::io::Cursor::new(bytes)).map_err(|m| DataError::new(name, m))
+    }
+
     /// Writes a binary little-endian PLY with whatever normals and colours the mesh has.
     pub fn write_ply(&self, path: &Path) -> Result<()> {
         let err = |e: std::io::Error| DataError::new(path, format!("cannot write: {e}"));

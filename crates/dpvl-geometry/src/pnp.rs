@@ -123,13 +123,7 @@ pub fn epnp(
         }
         mtm += r1 * r1.transpose() + r2 * r2.transpose();
     }
-    // SVD rather than SymmetricEigen: nalgebra's symmetric eigensolver returned a vector of the
-    // 4th eigenvalue as the null vector on some far-object cases (found by the test below).
-    let svd = mtm.svd(false, true);
-    let vt = svd.v_t.ok_or(PnpError::NoSolution)?;
-    let mut idx: [usize; 12] = std::array::from_fn(|i| i);
-    idx.sort_by(|&a, &b| svd.singular_values[a].total_cmp(&svd.singular_values[b]));
-    let null: [Vec12; 4] = std::array::from_fn(|i| vt.row(idx[i]).transpose());
+    let null = null_space(&mtm).ok_or(PnpError::NoSolution)?;
 
     let (l, rho) = distance_constraints(&null, &control_w);
     let mut best: Option<(f64, Pose)> = None;
@@ -144,7 +138,7 @@ pub fn epnp(
     for betas in approximations
         .into_iter()
         .flatten()
-        .flat_map(|b| [b, gauss_newton_betas(&l, &rho, b)])
+        .map(|b| gauss_newton_betas(&l, &rho, b))
     {
         for pose in poses_from_betas(&betas, &null, &alphas, points_3d) {
             let err = reprojection_error(&pose, points_3d, points_2d, cam);
@@ -154,6 +148,30 @@ pub fn epnp(
         }
     }
     best.map(|(_, p)| p).ok_or(PnpError::NoSolution)
+}
+
+/// The eigenvectors of the 4 smallest eigenvalues of `M^T M`, smallest first.
+///
+/// nalgebra's symmetric eigensolver is fast but, on some far-object cases found by the tests,
+/// returned the 4th eigenvector in the slot of the 1st. Each vector is therefore checked
+/// against its eigenvalue, and the slower SVD is used when the check fails.
+fn null_space(mtm: &Mat12) -> Option<[Vec12; 4]> {
+    let scale = mtm.trace().max(f64::MIN_POSITIVE);
+    let eig = SymmetricEigen::new(*mtm);
+    let mut idx: [usize; 12] = std::array::from_fn(|i| i);
+    idx.sort_by(|&a, &b| eig.eigenvalues[a].total_cmp(&eig.eigenvalues[b]));
+    let null: [Vec12; 4] = std::array::from_fn(|i| eig.eigenvectors.column(idx[i]).into_owned());
+    let consistent = (0..4).all(|i| {
+        let v = &null[i];
+        (mtm * v - v * eig.eigenvalues[idx[i]]).norm() <= 1e-9 * scale
+    });
+    if consistent {
+        return Some(null);
+    }
+    let svd = mtm.svd(false, true);
+    let vt = svd.v_t?;
+    idx.sort_by(|&a, &b| svd.singular_values[a].total_cmp(&svd.singular_values[b]));
+    Some(std::array::from_fn(|i| vt.row(idx[i]).transpose()))
 }
 
 /// L (6x10) and rho (6): the squared distances between control points, as linear functions of
@@ -195,12 +213,29 @@ fn solve_columns<const C: usize>(
     rho: &[f64; 6],
     cols: [usize; C],
 ) -> Option<[f64; C]> {
-    // Dynamic size: nalgebra's SVD is not available for a generic const column count.
-    let sub = nalgebra::DMatrix::<f64>::from_fn(6, C, |r, c| l[(r, cols[c])]);
-    let rhs = nalgebra::DVector::<f64>::from_column_slice(rho);
-    let x = sub.svd(true, true).solve(&rhs, 1e-12).ok()?;
-    let out: [f64; C] = std::array::from_fn(|i| x[i]);
-    out.iter().all(|v| v.is_finite()).then_some(out)
+    let sub = SMatrix::<f64, 6, C>::from_fn(|r, c| l[(r, cols[c])]);
+    let x = least_squares(&sub, &SVector::<f64, 6>::from_column_slice(rho))?;
+    Some(std::array::from_fn(|i| x[i]))
+}
+
+/// Least squares for the small systems of EPnP: normal equations with Cholesky (fast, and
+/// these systems are well conditioned), falling back to an SVD when Cholesky fails.
+fn least_squares<const C: usize>(
+    a: &SMatrix<f64, 6, C>,
+    b: &SVector<f64, 6>,
+) -> Option<SVector<f64, C>> {
+    let x = match (a.transpose() * a).cholesky() {
+        Some(chol) => chol.solve(&(a.transpose() * b)),
+        None => {
+            let d = nalgebra::DMatrix::<f64>::from_fn(6, C, |r, c| a[(r, c)]);
+            let x = d
+                .svd(true, true)
+                .solve(&nalgebra::DVector::from_column_slice(b.as_slice()), 1e-12)
+                .ok()?;
+            SVector::<f64, C>::from_fn(|i, _| x[i])
+        }
+    };
+    x.iter().all(|v| v.is_finite()).then_some(x)
 }
 
 /// One null vector, through b11, b12, b13, b14 (EPnP's N = 4 linearisation).
@@ -278,7 +313,7 @@ fn gauss_newton_betas(l: &Mat6x10, rho: &[f64; 6], mut b: [f64; 4]) -> [f64; 4] 
             d([0.0, 0.0, 0.0, b[0], b[1], 2.0 * b[2], 0.0, 0.0, b[3], 0.0]),
             d([0.0, 0.0, 0.0, 0.0, 0.0, 0.0, b[0], b[1], b[2], 2.0 * b[3]]),
         ]);
-        let Ok(delta) = j.svd(true, true).solve(&r, 1e-12) else {
+        let Some(delta) = least_squares(&j, &r) else {
             break;
         };
         let next: [f64; 4] = std::array::from_fn(|i| b[i] + delta[i]);

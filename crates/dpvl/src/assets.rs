@@ -1,0 +1,43 @@
+//! The embedded default object: the LINEMOD ape (see `assets/README.md`), compiled in so
+//! that `dpvl demo` runs on a fresh clone with nothing else.
+
+use dpvl_data::bop::ModelInfo;
+use dpvl_data::Mesh;
+
+const APE_PLY: &[u8] = include_bytes!("../../../assets/models/obj_000001.ply");
+const APE_INFO: &str = include_str!("../../../assets/models/models_info.json");
+
+/// The LM-O object id of the ape.
+pub const APE_ID: u32 = 1;
+
+/// The ape mesh (mm, with normals and colours).
+pub fn ape_mesh() -> Mesh {
+    Mesh::parse_ply(APE_PLY, "embedded ape model").expect("the embedded ape model is valid")
+}
+
+/// The ape's BOP `models_info.json` entry.
+pub fn ape_info() -> ModelInfo {
+    dpvl_data::bop::parse_models_info(APE_INFO, "embedded models_info.json")
+        .expect("the embedded models_info.json is valid")
+        .remove(&APE_ID)
+        .expect("the embedded models_info.json has the ape")
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_embedded_ape_is_the_lmo_ape() {
+        let m = ape_mesh();
+        assert_eq!(m.vertices.len(), 5841);
+        assert_eq!(m.faces.len(), 11678);
+        assert!(m.normals.is_some() && m.colors.is_some());
+        let info = ape_info();
+        assert!((m.diameter() - info.diameter).abs() < 0.5);
+        if let Some(lmo) = dpvl_data::testdata::lmo_dir() {
+            let original = Mesh::read_ply(&lmo.join("models/obj_000001.ply")).unwrap();
+            assert_eq!(original, m, "the bundled binary PLY is a lossless copy");
+        }
+    }
+}

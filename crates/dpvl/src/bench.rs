@@ -1,0 +1,215 @@
+//! `dpvl bench`: speed measurements printed with a reference measured in the same run.
+//!
+//! - `pnp`: EPnP and EPnP + refinement on the OpenCV fixture's cases, with their accuracy;
+//!   `bench/epnp_opencv.py --compare` times OpenCV on the same cases and prints the ratio.
+//! - `voting`: RANSAC voting for 9 keypoints from 3,000 foreground pixels at 640x480, on all
+//!   cores against one core, and against the 5 ms target (PVNet's CUDA kernel: 14 ms).
+
+use anyhow::{Context, Result};
+use dpvl_geometry::voting::{vote_keypoints, VectorField, VoteConfig};
+use dpvl_geometry::{epnp, solve_pnp, Camera, Pose};
+use nalgebra::{Point2, Vector3};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+use std::path::Path;
+use std::time::Instant;
+
+#[derive(Deserialize)]
+struct Fixture {
+    #[serde(rename = "K")]
+    k: [f64; 9],
+    cases: Vec<FixtureCase>,
+}
+
+#[derive(Deserialize)]
+struct FixtureCase {
+    points_3d: Vec<[f64; 3]>,
+    points_2d: Vec<[f64; 2]>,
+    #[serde(rename = "R_gt")]
+    r_gt: [f64; 9],
+    t_gt: [f64; 3],
+    #[serde(rename = "R_opencv")]
+    r_opencv: Option<[f64; 9]>,
+    t_opencv: Option<[f64; 3]>,
+}
+
+#[derive(Debug, Serialize)]
+pub struct SolverStats {
+    pub us_per_call: f64,
+    pub median_deg: f64,
+    pub p95_deg: f64,
+}
+
+#[derive(Debug, Serialize)]
+pub struct PnpBench {
+    pub cases: usize,
+    pub epnp: SolverStats,
+    pub epnp_refined: SolverStats,
+    /// Accuracy of OpenCV's answers stored in the fixture (no timing: see the script).
+    pub opencv_answers: SolverStats,
+}
+
+fn percentile(mut v: Vec<f64>, q: f64) -> f64 {
+    v.sort_by(f64::total_cmp);
+    v.get(((v.len().max(1) - 1) as f64 * q).round() as usize)
+        .copied()
+        .unwrap_or(f64::NAN)
+}
+
+type Case = (Vec<Vector3<f64>>, Vec<Point2<f64>>, Pose);
+
+/// Best-of-`repeats` time per call of `solve` over all cases, and its rotation errors.
+fn time_solver(
+    cases: &[Case],
+    repeats: usize,
+    solve: impl Fn(&Case) -> Option<Pose>,
+) -> SolverStats {
+    let errors: Vec<f64> = cases
+        .iter()
+        .map(|c| solve(c).map_or(180.0, |p| p.rotation_error_deg(&c.2)))
+        .collect();
+    let mut best = f64::INFINITY;
+    for _ in 0..repeats {
+        let start = Instant::now();
+        for c in cases {
+            std::hint::black_box(solve(c));
+        }
+        best = best.min(start.elapsed().as_secs_f64() / cases.len() as f64);
+    }
+    SolverStats {
+        us_per_call: best * 1e6,
+        median_deg: percentile(errors.clone(), 0.5),
+        p95_deg: percentile(errors, 0.95),
+    }
+}
+
+pub fn bench_pnp(fixture: &Path, repeats: usize) -> Result<PnpBench> {
+    let text = std::fs::read_to_string(fixture)
+        .with_context(|| format!("cannot read {}", fixture.display()))?;
+    let fx: Fixture = serde_json::from_str(&text)
+        .with_context(|| format!("{} is not a PnP fixture", fixture.display()))?;
+    let cam = Camera::from_k(&fx.k, 640, 480).map_err(anyhow::Error::msg)?;
+    let cases: Vec<Case> = fx
+        .cases
+        .iter()
+        .map(|c| {
+            (
+                c.points_3d.iter().map(|p| Vector3::from(*p)).collect(),
+                c.points_2d.iter().map(|p| Point2::from(*p)).collect(),
+                Pose::from_bop(&c.r_gt, &c.t_gt),
+            )
+        })
+        .collect();
+    let opencv_errors: Vec<f64> = fx
+        .cases
+        .iter()
+        .map(|c| match (c.r_opencv, c.t_opencv) {
+            (Some(r), Some(t)) => {
+                Pose::from_bop(&r, &t).rotation_error_deg(&Pose::from_bop(&c.r_gt, &c.t_gt))
+            }
+            _ => 180.0,
+        })
+        .collect();
+    Ok(PnpBench {
+        cases: cases.len(),
+        epnp: time_solver(&cases, repeats, |c| epnp(&c.0, &c.1, &cam).ok()),
+        epnp_refined: time_solver(&cases, repeats, |c| solve_pnp(&c.0, &c.1, &cam, None).ok()),
+        opencv_answers: SolverStats {
+            us_per_call: f64::NAN,
+            median_deg: percentile(opencv_errors.clone(), 0.5),
+            p95_deg: percentile(opencv_errors, 0.95),
+        },
+    })
+}
+
+#[derive(Debug, Serialize)]
+pub struct VotingBench {
+    pub foreground_pixels: usize,
+    pub keypoints: usize,
+    pub threads: usize,
+    pub ms_all_threads: f64,
+    pub ms_one_thread: f64,
+    pub speedup: f64,
+    pub target_ms: f64,
+    pub ratio_to_target: f64,
+}
+
+/// A realistic field: a compact blob of `n` pixels in a 640x480 image, vectors towards
+/// keypoints around it with 3 degrees of noise and 10% outliers.
+pub fn benchmark_field(n: usize, keypoints: usize, seed: u64) -> VectorField {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let r = (n as f32 / std::f32::consts::PI).sqrt();
+    let (cx, cy) = (320.0f32, 240.0f32);
+    let mut pixels = Vec::with_capacity(n);
+    'outer: for j in 0..480u32 {
+        for i in 0..640u32 {
+            let (x, y) = (i as f32 + 0.5, j as f32 + 0.5);
+            if (x - cx).powi(2) + (y - cy).powi(2) < r * r {
+                pixels.push([x, y]);
+                if pixels.len() == n {
+                    break 'outer;
+                }
+            }
+        }
+    }
+    let kps: Vec<[f32; 2]> = (0..keypoints)
+        .map(|_| {
+            [
+                cx + rng.gen_range(-2.0..2.0) * r,
+                cy + rng.gen_range(-2.0..2.0) * r,
+            ]
+        })
+        .collect();
+    let mut vectors = Vec::with_capacity(n * keypoints);
+    for k in &kps {
+        for p in &pixels {
+            let a = if rng.gen_bool(0.1) {
+                rng.gen_range(0.0..std::f32::consts::TAU)
+            } else {
+                (k[1] - p[1]).atan2(k[0] - p[0]) + rng.gen_range(-0.05..0.05)
+            };
+            vectors.push([a.cos(), a.sin()]);
+        }
+    }
+    VectorField {
+        pixels,
+        vectors,
+        keypoints,
+    }
+}
+
+fn median_ms(runs: usize, f: impl Fn()) -> f64 {
+    let mut t: Vec<f64> = (0..runs)
+        .map(|_| {
+            let s = Instant::now();
+            f();
+            s.elapsed().as_secs_f64() * 1e3
+        })
+        .collect();
+    t.sort_by(f64::total_cmp);
+    t[t.len() / 2]
+}
+
+pub fn bench_voting(runs: usize) -> Result<VotingBench> {
+    let field = benchmark_field(3000, 9, 7);
+    let cfg = VoteConfig::default();
+    let threads = rayon::current_num_threads();
+    let all = median_ms(runs, || {
+        std::hint::black_box(vote_keypoints(&field, &cfg));
+    });
+    let single = rayon::ThreadPoolBuilder::new().num_threads(1).build()?;
+    let one = median_ms(runs, || {
+        single.install(|| std::hint::black_box(vote_keypoints(&field, &cfg)));
+    });
+    Ok(VotingBench {
+        foreground_pixels: field.pixels.len(),
+        keypoints: 9,
+        threads,
+        ms_all_threads: all,
+        ms_one_thread: one,
+        speedup: one / all,
+        target_ms: 5.0,
+        ratio_to_target: all / 5.0,
+    })
+}
