@@ -80,7 +80,7 @@ def main():
     ap.add_argument("--seed", type=int, default=2019)
     ap.add_argument("--write-fixture", action="store_true")
     ap.add_argument("--compare", metavar="BINARY", help="the dpvl binary to time against OpenCV")
-    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--repeats", type=int, default=20)
     args = ap.parse_args()
 
     cases = make_cases(args.cases, args.seed)

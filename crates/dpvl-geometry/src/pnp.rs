@@ -108,20 +108,26 @@ pub fn epnp(
         })
         .collect();
 
-    // M^T M, accumulated row by row in normalised image coordinates.
+    // M^T M in normalised image coordinates. Each point adds two rows, r1 = [a_j, 0, -a_j x]
+    // and r2 = [0, a_j, -a_j y] per control point j; only their non-zero products are added.
     let mut mtm = Mat12::zeros();
     for (a, uv) in alphas.iter().zip(points_2d) {
         let x = (uv.x - cam.cx) / cam.fx;
         let y = (uv.y - cam.cy) / cam.fy;
-        let mut r1 = Vec12::zeros();
-        let mut r2 = Vec12::zeros();
+        let xy2 = x * x + y * y;
         for j in 0..4 {
-            r1[3 * j] = a[j];
-            r1[3 * j + 2] = -a[j] * x;
-            r2[3 * j + 1] = a[j];
-            r2[3 * j + 2] = -a[j] * y;
+            for k in 0..4 {
+                let aa = a[j] * a[k];
+                let (r, c) = (3 * j, 3 * k);
+                mtm[(r, c)] += aa;
+                mtm[(r + 1, c + 1)] += aa;
+                mtm[(r, c + 2)] -= aa * x;
+                mtm[(r + 2, c)] -= aa * x;
+                mtm[(r + 1, c + 2)] -= aa * y;
+                mtm[(r + 2, c + 1)] -= aa * y;
+                mtm[(r + 2, c + 2)] += aa * xy2;
+            }
         }
-        mtm += r1 * r1.transpose() + r2 * r2.transpose();
     }
     let null = null_space(&mtm).ok_or(PnpError::NoSolution)?;
 
@@ -154,7 +160,9 @@ pub fn epnp(
 ///
 /// nalgebra's symmetric eigensolver is fast but, on some far-object cases found by the tests,
 /// returned the 4th eigenvector in the slot of the 1st. Each vector is therefore checked
-/// against its eigenvalue, and the slower SVD is used when the check fails.
+/// against its eigenvalue, and the slower SVD (right on all of them) is used when the check
+/// fails. (A subspace inverse iteration was tried as well: slower, because of nalgebra's
+/// generic triangular solves.)
 fn null_space(mtm: &Mat12) -> Option<[Vec12; 4]> {
     let scale = mtm.trace().max(f64::MIN_POSITIVE);
     let eig = SymmetricEigen::new(*mtm);
@@ -484,7 +492,8 @@ pub fn refine_pose(
             );
             let c = weighted_cost(&candidate, points_3d, points_2d, cam, weights);
             if c.is_finite() && c <= cost {
-                let converged = cost - c <= 1e-14 * cost.max(1e-300) || delta.norm() < 1e-12;
+                // 1e-10 relative is far below pixel noise; going further only spends time.
+                let converged = cost - c <= 1e-10 * cost.max(1e-300) || delta.norm() < 1e-10;
                 pose = candidate;
                 cost = c;
                 mu = (mu / 3.0).max(1e-12);

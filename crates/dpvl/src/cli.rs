@@ -77,7 +77,8 @@ pub enum BenchCommand {
             default_value = "crates/dpvl-geometry/tests/fixtures/epnp_opencv.json"
         )]
         cases: PathBuf,
-        #[arg(long, default_value_t = 5)]
+        /// Passes over all cases; the fastest pass counts (this VM's timings are noisy).
+        #[arg(long, default_value_t = 20)]
         repeats: usize,
         #[arg(long)]
         json: bool,

@@ -1,0 +1,180 @@
+//! The `dpvl` binary as a user runs it: good input works, bad input is a clear error (exit 1),
+//! never a panic (exit 101).
+
+use std::io::Write;
+use std::process::{Command, Output, Stdio};
+
+fn dpvl(args: &[&str], stdin: &str) -> Output {
+    let mut child = Command::new(env!("CARGO_BIN_EXE_dpvl"))
+        .args(args)
+        .stdin(Stdio::piped())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    child
+        .stdin
+        .take()
+        .unwrap()
+        .write_all(stdin.as_bytes())
+        .unwrap();
+    child.wait_with_output().unwrap()
+}
+
+fn fails_cleanly(out: &Output, needle: &str) {
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(1), "stderr: {err}");
+    assert!(err.contains(needle), "expected '{needle}' in: {err}");
+    assert!(!err.contains("panicked"), "{err}");
+}
+
+fn tmp() -> std::path::PathBuf {
+    let d = std::env::temp_dir().join(format!(
+        "dpvl-cli-{}-{:?}",
+        std::process::id(),
+        std::thread::current().id()
+    ));
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+#[test]
+fn pnp_recovers_the_bundled_example_pose() {
+    let example = include_str!("../../../assets/examples/pnp.json");
+    let out = dpvl(&["pnp"], example);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let got: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let want: serde_json::Value = serde_json::from_str(example).unwrap();
+    let t: Vec<f64> = got["t"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v.as_f64().unwrap())
+        .collect();
+    let t_gt: Vec<f64> = want["t_gt"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v.as_f64().unwrap())
+        .collect();
+    let dist = t
+        .iter()
+        .zip(&t_gt)
+        .map(|(a, b)| (a - b).powi(2))
+        .sum::<f64>()
+        .sqrt();
+    assert!(dist < 1e-6 * t_gt[2], "t {t:?} vs {t_gt:?}");
+}
+
+#[test]
+fn pnp_rejects_bad_input() {
+    fails_cleanly(&dpvl(&["pnp"], "{not json"), "stdin is not");
+    let k = "[572.4114, 0, 325.2611, 0, 573.57043, 242.04899, 0, 0, 1]";
+    let three = format!("{{\"K\": {k}, \"points_3d\": [[0,0,0],[1,0,0],[0,1,0]], \"points_2d\": [[1,1],[2,2],[3,1]]}}");
+    fails_cleanly(&dpvl(&["pnp"], &three), "at least 4");
+    let line = format!("{{\"K\": {k}, \"points_3d\": [[0,0,0],[1,1,1],[2,2,2],[3,3,3]], \"points_2d\": [[1,1],[2,2],[3,1],[5,5]]}}");
+    fails_cleanly(&dpvl(&["pnp"], &line), "collinear");
+    let mismatch = format!("{{\"K\": {k}, \"points_3d\": [[0,0,0],[1,0,0],[0,1,0],[0,0,1]], \"points_2d\": [[1,1],[2,2],[3,1]]}}");
+    fails_cleanly(&dpvl(&["pnp"], &mismatch), "2D points");
+    let bad_k = "{\"K\": [1, 2, 3], \"points_3d\": [], \"points_2d\": []}";
+    fails_cleanly(&dpvl(&["pnp"], bad_k), "stdin is not");
+}
+
+#[test]
+fn keypoints_of_bad_models_are_errors_naming_the_file() {
+    let d = tmp();
+    fails_cleanly(
+        &dpvl(&["keypoints", "--model", "/no/such.ply"], ""),
+        "/no/such.ply",
+    );
+    let cut = d.join("cut.ply");
+    let bytes = include_bytes!("../../../assets/models/obj_000001.ply");
+    std::fs::write(&cut, &bytes[..bytes.len() / 2]).unwrap();
+    fails_cleanly(
+        &dpvl(&["keypoints", "--model", cut.to_str().unwrap()], ""),
+        "cut.ply",
+    );
+    let tiny = d.join("tiny.ply");
+    std::fs::write(&tiny, "ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\nproperty float z\nend_header\n0 0 0\n1 0 0\n0 1 0\n").unwrap();
+    fails_cleanly(
+        &dpvl(&["keypoints", "--model", tiny.to_str().unwrap()], ""),
+        "distinct vertices",
+    );
+    // And a good one: 9 keypoints, the last the bounding-box centre.
+    let good = d.join("ape.ply");
+    std::fs::write(&good, bytes).unwrap();
+    let out = dpvl(&["keypoints", "--model", good.to_str().unwrap()], "");
+    assert!(out.status.success());
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(v["keypoints_3d"].as_array().unwrap().len(), 9);
+    std::fs::remove_dir_all(&d).unwrap();
+}
+
+#[test]
+fn eval_rejects_bad_files() {
+    let d = tmp();
+    fails_cleanly(
+        &dpvl(
+            &[
+                "eval",
+                "--results",
+                "/no/r.csv",
+                "--dataset",
+                d.to_str().unwrap(),
+            ],
+            "",
+        ),
+        "no BOP scene",
+    );
+    if let Some(lmo) = dpvl_data::testdata::lmo_dir() {
+        let csv = d.join("r.csv");
+        std::fs::write(
+            &csv,
+            "scene_id,im_id,obj_id,score,R,t,time\n2,3,1,oops,1 0 0 0 1 0 0 0 1,0 0 1,0\n",
+        )
+        .unwrap();
+        fails_cleanly(
+            &dpvl(
+                &[
+                    "eval",
+                    "--results",
+                    csv.to_str().unwrap(),
+                    "--dataset",
+                    lmo.to_str().unwrap(),
+                ],
+                "",
+            ),
+            "line 2",
+        );
+        fails_cleanly(
+            &dpvl(
+                &[
+                    "eval",
+                    "--results",
+                    "/no/r.csv",
+                    "--dataset",
+                    lmo.to_str().unwrap(),
+                ],
+                "",
+            ),
+            "/no/r.csv",
+        );
+    }
+    std::fs::remove_dir_all(&d).unwrap();
+}
+
+#[test]
+fn demo_runs_on_the_embedded_object() {
+    let out = dpvl(&["demo"], "");
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let s = String::from_utf8_lossy(&out.stdout);
+    assert!(s.contains("2D projection"), "{s}");
+}
