@@ -331,6 +331,21 @@ impl Scene {
             .join(kind)
             .join(format!("{im_id:06}_{gt_idx:06}.png"))
     }
+
+    /// Reads a mask PNG (any non-zero pixel is inside) as row-major booleans, with its size.
+    pub fn read_mask(
+        &self,
+        kind: &str,
+        im_id: u32,
+        gt_idx: usize,
+    ) -> Result<(Vec<bool>, u32, u32)> {
+        let p = self.mask_path(kind, im_id, gt_idx);
+        let img = image::open(&p)
+            .map_err(|e| DataError::new(&p, format!("cannot read mask: {e}")))?
+            .to_luma8();
+        let (w, h) = img.dimensions();
+        Ok((img.into_raw().into_iter().map(|v| v > 0).collect(), w, h))
+    }
 }
 
 /// Loads an 8-bit RGB image. Grayscale images are an error (a colour network cannot use

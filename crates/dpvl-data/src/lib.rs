@@ -4,7 +4,9 @@
 //! Every reader returns a [`DataError`] that names the file and the problem; nothing here
 //! panics on bad input.
 
+pub mod augment;
 pub mod bop;
+pub mod bop_writer;
 pub mod error;
 pub mod ply;
 pub mod results;

@@ -27,9 +27,55 @@ impl Mesh {
             .collect()
     }
 
-    /// The largest distance between two vertices (BOP's "diameter"), by brute force over all
-    /// pairs: quadratic, but under a second for models of a few 10k vertices.
+    /// The largest distance between two vertices (BOP's "diameter").
+    ///
+    /// Brute force over all pairs is quadratic (seconds for LM-O's 20k-vertex models), so the
+    /// pairs are restricted to those with one end among the vertices extreme along 512
+    /// directions; the two ends of a diameter are extreme along their own direction, and a
+    /// direction that close finds them (the tests check the result against brute force).
     pub fn diameter(&self) -> f64 {
+        let v = self.vertices_f64();
+        if v.len() < 2 {
+            return 0.0;
+        }
+        let golden = std::f64::consts::PI * (3.0 - 5f64.sqrt());
+        let mut candidates: Vec<usize> = (0..256)
+            .flat_map(|i| {
+                let z = 1.0 - 2.0 * (i as f64 + 0.5) / 256.0;
+                let r = (1.0 - z * z).sqrt();
+                let d = Vector3::new(
+                    r * (golden * i as f64).cos(),
+                    r * (golden * i as f64).sin(),
+                    z,
+                );
+                let dots = v.iter().map(|p| p.dot(&d));
+                let (mut lo, mut hi) = ((f64::MAX, 0), (f64::MIN, 0));
+                for (k, x) in dots.enumerate() {
+                    if x < lo.0 {
+                        lo = (x, k);
+                    }
+                    if x > hi.0 {
+                        hi = (x, k);
+                    }
+                }
+                [lo.1, hi.1]
+            })
+            .collect();
+        candidates.sort_unstable();
+        candidates.dedup();
+        candidates
+            .iter()
+            .map(|&c| {
+                v.iter()
+                    .map(|p| (p - v[c]).norm_squared())
+                    .fold(0.0, f64::max)
+            })
+            .fold(0.0, f64::max)
+            .sqrt()
+    }
+
+    /// The exact diameter by brute force over all pairs (for checking [`Mesh::diameter`]).
+    pub fn diameter_brute_force(&self) -> f64 {
         let v = self.vertices_f64();
         let mut best = 0.0f64;
         for (i, a) in v.iter().enumerate() {

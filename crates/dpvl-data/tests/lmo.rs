@@ -27,6 +27,14 @@ fn every_lmo_model_loads() {
     assert!(ape.normals.is_some() && ape.colors.is_some());
     // BOP's diameter is the largest vertex distance.
     assert!((ape.diameter() - info[&1].diameter).abs() < 0.5);
+    assert!((ape.diameter() - ape.diameter_brute_force()).abs() < 1e-3);
+    for id in [8, 11] {
+        let m = Mesh::read_ply(&lmo.join(format!("models_eval/obj_{id:06}.ply"))).unwrap();
+        assert!(
+            (m.diameter() - m.diameter_brute_force()).abs() < 1e-3,
+            "{id}"
+        );
+    }
     assert!(info[&10].is_symmetric() && info[&11].is_symmetric() && !info[&1].is_symmetric());
 }
 

@@ -60,12 +60,58 @@ pub enum Command {
         #[command(subcommand)]
         which: BenchCommand,
     },
+    /// Synthesises a BOP training set: the object at random poses on backgrounds, alone
+    /// ("render") or with occluding distractors ("paste").
+    Synth {
+        /// The object's CAD model (PLY, mm). Its id is taken from a name like obj_000001.ply.
+        #[arg(long)]
+        model: PathBuf,
+        /// The output dataset folder.
+        #[arg(long)]
+        out: PathBuf,
+        #[arg(long, default_value_t = 100)]
+        count: usize,
+        #[arg(long, value_enum, default_value_t = SynthMode::Paste)]
+        mode: SynthMode,
+        /// Other meshes to paste as distractors (and annotate).
+        #[arg(long, num_args = 1..)]
+        distractors: Vec<PathBuf>,
+        /// A folder of photos to use as backgrounds (default: procedural backgrounds).
+        #[arg(long)]
+        backgrounds: Option<PathBuf>,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Only viewpoints from the model's upper hemisphere (+z).
+        #[arg(long)]
+        upper_hemisphere: bool,
+        /// How far the object may leave the image, as a fraction of its radius (0: fully in view).
+        #[arg(long, default_value_t = 0.0)]
+        truncation: f64,
+    },
+    /// Renders mask/ and mask_visib/ (and scene_gt_info.json where missing) for every GT
+    /// instance of a BOP dataset.
+    RenderGt {
+        #[arg(long)]
+        dataset: PathBuf,
+        /// Where to write the scene folders (default: into the dataset's own scene folders).
+        #[arg(long)]
+        out: Option<PathBuf>,
+        /// Also write JPEG overlays of the rendered outlines on the photos into this folder.
+        #[arg(long)]
+        overlays: Option<PathBuf>,
+    },
     /// The embedded default, end to end on the bundled LINEMOD ape.
     Demo {
         /// Random seed.
         #[arg(long, default_value_t = 0)]
         seed: u64,
     },
+}
+
+#[derive(Clone, Copy, clap::ValueEnum)]
+pub enum SynthMode {
+    Render,
+    Paste,
 }
 
 #[derive(Subcommand)]
@@ -134,6 +180,31 @@ pub fn run(cli: Cli) -> Result<()> {
             }
         },
         Command::Demo { seed } => demo(seed),
+        Command::Synth {
+            model,
+            out,
+            count,
+            mode,
+            distractors,
+            backgrounds,
+            seed,
+            upper_hemisphere,
+            truncation,
+        } => {
+            let opts = crate::synth::SynthOptions {
+                count,
+                mode,
+                seed,
+                upper_hemisphere,
+                truncation,
+            };
+            crate::synth::synth(&model, &out, &distractors, backgrounds.as_deref(), &opts)
+        }
+        Command::RenderGt {
+            dataset,
+            out,
+            overlays,
+        } => crate::synth::render_gt(&dataset, out.as_deref(), overlays.as_deref()),
     }
 }
 

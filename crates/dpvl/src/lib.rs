@@ -9,3 +9,4 @@ pub mod assets;
 pub mod bench;
 pub mod cli;
 pub mod eval;
+pub mod synth;

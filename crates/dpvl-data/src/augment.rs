@@ -1,0 +1,372 @@
+//! Training augmentation as clean-pvnet does it (REFERENCE.md): rotation within +/-30 degrees
+//! about the mask centroid, crop-resize by 0.8 to 1.2 that keeps the object, a given output
+//! size (multiples of 8, chosen per batch by the loader), Gaussian blur half of the time, and
+//! colour jitter. One affine warp moves the image (bilinear), the mask (nearest) and the 2D
+//! keypoints together, so that the vector-field targets computed afterwards stay exact.
+
+use image::RgbImage;
+use nalgebra::{Matrix3, Point2, Vector3};
+use rand::Rng;
+
+#[derive(Clone, Debug)]
+pub struct AugmentConfig {
+    pub rotation_deg: f64,
+    pub scale: (f64, f64),
+    /// The share of the object's box that must stay inside the crop.
+    pub min_overlap: f64,
+    pub blur_probability: f64,
+    pub brightness: f32,
+    pub contrast: f32,
+    pub saturation: f32,
+    pub hue: f32,
+}
+
+impl Default for AugmentConfig {
+    fn default() -> Self {
+        AugmentConfig {
+            rotation_deg: 30.0,
+            scale: (0.8, 1.2),
+            min_overlap: 0.8,
+            blur_probability: 0.5,
+            brightness: 0.1,
+            contrast: 0.1,
+            saturation: 0.05,
+            hue: 0.05,
+        }
+    }
+}
+
+/// An image with its object mask and 2D keypoints (image-plane coordinates).
+#[derive(Clone, Debug)]
+pub struct LabelledImage {
+    pub image: RgbImage,
+    pub mask: Vec<bool>,
+    pub keypoints: Vec<Point2<f64>>,
+}
+
+/// Picks an output size for a batch: H in [256, 480], W in [256, 640], multiples of 8.
+pub fn random_batch_size<R: Rng>(rng: &mut R) -> (u32, u32) {
+    (rng.gen_range(32..=80) * 8, rng.gen_range(32..=60) * 8)
+}
+
+/// Augments `input` into a `width x height` sample. The affine map sends input image-plane
+/// coordinates to output ones; the returned keypoints are the input keypoints through it.
+pub fn augment<R: Rng>(
+    rng: &mut R,
+    input: &LabelledImage,
+    width: u32,
+    height: u32,
+    cfg: &AugmentConfig,
+) -> LabelledImage {
+    let (iw, ih) = input.image.dimensions();
+    let fg: Vec<(f64, f64)> = input
+        .mask
+        .iter()
+        .enumerate()
+        .filter(|(_, &m)| m)
+        .map(|(i, _)| ((i as u32 % iw) as f64 + 0.5, (i as u32 / iw) as f64 + 0.5))
+        .collect();
+    let centroid = if fg.is_empty() {
+        (iw as f64 / 2.0, ih as f64 / 2.0)
+    } else {
+        let n = fg.len() as f64;
+        (
+            fg.iter().map(|p| p.0).sum::<f64>() / n,
+            fg.iter().map(|p| p.1).sum::<f64>() / n,
+        )
+    };
+    let angle = rng
+        .gen_range(-cfg.rotation_deg..=cfg.rotation_deg)
+        .to_radians();
+    let zoom = rng.gen_range(cfg.scale.0..=cfg.scale.1);
+    // Rotation about the centroid, then zoom about it.
+    let (c, s) = (angle.cos(), angle.sin());
+    let to_origin = Matrix3::new(1.0, 0.0, -centroid.0, 0.0, 1.0, -centroid.1, 0.0, 0.0, 1.0);
+    let rot_zoom = Matrix3::new(
+        zoom * c,
+        -zoom * s,
+        0.0,
+        zoom * s,
+        zoom * c,
+        0.0,
+        0.0,
+        0.0,
+        1.0,
+    );
+    let a = rot_zoom * to_origin;
+    // The object's box after rotation and zoom, to place the crop window.
+    let apply = |m: &Matrix3<f64>, x: f64, y: f64| {
+        let v = m * Vector3::new(x, y, 1.0);
+        (v.x, v.y)
+    };
+    let (mut x0, mut y0, mut x1, mut y1) = (f64::MAX, f64::MAX, f64::MIN, f64::MIN);
+    for &(x, y) in &fg {
+        let (u, v) = apply(&a, x, y);
+        x0 = x0.min(u);
+        x1 = x1.max(u);
+        y0 = y0.min(v);
+        y1 = y1.max(v);
+    }
+    if fg.is_empty() {
+        (x0, y0, x1, y1) = (0.0, 0.0, 0.0, 0.0);
+    }
+    // Window origin in the transformed frame: keep at least min_overlap of the box per axis.
+    let place = |rng: &mut R, lo: f64, hi: f64, size: f64| -> f64 {
+        let len = hi - lo;
+        let keep = len * cfg.min_overlap.sqrt();
+        // Origins o with the window [o, o + size] covering at least `keep` of [lo, hi].
+        let (a, b) = if size >= len {
+            (hi - size, lo)
+        } else {
+            (lo + keep - size, hi - keep)
+        };
+        let (a, b) = (a.min(b), a.max(b));
+        if b - a > 1e-9 {
+            rng.gen_range(a..=b)
+        } else {
+            a
+        }
+    };
+    let ox = place(rng, x0, x1, width as f64);
+    let oy = place(rng, y0, y1, height as f64);
+    let shift = Matrix3::new(1.0, 0.0, -ox, 0.0, 1.0, -oy, 0.0, 0.0, 1.0);
+    let forward = shift * a;
+    let inverse = forward.try_inverse().unwrap_or(Matrix3::identity());
+
+    let mut image = RgbImage::new(width, height);
+    let mut mask = vec![false; (width * height) as usize];
+    for j in 0..height {
+        for i in 0..width {
+            let (x, y) = apply(&inverse, i as f64 + 0.5, j as f64 + 0.5);
+            // Nearest pixel for the mask: the one whose cell contains (x, y).
+            let (mi, mj) = (x.floor(), y.floor());
+            if mi >= 0.0 && mj >= 0.0 && (mi as u32) < iw && (mj as u32) < ih {
+                mask[(j * width + i) as usize] = input.mask[(mj as u32 * iw + mi as u32) as usize];
+            }
+            image.put_pixel(i, j, bilinear(&input.image, x - 0.5, y - 0.5));
+        }
+    }
+    if rng.gen_bool(cfg.blur_probability) {
+        let sigma = [0.8f32, 1.1, 1.4, 1.7][rng.gen_range(0..4)];
+        image = image::imageops::blur(&image, sigma);
+    }
+    color_jitter(rng, &mut image, cfg);
+    let keypoints = input
+        .keypoints
+        .iter()
+        .map(|k| {
+            let (u, v) = apply(&forward, k.x, k.y);
+            Point2::new(u, v)
+        })
+        .collect();
+    LabelledImage {
+        image,
+        mask,
+        keypoints,
+    }
+}
+
+/// Bilinear sample at pixel-index coordinates (pixel centres at integers); black outside.
+fn bilinear(img: &RgbImage, x: f64, y: f64) -> image::Rgb<u8> {
+    let (w, h) = (img.width() as i64, img.height() as i64);
+    let (x0, y0) = (x.floor() as i64, y.floor() as i64);
+    let (tx, ty) = ((x - x0 as f64) as f32, (y - y0 as f64) as f32);
+    let px = |xi: i64, yi: i64| -> [f32; 3] {
+        if xi < 0 || yi < 0 || xi >= w || yi >= h {
+            [0.0; 3]
+        } else {
+            img.get_pixel(xi as u32, yi as u32).0.map(|v| v as f32)
+        }
+    };
+    let (a, b, c, d) = (
+        px(x0, y0),
+        px(x0 + 1, y0),
+        px(x0, y0 + 1),
+        px(x0 + 1, y0 + 1),
+    );
+    image::Rgb(std::array::from_fn(|k| {
+        let top = a[k] * (1.0 - tx) + b[k] * tx;
+        let bot = c[k] * (1.0 - tx) + d[k] * tx;
+        (top * (1.0 - ty) + bot * ty).round().clamp(0.0, 255.0) as u8
+    }))
+}
+
+/// torchvision-style jitter: brightness and contrast scale, saturation blends with the grey
+/// value, hue rotates the colour about the grey axis.
+fn color_jitter<R: Rng>(rng: &mut R, img: &mut RgbImage, cfg: &AugmentConfig) {
+    let b = 1.0 + rng.gen_range(-cfg.brightness..=cfg.brightness);
+    let c = 1.0 + rng.gen_range(-cfg.contrast..=cfg.contrast);
+    let s = 1.0 + rng.gen_range(-cfg.saturation..=cfg.saturation);
+    let hue = rng.gen_range(-cfg.hue..=cfg.hue) * std::f32::consts::TAU;
+    let mean: f32 = img
+        .pixels()
+        .map(|p| 0.299 * p[0] as f32 + 0.587 * p[1] as f32 + 0.114 * p[2] as f32)
+        .sum::<f32>()
+        / (img.width() * img.height()).max(1) as f32;
+    // Rodrigues rotation about (1,1,1)/sqrt(3).
+    let (ch, sh) = (hue.cos(), hue.sin());
+    let k = (1.0 - ch) / 3.0;
+    let r3 = 1.0 / 3f32.sqrt();
+    let m = [
+        [ch + k, k - r3 * sh, k + r3 * sh],
+        [k + r3 * sh, ch + k, k - r3 * sh],
+        [k - r3 * sh, k + r3 * sh, ch + k],
+    ];
+    for p in img.pixels_mut() {
+        let v = p.0.map(|x| x as f32 * b);
+        let grey = 0.299 * v[0] + 0.587 * v[1] + 0.114 * v[2];
+        let v: [f32; 3] = std::array::from_fn(|i| grey + (v[i] - grey) * s);
+        let v: [f32; 3] = std::array::from_fn(|i| m[i][0] * v[0] + m[i][1] * v[1] + m[i][2] * v[2]);
+        *p = image::Rgb(v.map(|x| ((x - mean) * c + mean).round().clamp(0.0, 255.0) as u8));
+    }
+}
+
+/// PVNet's vector-field targets: at each mask pixel p (centre at +0.5) and keypoint k,
+/// (k - p) / max(|k - p|, 1e-3), zero outside the mask. Channel-major `2K x H x W`, (x, y) per
+/// keypoint.
+pub fn vector_targets(
+    mask: &[bool],
+    keypoints: &[Point2<f64>],
+    width: u32,
+    height: u32,
+) -> Vec<f32> {
+    let hw = (width * height) as usize;
+    let mut out = vec![0.0f32; 2 * keypoints.len() * hw];
+    for (idx, _) in mask.iter().enumerate().filter(|(_, &m)| m) {
+        let px = (idx as u32 % width) as f64 + 0.5;
+        let py = (idx as u32 / width) as f64 + 0.5;
+        for (k, kp) in keypoints.iter().enumerate() {
+            let (dx, dy) = (kp.x - px, kp.y - py);
+            let n = (dx * dx + dy * dy).sqrt().max(1e-3);
+            out[2 * k * hw + idx] = (dx / n) as f32;
+            out[(2 * k + 1) * hw + idx] = (dy / n) as f32;
+        }
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use dpvl_geometry::voting::{vote_keypoints, VectorField, VoteConfig};
+    use rand::SeedableRng;
+    use rand_chacha::ChaCha8Rng;
+
+    /// An object-like input: a filled blob and keypoints inside it and around it.
+    fn sample(rng: &mut ChaCha8Rng) -> LabelledImage {
+        let (w, h) = (320u32, 240u32);
+        let (cx, cy) = (rng.gen_range(100.0..220.0), rng.gen_range(80.0..160.0));
+        let (ax, ay) = (rng.gen_range(25.0..60.0), rng.gen_range(25.0..60.0));
+        let mask: Vec<bool> = (0..w * h)
+            .map(|i| {
+                let (x, y) = ((i % w) as f64 + 0.5, (i / w) as f64 + 0.5);
+                ((x - cx) / ax).powi(2) + ((y - cy) / ay).powi(2) < 1.0
+            })
+            .collect();
+        let image = RgbImage::from_fn(w, h, |x, y| {
+            image::Rgb([(x % 256) as u8, (y % 256) as u8, 128])
+        });
+        let keypoints = (0..9)
+            .map(|k| {
+                let a = k as f64 * 0.7;
+                let r = if k == 8 { 0.0 } else { 0.6 };
+                Point2::new(cx + r * ax * a.cos(), cy + r * ay * a.sin())
+            })
+            .collect();
+        LabelledImage {
+            image,
+            mask,
+            keypoints,
+        }
+    }
+
+    #[test]
+    fn augmented_targets_vote_for_the_augmented_keypoints_over_many_seeds() {
+        for seed in 0..40 {
+            let mut rng = ChaCha8Rng::seed_from_u64(seed);
+            let input = sample(&mut rng);
+            let (w, h) = random_batch_size(&mut rng);
+            assert!(
+                w % 8 == 0 && h % 8 == 0 && (256..=640).contains(&w) && (256..=480).contains(&h)
+            );
+            let out = augment(&mut rng, &input, w, h, &AugmentConfig::default());
+            assert_eq!(out.image.dimensions(), (w, h));
+            let targets = vector_targets(&out.mask, &out.keypoints, w, h);
+            let field =
+                VectorField::from_dense(&out.mask, &targets, w as usize, h as usize, 9).unwrap();
+            let voted = vote_keypoints(
+                &field,
+                &VoteConfig {
+                    seed,
+                    ..Default::default()
+                },
+            );
+            for (v, k) in voted.iter().zip(&out.keypoints) {
+                let v = v.as_ref().expect("voted");
+                assert!(
+                    (v.location - k).norm() < 0.05,
+                    "seed {seed}: {:?} vs {k:?}",
+                    v.location
+                );
+            }
+            // The warped mask still covers the keypoints that were inside it (within a pixel).
+            for (kin, kout) in input.keypoints.iter().zip(&out.keypoints) {
+                let inside_in = input.mask[(kin.y as u32 * 320 + kin.x as u32) as usize];
+                let (i, j) = (kout.x.floor() as i64, kout.y.floor() as i64);
+                if !inside_in || i < 1 || j < 1 || i >= w as i64 - 1 || j >= h as i64 - 1 {
+                    continue;
+                }
+                let near = (-1..=1).any(|dj| {
+                    (-1..=1).any(|di| out.mask[((j + dj) as u32 * w + (i + di) as u32) as usize])
+                });
+                assert!(near, "seed {seed}: keypoint {kout:?} left the mask");
+            }
+            // Most of the object stays in view (min_overlap 0.8 of its box).
+            let before = input.mask.iter().filter(|&&m| m).count() as f64;
+            let zoomed = out.mask.iter().filter(|&&m| m).count() as f64;
+            assert!(
+                zoomed > 0.5 * before * 0.8 * 0.8,
+                "seed {seed}: {zoomed} of {before}"
+            );
+        }
+    }
+
+    #[test]
+    fn augmentation_is_deterministic_for_a_seed() {
+        let input = sample(&mut ChaCha8Rng::seed_from_u64(1));
+        let a = augment(
+            &mut ChaCha8Rng::seed_from_u64(5),
+            &input,
+            256,
+            256,
+            &AugmentConfig::default(),
+        );
+        let b = augment(
+            &mut ChaCha8Rng::seed_from_u64(5),
+            &input,
+            256,
+            256,
+            &AugmentConfig::default(),
+        );
+        assert_eq!(a.image, b.image);
+        assert_eq!(a.mask, b.mask);
+        assert_eq!(a.keypoints, b.keypoints);
+    }
+
+    #[test]
+    fn empty_masks_do_not_panic() {
+        let mut input = sample(&mut ChaCha8Rng::seed_from_u64(2));
+        input.mask.iter_mut().for_each(|m| *m = false);
+        let out = augment(
+            &mut ChaCha8Rng::seed_from_u64(1),
+            &input,
+            256,
+            256,
+            &AugmentConfig::default(),
+        );
+        assert!(out.mask.iter().all(|&m| !m));
+        assert!(vector_targets(&out.mask, &out.keypoints, 256, 256)
+            .iter()
+            .all(|&v| v == 0.0));
+    }
+}

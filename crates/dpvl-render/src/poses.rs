@@ -1,0 +1,175 @@
+//! Random object poses for training images: a viewpoint on the view sphere (full, or the
+//! upper hemisphere of the model's z axis), a distance (LM-O's 400 to 1,500 mm by default), an
+//! in-plane rotation, and a position in the image that keeps the object fully or partly in view.
+
+use dpvl_geometry::{Camera, Pose};
+use nalgebra::{Matrix3, Vector3};
+use rand::Rng;
+
+#[derive(Clone, Debug)]
+pub struct PoseSampling {
+    pub distance_mm: (f64, f64),
+    /// Only viewpoints with non-negative model z (objects standing on a table).
+    pub upper_hemisphere: bool,
+    /// In-plane rotation about the optical axis, uniform in +/- this many degrees.
+    pub in_plane_deg: f64,
+    /// How far the object's bounding sphere may leave the image, as a fraction of its radius:
+    /// 0 keeps it fully in view, 1 allows half of it out.
+    pub truncation: f64,
+}
+
+impl Default for PoseSampling {
+    fn default() -> Self {
+        PoseSampling {
+            distance_mm: (400.0, 1500.0),
+            upper_hemisphere: false,
+            in_plane_deg: 180.0,
+            truncation: 0.0,
+        }
+    }
+}
+
+fn unit_vector<R: Rng>(rng: &mut R) -> Vector3<f64> {
+    loop {
+        let v = Vector3::new(
+            rng.gen_range(-1.0..1.0),
+            rng.gen_range(-1.0..1.0),
+            rng.gen_range(-1.0..1.0),
+        );
+        let n = v.norm();
+        if n > 1e-3 && n <= 1.0 {
+            return v / n;
+        }
+    }
+}
+
+/// Samples a pose for an object whose bounding sphere has `centre` and `radius` (model
+/// frame, mm).
+pub fn sample_pose<R: Rng>(
+    rng: &mut R,
+    cfg: &PoseSampling,
+    cam: &Camera,
+    centre: &Vector3<f64>,
+    radius: f64,
+) -> Pose {
+    // Viewpoint: the direction from the object to the camera, in model coordinates.
+    let mut view = unit_vector(rng);
+    if cfg.upper_hemisphere && view.z < 0.0 {
+        view.z = -view.z;
+    }
+    // The camera looks along -view; pick any up vector not parallel to it, then roll.
+    let z_c = -view;
+    let helper = if z_c.z.abs() < 0.9 {
+        Vector3::z()
+    } else {
+        Vector3::x()
+    };
+    let x_c = helper.cross(&z_c).normalize();
+    let y_c = z_c.cross(&x_c);
+    let look = Matrix3::from_rows(&[x_c.transpose(), y_c.transpose(), z_c.transpose()]);
+    let roll = rng
+        .gen_range(-cfg.in_plane_deg..=cfg.in_plane_deg)
+        .to_radians();
+    let r = *nalgebra::Rotation3::from_axis_angle(&Vector3::z_axis(), roll).matrix() * look;
+
+    let (lo, hi) = cfg.distance_mm;
+    let dist = if hi > lo { rng.gen_range(lo..hi) } else { lo };
+    // Where the centre projects: inside the image by the projected radius, less the allowed
+    // truncation.
+    let r_px = cam.fx.max(cam.fy) * radius / dist;
+    let margin = r_px * (1.0 - cfg.truncation.clamp(0.0, 1.0));
+    let pick = |rng: &mut R, size: f64| {
+        if size - 2.0 * margin > 1.0 {
+            rng.gen_range(margin..size - margin)
+        } else {
+            size / 2.0
+        }
+    };
+    let u = pick(rng, cam.width as f64);
+    let v = pick(rng, cam.height as f64);
+    // Turn the optical axis onto the ray through (u, v), so that the object is still seen
+    // from the sampled viewpoint once it is off the image centre.
+    let ray = cam.unproject(&nalgebra::Point2::new(u, v)).normalize();
+    let align = nalgebra::Rotation3::rotation_between(&Vector3::z(), &ray)
+        .unwrap_or_else(nalgebra::Rotation3::identity);
+    pose_at(cam, *align.matrix() * r, centre, u, v, dist)
+}
+
+/// The pose with rotation `r` that puts the model point `centre` at distance `dist` (mm) on
+/// the ray through pixel coordinates (`u`, `v`).
+pub fn pose_at(
+    cam: &Camera,
+    r: Matrix3<f64>,
+    centre: &Vector3<f64>,
+    u: f64,
+    v: f64,
+    dist: f64,
+) -> Pose {
+    let ray = cam.unproject(&nalgebra::Point2::new(u, v)).normalize();
+    Pose::new(r, ray * dist - r * centre)
+}
+
+/// A uniformly random rotation.
+pub fn random_rotation<R: Rng>(rng: &mut R) -> Matrix3<f64> {
+    let q = nalgebra::Quaternion::new(gaussian(rng), gaussian(rng), gaussian(rng), gaussian(rng));
+    *nalgebra::UnitQuaternion::from_quaternion(q)
+        .to_rotation_matrix()
+        .matrix()
+}
+
+fn gaussian<R: Rng>(rng: &mut R) -> f64 {
+    let u1: f64 = rng.gen_range(f64::EPSILON..1.0);
+    let u2: f64 = rng.gen_range(0.0..1.0);
+    (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::SeedableRng;
+    use rand_chacha::ChaCha8Rng;
+
+    #[test]
+    fn sampled_poses_respect_distance_hemisphere_and_view() {
+        let cam = Camera::LINEMOD;
+        let cfg = PoseSampling {
+            upper_hemisphere: true,
+            ..Default::default()
+        };
+        let mut rng = ChaCha8Rng::seed_from_u64(1);
+        let centre = Vector3::new(1.0, 2.0, 3.0);
+        for _ in 0..500 {
+            let p = sample_pose(&mut rng, &cfg, &cam, &centre, 50.0);
+            assert!((p.r.determinant() - 1.0).abs() < 1e-9);
+            let c = p.transform(&centre);
+            assert!((400.0..1500.0).contains(&c.norm()), "{}", c.norm());
+            // The camera sits on the model's upper side: its centre, in model coordinates.
+            let cam_in_model = p.inverse().t - centre;
+            assert!(cam_in_model.z >= -1e-9);
+            // Fully in view: the bounding circle of the projection stays inside the image.
+            let uv = cam.project(&c).unwrap();
+            let r_px = cam.fx * 50.0 / c.norm();
+            assert!(uv.x >= r_px * 0.99 - 1.0 && uv.x <= 640.0 - r_px * 0.99 + 1.0);
+        }
+    }
+
+    #[test]
+    fn the_seed_fixes_the_pose() {
+        let cam = Camera::LINEMOD;
+        let a = sample_pose(
+            &mut ChaCha8Rng::seed_from_u64(9),
+            &PoseSampling::default(),
+            &cam,
+            &Vector3::zeros(),
+            40.0,
+        );
+        let b = sample_pose(
+            &mut ChaCha8Rng::seed_from_u64(9),
+            &PoseSampling::default(),
+            &cam,
+            &Vector3::zeros(),
+            40.0,
+        );
+        assert_eq!(a, b);
+    }
+}

@@ -1,0 +1,173 @@
+//! `dpvl synth` and `dpvl render-gt`: the command-line side of the synthetic data engine
+//! (`dpvl-render`), with progress bars and one-line summaries.
+
+use crate::cli::SynthMode;
+use anyhow::{bail, Context, Result};
+use dpvl_data::{BopDataset, Mesh};
+use dpvl_render::background::Backgrounds;
+use dpvl_render::compose::{Mode, SceneObject, SynthConfig};
+use dpvl_render::dataset::{render_gt as render_gt_masks, write_synthetic_dataset, SynthJob};
+use dpvl_render::poses::PoseSampling;
+use indicatif::{ProgressBar, ProgressStyle};
+use std::path::Path;
+use std::time::Instant;
+
+pub struct SynthOptions {
+    pub count: usize,
+    pub mode: SynthMode,
+    pub seed: u64,
+    pub upper_hemisphere: bool,
+    pub truncation: f64,
+}
+
+/// The BOP object id in a model's file name (`obj_000005.ply` is 5).
+pub fn object_id_from_path(path: &Path) -> Option<u32> {
+    path.file_stem()?
+        .to_str()?
+        .strip_prefix("obj_")?
+        .parse()
+        .ok()
+}
+
+fn progress_bar(len: usize, what: &str) -> ProgressBar {
+    let pb = ProgressBar::new(len as u64);
+    pb.set_style(
+        ProgressStyle::with_template(&format!("{what} {{bar:40}} {{pos}}/{{len}} [{{elapsed_precise}} < {{eta_precise}}, {{per_sec}}]"))
+            .expect("valid template"),
+    );
+    pb
+}
+
+fn load_object(path: &Path, fallback_id: u32) -> Result<SceneObject> {
+    let mesh = Mesh::read_ply(path)?;
+    let id = object_id_from_path(path).unwrap_or(fallback_id);
+    SceneObject::new(id, mesh).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))
+}
+
+pub fn synth(
+    model: &Path,
+    out: &Path,
+    distractors: &[std::path::PathBuf],
+    backgrounds: Option<&Path>,
+    o: &SynthOptions,
+) -> Result<()> {
+    if o.count == 0 {
+        bail!("--count must be at least 1");
+    }
+    let target = load_object(model, 1)?;
+    let mut others = Vec::new();
+    for (i, p) in distractors.iter().enumerate() {
+        let d = load_object(p, 1000 + i as u32)?;
+        if d.obj_id == target.obj_id || others.iter().any(|o: &SceneObject| o.obj_id == d.obj_id) {
+            bail!(
+                "{}: object id {} is used twice; name distractors obj_NNNNNN.ply with distinct ids",
+                p.display(),
+                d.obj_id
+            );
+        }
+        others.push(d);
+    }
+    let backgrounds = match backgrounds {
+        Some(dir) => Backgrounds::from_folder(dir).map_err(anyhow::Error::msg)?,
+        None => Backgrounds::Procedural,
+    };
+    let cfg = SynthConfig {
+        mode: match o.mode {
+            SynthMode::Render => Mode::Render,
+            SynthMode::Paste => Mode::Paste,
+        },
+        poses: PoseSampling {
+            upper_hemisphere: o.upper_hemisphere,
+            truncation: o.truncation,
+            ..Default::default()
+        },
+        ..Default::default()
+    };
+    let job = SynthJob {
+        cfg,
+        count: o.count,
+        seed: o.seed,
+        target: &target,
+        distractors: &others,
+        backgrounds: &backgrounds,
+    };
+    let pb = progress_bar(o.count, "synth");
+    let start = Instant::now();
+    write_synthetic_dataset(out, &job, |done| pb.set_position(done as u64))
+        .with_context(|| format!("writing {}", out.display()))?;
+    pb.finish_and_clear();
+    let secs = start.elapsed().as_secs_f64();
+    println!(
+        "wrote {} {} images of object {} to {} in {:.1} s ({:.1} images/s)",
+        o.count,
+        if matches!(o.mode, SynthMode::Render) {
+            "rendered"
+        } else {
+            "cut-and-paste"
+        },
+        target.obj_id,
+        out.join("train/000000").display(),
+        secs,
+        o.count as f64 / secs
+    );
+    Ok(())
+}
+
+pub fn render_gt(dataset: &Path, out: Option<&Path>, overlays: Option<&Path>) -> Result<()> {
+    let ds = BopDataset::open(dataset)?;
+    let images: usize = ds.scenes.iter().map(|s| s.images.len()).sum();
+    let split_dir = ds
+        .scenes
+        .first()
+        .and_then(|s| s.dir.parent())
+        .context("the dataset has no scene")?
+        .to_path_buf();
+    let out = out.map(Path::to_path_buf).unwrap_or(split_dir);
+    let pb = progress_bar(images, "render-gt");
+    let summary = render_gt_masks(&ds, &out, |done| pb.set_position(done as u64))?;
+    pb.finish_and_clear();
+    if let Some(dir) = overlays {
+        write_overlays(&ds, &out, dir)?;
+    }
+    println!(
+        "rendered masks of {} instances in {} images into {}{}{}",
+        summary.instances,
+        summary.images,
+        out.display(),
+        if summary.wrote_gt_info {
+            ", with scene_gt_info.json"
+        } else {
+            ""
+        },
+        if summary.empty > 0 {
+            format!("; {} instances have no visible pixel", summary.empty)
+        } else {
+            String::new()
+        }
+    );
+    Ok(())
+}
+
+/// The rendered full (green) and visible (yellow) outlines on each photo, as JPEG.
+fn write_overlays(ds: &BopDataset, masks_root: &Path, dir: &Path) -> Result<()> {
+    std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+    for scene in &ds.scenes {
+        let masks = dpvl_data::Scene {
+            dir: masks_root.join(scene.dir.file_name().unwrap_or_default()),
+            ..scene.clone()
+        };
+        for im in scene.images.values() {
+            let mut img = dpvl_data::bop::read_rgb(&scene.rgb_path(im.im_id)?)?;
+            for k in 0..im.instances.len() {
+                let (full, _, _) = masks.read_mask("mask", im.im_id, k)?;
+                let (visib, _, _) = masks.read_mask("mask_visib", im.im_id, k)?;
+                dpvl_render::raster::draw_outline(&mut img, &full, [0, 255, 0]);
+                dpvl_render::raster::draw_outline(&mut img, &visib, [255, 255, 0]);
+            }
+            let p = dir.join(format!("{:06}_{:06}.jpg", scene.id, im.im_id));
+            img.save(&p)
+                .with_context(|| format!("cannot write {}", p.display()))?;
+        }
+    }
+    Ok(())
+}

@@ -1,0 +1,272 @@
+//! `dpvl synth` and `dpvl render-gt` end to end: the written dataset reads back through the
+//! BOP reader, its masks are the re-rendered silhouettes of its stored poses, the same seed
+//! gives the same bytes, and bad input is an error.
+
+use dpvl_data::{BopDataset, Mesh};
+use dpvl_render::silhouette;
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+fn dpvl(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_dpvl"))
+        .args(args)
+        .output()
+        .unwrap()
+}
+
+fn tmp(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("dpvl-synth-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+const APE: &str = concat!(
+    env!("CARGO_MANIFEST_DIR"),
+    "/../../assets/models/obj_000001.ply"
+);
+
+fn synth(out: &Path, extra: &[&str]) {
+    let mut args = vec![
+        "synth",
+        "--model",
+        APE,
+        "--out",
+        out.to_str().unwrap(),
+        "--count",
+        "12",
+    ];
+    args.extend_from_slice(extra);
+    let o = dpvl(&args);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+}
+
+#[test]
+fn synthetic_datasets_round_trip_through_the_bop_reader() {
+    let dir = tmp("rt");
+    // A distractor with its own id: the ape's mesh under another name.
+    let other = dir.join("obj_000042.ply");
+    std::fs::copy(APE, &other).unwrap();
+    let out = dir.join("ds");
+    synth(
+        &out,
+        &["--distractors", other.to_str().unwrap(), "--seed", "3"],
+    );
+    let ds = BopDataset::open(&out).unwrap();
+    assert_eq!(ds.scenes.len(), 1);
+    let scene = &ds.scenes[0];
+    assert_eq!(scene.images.len(), 12);
+    let mesh = Mesh::read_ply(&ds.model_path(1, false).unwrap()).unwrap();
+    assert_eq!(mesh, Mesh::read_ply(Path::new(APE)).unwrap());
+    let (mut checked, mut occluded) = (0, 0);
+    for im in scene.images.values() {
+        let cam = ds.camera(im).unwrap();
+        assert_eq!(im.instances[0].obj_id, 1);
+        for (k, g) in im.instances.iter().enumerate() {
+            let m = Mesh::read_ply(&ds.model_path(g.obj_id, false).unwrap()).unwrap();
+            let (stored, w, h) = scene.read_mask("mask", im.im_id, k).unwrap();
+            assert_eq!((w, h), (cam.width, cam.height));
+            let again = silhouette(&cam, &m, &g.pose);
+            assert_eq!(stored, again.mask, "image {} instance {k}", im.im_id);
+            let (visib, _, _) = scene.read_mask("mask_visib", im.im_id, k).unwrap();
+            assert!(
+                visib.iter().zip(&stored).all(|(v, s)| !v || *s),
+                "visible outside the full mask"
+            );
+            let info = &im.info.as_ref().unwrap()[k];
+            assert_eq!(
+                info.px_count_visib as usize,
+                visib.iter().filter(|&&v| v).count()
+            );
+            occluded += (info.visib_fract < 0.99) as usize;
+            checked += 1;
+        }
+        let rgb = dpvl_data::bop::read_rgb(&scene.rgb_path(im.im_id).unwrap()).unwrap();
+        assert_eq!(rgb.dimensions(), (640, 480));
+    }
+    assert!(checked >= 12);
+    eprintln!("{checked} instances, {occluded} partly occluded");
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+fn tree_bytes(root: &Path) -> Vec<(PathBuf, Vec<u8>)> {
+    let mut out = vec![];
+    let mut stack = vec![root.to_path_buf()];
+    while let Some(d) = stack.pop() {
+        for e in std::fs::read_dir(&d).unwrap() {
+            let p = e.unwrap().path();
+            if p.is_dir() {
+                stack.push(p);
+            } else {
+                out.push((
+                    p.strip_prefix(root).unwrap().to_path_buf(),
+                    std::fs::read(&p).unwrap(),
+                ));
+            }
+        }
+    }
+    out.sort();
+    out
+}
+
+#[test]
+fn the_same_seed_gives_the_same_bytes() {
+    let dir = tmp("seed");
+    let (a, b, c) = (dir.join("a"), dir.join("b"), dir.join("c"));
+    synth(&a, &["--seed", "7", "--mode", "render"]);
+    synth(&b, &["--seed", "7", "--mode", "render"]);
+    synth(&c, &["--seed", "8", "--mode", "render"]);
+    let (ta, tb, tc) = (tree_bytes(&a), tree_bytes(&b), tree_bytes(&c));
+    assert!(ta.len() > 40);
+    assert!(ta == tb, "same seed, different bytes");
+    assert!(ta != tc, "different seeds, same bytes");
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+fn fails_cleanly(o: &Output, needle: &str) {
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(1), "{err}");
+    assert!(err.contains(needle), "expected '{needle}' in {err}");
+}
+
+#[test]
+fn bad_synth_input_is_an_error() {
+    let dir = tmp("bad");
+    let empty = dir.join("empty.ply");
+    std::fs::write(&empty, "ply\nformat ascii 1.0\nelement vertex 0\nproperty float x\nproperty float y\nproperty float z\nelement face 0\nproperty list uchar int vertex_indices\nend_header\n").unwrap();
+    let out = dir.join("o");
+    let o = out.to_str().unwrap();
+    fails_cleanly(
+        &dpvl(&[
+            "synth",
+            "--model",
+            empty.to_str().unwrap(),
+            "--out",
+            o,
+            "--count",
+            "1",
+        ]),
+        "no triangles",
+    );
+    let junk = dir.join("junk.ply");
+    std::fs::write(&junk, "ply\nformat ascii 1.0\nelement vertex 3\n").unwrap();
+    fails_cleanly(
+        &dpvl(&[
+            "synth",
+            "--model",
+            junk.to_str().unwrap(),
+            "--out",
+            o,
+            "--count",
+            "1",
+        ]),
+        "junk.ply",
+    );
+    // An output folder that cannot be created (a file is in the way).
+    let blocker = dir.join("file");
+    std::fs::write(&blocker, "x").unwrap();
+    let inside = blocker.join("ds");
+    fails_cleanly(
+        &dpvl(&[
+            "synth",
+            "--model",
+            APE,
+            "--out",
+            inside.to_str().unwrap(),
+            "--count",
+            "1",
+        ]),
+        "cannot create",
+    );
+    fails_cleanly(
+        &dpvl(&[
+            "synth",
+            "--model",
+            APE,
+            "--out",
+            o,
+            "--count",
+            "1",
+            "--backgrounds",
+            "/no/such/dir",
+        ]),
+        "/no/such/dir",
+    );
+    fails_cleanly(
+        &dpvl(&["synth", "--model", APE, "--out", o, "--count", "0"]),
+        "--count",
+    );
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
+fn render_gt_writes_masks_for_lmo() {
+    let Some(lmo) = dpvl_data::testdata::lmo_dir() else {
+        return;
+    };
+    let dir = tmp("gt");
+    let o = dpvl(&[
+        "render-gt",
+        "--dataset",
+        lmo.to_str().unwrap(),
+        "--out",
+        dir.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let ds = BopDataset::open(&lmo).unwrap();
+    let scene = dpvl_data::Scene {
+        dir: dir.join("000002"),
+        ..ds.scenes[0].clone()
+    };
+    let mut n = 0;
+    for im in scene.images.values() {
+        for k in 0..im.instances.len() {
+            let (full, w, h) = scene.read_mask("mask", im.im_id, k).unwrap();
+            let (visib, _, _) = scene.read_mask("mask_visib", im.im_id, k).unwrap();
+            assert_eq!((w, h), (640, 480));
+            assert!(visib.iter().zip(&full).all(|(v, f)| !v || *f));
+            n += 1;
+        }
+    }
+    assert_eq!(n, 391);
+    // LM-O has scene_gt_info.json, so render-gt leaves it alone.
+    assert!(!dir.join("000002/scene_gt_info.json").exists());
+    // Without one, render-gt writes it, and it reads back with the dataset.
+    let bare = dir.join("bare");
+    std::fs::create_dir_all(bare.join("models")).unwrap();
+    std::fs::create_dir_all(bare.join("test/000002")).unwrap();
+    for f in [
+        "models/models_info.json",
+        "models/obj_000001.ply",
+        "models/obj_000005.ply",
+        "models/obj_000006.ply",
+        "models/obj_000008.ply",
+        "models/obj_000009.ply",
+        "models/obj_000010.ply",
+        "models/obj_000011.ply",
+        "models/obj_000012.ply",
+        "test/000002/scene_gt.json",
+        "test/000002/scene_camera.json",
+    ] {
+        std::fs::copy(lmo.join(f), bare.join(f)).unwrap();
+    }
+    let o = dpvl(&["render-gt", "--dataset", bare.to_str().unwrap()]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(String::from_utf8_lossy(&o.stdout).contains("scene_gt_info.json"));
+    let back = BopDataset::open(&bare).unwrap();
+    let ours = back.scenes[0].images[&3].info.clone().unwrap();
+    let theirs = ds.scenes[0].images[&3].info.clone().unwrap();
+    assert_eq!(ours.len(), theirs.len());
+    for (a, b) in ours.iter().zip(&theirs) {
+        assert!(
+            a.bbox_obj
+                .iter()
+                .zip(&b.bbox_obj)
+                .all(|(x, y)| (x - y).abs() <= 1),
+            "{:?} vs {:?}",
+            a.bbox_obj,
+            b.bbox_obj
+        );
+    }
+    std::fs::remove_dir_all(&dir).unwrap();
+}
