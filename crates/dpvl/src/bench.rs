@@ -213,3 +213,73 @@ pub fn bench_voting(runs: usize) -> Result<VotingBench> {
         ratio_to_target: all / 5.0,
     })
 }
+
+#[derive(Debug, Serialize)]
+pub struct TrainBench {
+    pub batch: usize,
+    pub height: i64,
+    pub width: i64,
+    pub parameters: i64,
+    pub ms_per_step: f64,
+    pub threads: i32,
+}
+
+/// Median time of a full training step (forward, the three losses, backward, Adam) on
+/// synthetic tensors, the same work as `bench/pvnet_torch.py` does in PyTorch.
+pub fn bench_train(
+    batch: usize,
+    h: i64,
+    w: i64,
+    steps: usize,
+    warmup: usize,
+) -> Result<TrainBench> {
+    use dpvl_net::adam::Adam;
+    use dpvl_net::samples::Batch;
+    use dpvl_net::train::{losses, Model};
+    use tch::{Device, Kind, Tensor};
+    let model = Model::new(Device::Cpu, 0);
+    let params: Vec<Tensor> = model.parameters().into_iter().map(|(_, t)| t).collect();
+    let mut adam = Adam::new(&params);
+    let b = batch as i64;
+    let opts = (Kind::Float, Device::Cpu);
+    let yy = Tensor::arange(h, opts).view([h, 1]);
+    let xx = Tensor::arange(w, opts).view([1, w]);
+    let blob = ((xx - w as f64 / 2.0) / (w as f64 / 4.0)).square()
+        + ((yy - h as f64 / 2.0) / (h as f64 / 4.0)).square();
+    let masks = blob
+        .lt(1.0)
+        .to_kind(Kind::Float)
+        .expand([b, h, w], false)
+        .contiguous();
+    let data = Batch {
+        images: Tensor::rand([b, 3, h, w], opts),
+        vectors: Tensor::randn([b, 18, h, w], opts) * masks.unsqueeze(1),
+        keypoints: Tensor::rand([b, 9, 2], opts) * Tensor::from_slice(&[w as f32, h as f32]),
+        masks,
+    };
+    let mut times = vec![];
+    for i in 0..warmup + steps {
+        let t0 = Instant::now();
+        for p in &params {
+            let mut g = p.grad();
+            if g.defined() {
+                let _ = g.zero_();
+            }
+        }
+        let (loss, _) = losses(&model.net, &data, 1e-3, true)?;
+        loss.backward();
+        adam.step(&params, 1e-3);
+        if i >= warmup {
+            times.push(t0.elapsed().as_secs_f64() * 1e3);
+        }
+    }
+    times.sort_by(f64::total_cmp);
+    Ok(TrainBench {
+        batch,
+        height: h,
+        width: w,
+        parameters: dpvl_net::network::parameter_count(&model.vs),
+        ms_per_step: times[times.len() / 2],
+        threads: tch::get_num_threads(),
+    })
+}

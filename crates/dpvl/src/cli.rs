@@ -100,6 +100,59 @@ pub enum Command {
         #[arg(long)]
         overlays: Option<PathBuf>,
     },
+    /// Trains the network (seg CE + smooth-L1 + lambda * DPVL) on BOP datasets.
+    Train {
+        /// BOP datasets (synthetic from `dpvl synth`, or real with masks from `dpvl render-gt`).
+        #[arg(long, num_args = 1.., required = true)]
+        data: Vec<PathBuf>,
+        /// The object: an id in the first dataset's models/, or a model file (PLY).
+        #[arg(long)]
+        object: String,
+        /// The run folder (checkpoint, log.csv, curves.png).
+        #[arg(long)]
+        out: PathBuf,
+        /// DPVL's weight; 0 trains plain PVNet.
+        #[arg(long = "lambda", default_value_t = 1e-3)]
+        lambda: f64,
+        #[arg(long, default_value_t = 100)]
+        epochs: usize,
+        #[arg(long, default_value_t = 16)]
+        batch: usize,
+        /// Training crop size HxW (multiples of 8), or "random" (clean-pvnet's per-batch sizes).
+        #[arg(long, default_value = "random")]
+        size: String,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        #[arg(long, default_value_t = 1e-3)]
+        lr: f64,
+        /// Steps between checkpoints.
+        #[arg(long, default_value_t = 100)]
+        checkpoint_every: usize,
+        /// Continue the run in --out from its checkpoint.
+        #[arg(long)]
+        resume: bool,
+        /// cpu or cuda.
+        #[arg(long, default_value = "cpu")]
+        device: String,
+        /// Stop (with a checkpoint) after this many minutes.
+        #[arg(long)]
+        minutes: Option<f64>,
+        /// Stop (with a checkpoint) after this many steps in all.
+        #[arg(long)]
+        max_steps: Option<usize>,
+        /// ImageNet weights of torchvision's resnet18 (.pth or .safetensors).
+        #[arg(long)]
+        backbone_weights: Option<PathBuf>,
+        /// Train without augmentation.
+        #[arg(long)]
+        no_augment: bool,
+        /// Held-out BOP datasets: after training, the segmentation IoU on their whole images.
+        #[arg(long, num_args = 1..)]
+        val: Vec<PathBuf>,
+        /// How many held-out images to score.
+        #[arg(long, default_value_t = 50)]
+        val_count: usize,
+    },
     /// The embedded default, end to end on the bundled LINEMOD ape.
     Demo {
         /// Random seed.
@@ -126,6 +179,19 @@ pub enum BenchCommand {
         /// Passes over all cases; the fastest pass counts (this VM's timings are noisy).
         #[arg(long, default_value_t = 20)]
         repeats: usize,
+        #[arg(long)]
+        json: bool,
+    },
+    /// One training step (forward, losses, backward, Adam) on synthetic tensors.
+    Train {
+        #[arg(long, default_value_t = 4)]
+        batch: usize,
+        #[arg(long, default_value = "128x128")]
+        size: String,
+        #[arg(long, default_value_t = 10)]
+        steps: usize,
+        #[arg(long, default_value_t = 3)]
+        warmup: usize,
         #[arg(long)]
         json: bool,
     },
@@ -166,6 +232,26 @@ pub fn run(cli: Cli) -> Result<()> {
                 }
                 Ok(())
             }
+            BenchCommand::Train {
+                batch,
+                size,
+                steps,
+                warmup,
+                json,
+            } => {
+                let dpvl_net::samples::BatchSize::Fixed(h, w) =
+                    crate::train_cmd::parse_size(&size)?
+                else {
+                    bail!("--size must be HxW here");
+                };
+                let b = bench::bench_train(batch, h as i64, w as i64, steps.max(1), warmup)?;
+                if json {
+                    println!("{}", serde_json::to_string_pretty(&b)?);
+                } else {
+                    println!("training step, batch {} at {}x{}: {:.0} ms (median of {steps}, {} threads)", b.batch, b.height, b.width, b.ms_per_step, b.threads);
+                }
+                Ok(())
+            }
             BenchCommand::Voting { runs, json } => {
                 let b = bench::bench_voting(runs)?;
                 if json {
@@ -180,6 +266,51 @@ pub fn run(cli: Cli) -> Result<()> {
             }
         },
         Command::Demo { seed } => demo(seed),
+        Command::Train {
+            data,
+            object,
+            out,
+            lambda,
+            epochs,
+            batch,
+            size,
+            seed,
+            lr,
+            checkpoint_every,
+            resume,
+            device,
+            minutes,
+            max_steps,
+            backbone_weights,
+            no_augment,
+            val,
+            val_count,
+        } => {
+            let config = dpvl_net::train::TrainConfig {
+                lambda,
+                epochs,
+                batch,
+                size: crate::train_cmd::parse_size(&size)?,
+                lr,
+                seed,
+                checkpoint_every,
+                augment: !no_augment,
+                ..Default::default()
+            };
+            crate::train_cmd::run(crate::train_cmd::TrainArgs {
+                data,
+                object,
+                out,
+                config,
+                device,
+                resume,
+                minutes,
+                max_steps,
+                backbone_weights,
+                val,
+                val_count,
+            })
+        }
         Command::Synth {
             model,
             out,

@@ -9,4 +9,6 @@ pub mod assets;
 pub mod bench;
 pub mod cli;
 pub mod eval;
+pub mod plot;
 pub mod synth;
+pub mod train_cmd;

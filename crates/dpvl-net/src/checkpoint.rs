@@ -1,0 +1,76 @@
+//! Self-contained checkpoints (DESIGN.md): one safetensors file holding the weights, the
+//! optimiser's moments, and a JSON description (object, camera, config, progress) stored as
+//! a byte tensor, so that `predict` needs nothing else and a resumed run continues exactly.
+//! Files are written to a temporary name and renamed, so a killed run never leaves a torn one.
+
+use anyhow::{bail, Context, Result};
+use serde::{Deserialize, Serialize};
+use std::collections::HashMap;
+use std::path::Path;
+use tch::{Kind, Tensor};
+
+pub const FORMAT: &str = "dpvl-checkpoint-1";
+const META: &str = "__dpvl_meta__";
+
+/// What a checkpoint says about itself.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+pub struct Meta {
+    pub format: String,
+    pub obj_id: u32,
+    /// The 9 keypoints (mm, model frame): 8 FPS points, then the centre.
+    pub keypoints_3d: Vec<[f64; 3]>,
+    pub diameter: f64,
+    pub symmetric: bool,
+    /// The training camera, row-major K, and the image size.
+    pub camera_k: [f64; 9],
+    pub image_size: (u32, u32),
+    /// The training configuration, as JSON.
+    pub config: serde_json::Value,
+    /// The next step to run.
+    pub step: usize,
+    pub adam_t: i64,
+}
+
+/// Writes `path` atomically: `named` tensors plus the meta.
+pub fn save(path: &Path, meta: &Meta, named: &[(String, Tensor)]) -> Result<()> {
+    let json = serde_json::to_vec(meta)?;
+    let meta_t = Tensor::from_slice(&json);
+    let mut all: Vec<(String, Tensor)> = named
+        .iter()
+        .map(|(n, t)| (n.clone(), t.to_device(tch::Device::Cpu)))
+        .collect();
+    all.push((META.to_string(), meta_t));
+    let tmp = path.with_extension("safetensors.tmp");
+    Tensor::write_safetensors(&all, &tmp)
+        .with_context(|| format!("cannot write {}", tmp.display()))?;
+    std::fs::rename(&tmp, path).with_context(|| format!("cannot write {}", path.display()))?;
+    Ok(())
+}
+
+/// Reads a checkpoint. A missing, truncated or foreign file is an error naming it.
+pub fn load(path: &Path) -> Result<(Meta, HashMap<String, Tensor>)> {
+    if !path.is_file() {
+        bail!("{}: no such checkpoint", path.display());
+    }
+    let tensors = Tensor::read_safetensors(path)
+        .map_err(|e| anyhow::anyhow!("{}: not a readable checkpoint ({e})", path.display()))?;
+    let mut map: HashMap<String, Tensor> = tensors.into_iter().collect();
+    let meta_t = map
+        .remove(META)
+        .with_context(|| format!("{}: not a dpvl checkpoint (no metadata)", path.display()))?;
+    if meta_t.kind() != Kind::Uint8 {
+        bail!("{}: corrupt checkpoint metadata", path.display());
+    }
+    let bytes = Vec::<u8>::try_from(&meta_t)
+        .map_err(|e| anyhow::anyhow!("{}: corrupt checkpoint metadata ({e})", path.display()))?;
+    let meta: Meta = serde_json::from_slice(&bytes)
+        .with_context(|| format!("{}: corrupt checkpoint metadata", path.display()))?;
+    if meta.format != FORMAT {
+        bail!(
+            "{}: checkpoint format '{}', expected '{FORMAT}'",
+            path.display(),
+            meta.format
+        );
+    }
+    Ok((meta, map))
+}

@@ -1,0 +1,316 @@
+//! PVNet's network (REFERENCE.md): an ImageNet ResNet18 run at output stride 8 (layer3 and
+//! layer4 dilated by 2 and 4 instead of strided), a 512->256 conv, and a decoder that
+//! upsamples back to the input with skip connections, ending in 2 segmentation channels and
+//! 2 x 9 vector-field channels. Variable names follow PVNet's (`resnet18_8s.*` is torchvision's
+//! `resnet18` layout, `conv8s.*` and so on the decoder), so torchvision weights load by name.
+
+use anyhow::{bail, Result};
+use tch::nn::{self, ConvConfig, ModuleT};
+use tch::Tensor;
+
+/// Segmentation channels (background, object) and keypoints.
+pub const SEG_CHANNELS: i64 = 2;
+pub const KEYPOINTS: i64 = 9;
+
+fn conv(
+    p: nn::Path,
+    cin: i64,
+    cout: i64,
+    k: i64,
+    stride: i64,
+    dilation: i64,
+    bias: bool,
+) -> nn::Conv2D {
+    let cfg = ConvConfig {
+        stride,
+        padding: dilation * (k / 2),
+        dilation,
+        bias,
+        ..Default::default()
+    };
+    nn::conv2d(p, cin, cout, k, cfg)
+}
+
+fn bn(p: nn::Path, c: i64) -> nn::BatchNorm {
+    nn::batch_norm2d(p, c, Default::default())
+}
+
+#[derive(Debug)]
+struct BasicBlock {
+    conv1: nn::Conv2D,
+    bn1: nn::BatchNorm,
+    conv2: nn::Conv2D,
+    bn2: nn::BatchNorm,
+    downsample: Option<(nn::Conv2D, nn::BatchNorm)>,
+}
+
+impl BasicBlock {
+    fn new(p: nn::Path, cin: i64, cout: i64, stride: i64, dilation: i64) -> BasicBlock {
+        let downsample = (stride != 1 || cin != cout).then(|| {
+            (
+                conv(&p / "downsample" / 0, cin, cout, 1, stride, 1, false),
+                bn(&p / "downsample" / 1, cout),
+            )
+        });
+        BasicBlock {
+            conv1: conv(&p / "conv1", cin, cout, 3, stride, dilation, false),
+            bn1: bn(&p / "bn1", cout),
+            conv2: conv(&p / "conv2", cout, cout, 3, 1, dilation, false),
+            bn2: bn(&p / "bn2", cout),
+            downsample,
+        }
+    }
+
+    fn forward_t(&self, x: &Tensor, train: bool) -> Tensor {
+        let out = x.apply(&self.conv1).apply_t(&self.bn1, train).relu();
+        let out = out.apply(&self.conv2).apply_t(&self.bn2, train);
+        let identity = match &self.downsample {
+            Some((c, b)) => x.apply(c).apply_t(b, train),
+            None => x.shallow_clone(),
+        };
+        (out + identity).relu()
+    }
+}
+
+fn layer(p: nn::Path, cin: i64, cout: i64, stride: i64, dilation: i64) -> Vec<BasicBlock> {
+    vec![
+        BasicBlock::new(&p / 0, cin, cout, stride, dilation),
+        BasicBlock::new(&p / 1, cout, cout, 1, dilation),
+    ]
+}
+
+/// A 3x3 conv, BN, LeakyReLU(0.1) stage of the decoder.
+#[derive(Debug)]
+struct Stage {
+    conv: nn::Conv2D,
+    bn: nn::BatchNorm,
+}
+
+impl Stage {
+    fn new(p: nn::Path, cin: i64, cout: i64) -> Stage {
+        Stage {
+            conv: conv(&p / 0, cin, cout, 3, 1, 1, false),
+            bn: bn(&p / 1, cout),
+        }
+    }
+
+    fn forward_t(&self, x: &Tensor, train: bool) -> Tensor {
+        let y = x.apply(&self.conv).apply_t(&self.bn, train);
+        y.maximum(&(&y * 0.1))
+    }
+}
+
+/// The network's two outputs, at the input's resolution.
+pub struct Output {
+    /// Logits, `[B, 2, H, W]`.
+    pub segmentation: Tensor,
+    /// `[B, 18, H, W]`: (x, y) per keypoint.
+    pub vectors: Tensor,
+}
+
+#[derive(Debug)]
+pub struct PvNet {
+    conv1: nn::Conv2D,
+    bn1: nn::BatchNorm,
+    layers: [Vec<BasicBlock>; 4],
+    fc: Stage,
+    conv8s: Stage,
+    conv4s: Stage,
+    conv2s: Stage,
+    convraw: Stage,
+    head: nn::Conv2D,
+    mean: Tensor,
+    std: Tensor,
+}
+
+impl PvNet {
+    pub fn new(root: &nn::Path) -> PvNet {
+        let r = root / "resnet18_8s";
+        let fc = r.clone() / "fc";
+        PvNet {
+            conv1: conv(&r / "conv1", 3, 64, 7, 2, 1, false),
+            bn1: bn(&r / "bn1", 64),
+            layers: [
+                layer(&r / "layer1", 64, 64, 1, 1),
+                layer(&r / "layer2", 64, 128, 2, 1),
+                // Output stride 8: the strides of layer3 and layer4 become dilations.
+                layer(&r / "layer3", 128, 256, 1, 2),
+                layer(&r / "layer4", 256, 512, 1, 4),
+            ],
+            // PVNet's fc is conv3x3 + BN + ReLU; a Stage's LeakyReLU is replaced below.
+            fc: Stage {
+                conv: conv(&fc / 0, 512, 256, 3, 1, 1, false),
+                bn: bn(&fc / 1, 256),
+            },
+            conv8s: Stage::new(root / "conv8s", 256 + 128, 128),
+            conv4s: Stage::new(root / "conv4s", 128 + 64, 64),
+            conv2s: Stage::new(root / "conv2s", 64 + 64, 32),
+            convraw: Stage::new(root / "convraw", 32 + 3, 32),
+            head: nn::conv2d(
+                root / "convraw" / 3,
+                32,
+                SEG_CHANNELS + 2 * KEYPOINTS,
+                1,
+                ConvConfig {
+                    bias: true,
+                    ..Default::default()
+                },
+            ),
+            mean: Tensor::from_slice(&[0.485f32, 0.456, 0.406])
+                .view([1, 3, 1, 1])
+                .to_device(root.device()),
+            std: Tensor::from_slice(&[0.229f32, 0.224, 0.225])
+                .view([1, 3, 1, 1])
+                .to_device(root.device()),
+        }
+    }
+
+    /// `image`: `[B, 3, H, W]` RGB in [0, 1], H and W multiples of 8.
+    pub fn forward_t(&self, image: &Tensor, train: bool) -> Result<Output> {
+        let size = image.size();
+        if size.len() != 4
+            || size[1] != 3
+            || size[2] % 8 != 0
+            || size[3] % 8 != 0
+            || size[2] < 8
+            || size[3] < 8
+        {
+            bail!(
+                "the network takes [B, 3, H, W] images with H and W multiples of 8, got {size:?}"
+            );
+        }
+        let x = (image.to_kind(self.mean.kind()) - &self.mean) / &self.std;
+        let x2s = x.apply(&self.conv1).apply_t(&self.bn1, train).relu();
+        let mut f = x2s.max_pool2d([3, 3], [2, 2], [1, 1], [1, 1], false);
+        let mut skips = Vec::with_capacity(4);
+        for l in &self.layers {
+            for b in l {
+                f = b.forward_t(&f, train);
+            }
+            skips.push(f.shallow_clone());
+        }
+        let (x4s, x8s) = (&skips[0], &skips[1]);
+        let fc = f.apply(&self.fc.conv).apply_t(&self.fc.bn, train).relu();
+        let up = |t: &Tensor| {
+            let s = t.size();
+            t.upsample_bilinear2d([s[2] * 2, s[3] * 2], true, None, None)
+        };
+        let fm = up(&self.conv8s.forward_t(&Tensor::cat(&[&fc, x8s], 1), train));
+        let fm = up(&self.conv4s.forward_t(&Tensor::cat(&[&fm, x4s], 1), train));
+        let fm = up(&self.conv2s.forward_t(&Tensor::cat(&[&fm, &x2s], 1), train));
+        let out = self
+            .convraw
+            .forward_t(&Tensor::cat(&[&fm, &x], 1), train)
+            .apply(&self.head);
+        Ok(Output {
+            segmentation: out.narrow(1, 0, SEG_CHANNELS),
+            vectors: out.narrow(1, SEG_CHANNELS, 2 * KEYPOINTS),
+        })
+    }
+}
+
+impl ModuleT for PvNet {
+    fn forward_t(&self, xs: &Tensor, train: bool) -> Tensor {
+        let o = PvNet::forward_t(self, xs, train).expect("valid input");
+        Tensor::cat(&[o.segmentation, o.vectors], 1)
+    }
+}
+
+/// The number of trainable parameters of the architecture, derived from REFERENCE.md layer
+/// by layer (weights, BN scales and shifts; BN running statistics are buffers).
+pub fn reference_parameter_count() -> i64 {
+    let conv = |cin: i64, cout: i64, k: i64| cin * cout * k * k;
+    let bn = |c: i64| 2 * c;
+    let block = |cin: i64, cout: i64, ds: bool| {
+        conv(cin, cout, 3)
+            + bn(cout)
+            + conv(cout, cout, 3)
+            + bn(cout)
+            + if ds { conv(cin, cout, 1) + bn(cout) } else { 0 }
+    };
+    let resnet = conv(3, 64, 7)
+        + bn(64)
+        + 2 * block(64, 64, false)
+        + block(64, 128, true)
+        + block(128, 128, false)
+        + block(128, 256, true)
+        + block(256, 256, false)
+        + block(256, 512, true)
+        + block(512, 512, false);
+    let fc = conv(512, 256, 3) + bn(256);
+    let decoder = conv(384, 128, 3)
+        + bn(128)
+        + conv(192, 64, 3)
+        + bn(64)
+        + conv(128, 32, 3)
+        + bn(32)
+        + conv(35, 32, 3)
+        + bn(32)
+        + (32 * 20 + 20);
+    resnet + fc + decoder
+}
+
+/// Counts the trainable parameters of a var store.
+pub fn parameter_count(vs: &nn::VarStore) -> i64 {
+    vs.trainable_variables()
+        .iter()
+        .map(|t| t.numel() as i64)
+        .sum()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use tch::{Device, Kind};
+
+    #[test]
+    fn output_shapes_and_parameter_count_match_the_reference() {
+        let vs = nn::VarStore::new(Device::Cpu);
+        let net = PvNet::new(&vs.root());
+        // torchvision's resnet18 has 11,689,512 parameters, 513,000 of them in its fc layer.
+        assert_eq!(
+            reference_parameter_count(),
+            11_689_512 - 513_000 + 1_180_160 + 442_624 + 110_720 + 36_928 + 10_144 + 660
+        );
+        assert_eq!(parameter_count(&vs), reference_parameter_count());
+        tch::no_grad(|| {
+            for (h, w) in [(480, 640), (256, 256)] {
+                let x = Tensor::rand([1, 3, h, w], (Kind::Float, Device::Cpu));
+                let o = net.forward_t(&x, false).unwrap();
+                assert_eq!(o.segmentation.size(), vec![1, 2, h, w]);
+                assert_eq!(o.vectors.size(), vec![1, 18, h, w]);
+            }
+        });
+        // Sizes that are not multiples of 8 are refused.
+        assert!(net
+            .forward_t(
+                &Tensor::zeros([1, 3, 100, 100], (Kind::Float, Device::Cpu)),
+                false
+            )
+            .is_err());
+        assert!(net
+            .forward_t(
+                &Tensor::zeros([1, 1, 64, 64], (Kind::Float, Device::Cpu)),
+                false
+            )
+            .is_err());
+    }
+
+    #[test]
+    fn variable_names_follow_torchvision() {
+        let vs = nn::VarStore::new(Device::Cpu);
+        let _ = PvNet::new(&vs.root());
+        let names: std::collections::HashSet<String> = vs.variables().into_keys().collect();
+        for n in [
+            "resnet18_8s.conv1.weight",
+            "resnet18_8s.bn1.running_mean",
+            "resnet18_8s.layer3.0.downsample.0.weight",
+            "resnet18_8s.layer4.1.bn2.bias",
+            "resnet18_8s.fc.0.weight",
+            "conv8s.0.weight",
+            "convraw.3.bias",
+        ] {
+            assert!(names.contains(n), "missing {n}");
+        }
+    }
+}

@@ -1,0 +1,232 @@
+//! Training samples from BOP datasets (real or synthetic, one loader for both): every
+//! annotated instance of the object with a visible mask, its RGB image, and its 2D keypoints
+//! (the 3D keypoints projected with the GT pose). Batches are augmented (REFERENCE.md) and
+//! turned into tensors on worker threads; each batch depends only on the seed and its step,
+//! so a resumed run sees exactly the batches it would have seen.
+
+use anyhow::{bail, Context, Result};
+use dpvl_data::augment::{
+    augment, random_batch_size, vector_targets, AugmentConfig, LabelledImage,
+};
+use dpvl_data::bop::read_rgb;
+use dpvl_data::BopDataset;
+use dpvl_geometry::{Camera, Keypoints3d, Pose};
+use nalgebra::Point2;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rayon::prelude::*;
+use std::path::PathBuf;
+use tch::{Device, Tensor};
+
+/// One annotated instance.
+#[derive(Clone, Debug)]
+pub struct SampleRef {
+    pub rgb: PathBuf,
+    pub mask_visib: PathBuf,
+    pub camera: Camera,
+    pub pose: Pose,
+}
+
+/// The instances of one object across datasets.
+pub struct TrainingSet {
+    pub samples: Vec<SampleRef>,
+    pub keypoints_3d: Keypoints3d,
+    /// Width and height shared by every image.
+    pub image_size: (u32, u32),
+}
+
+/// The output size of the augmented batches.
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub enum BatchSize {
+    /// Height and width, multiples of 8.
+    Fixed(u32, u32),
+    /// clean-pvnet's: H in [256, 480], W in [256, 640], multiples of 8, per batch.
+    Random,
+}
+
+impl TrainingSet {
+    /// Collects every instance of `obj_id` in `dirs`. Errors when there is none, when a mask
+    /// is missing (real datasets need `dpvl render-gt` first), or when image sizes differ.
+    pub fn open(dirs: &[PathBuf], obj_id: u32, keypoints_3d: Keypoints3d) -> Result<TrainingSet> {
+        let mut samples = vec![];
+        let mut image_size: Option<((u32, u32), PathBuf)> = None;
+        for dir in dirs {
+            let ds = BopDataset::open(dir)?;
+            for (scene, im, gt_idx, g) in ds.instances() {
+                if g.obj_id != obj_id {
+                    continue;
+                }
+                if let Some(info) = &im.info {
+                    if info[gt_idx].px_count_visib == 0 {
+                        continue;
+                    }
+                }
+                let rgb = scene.rgb_path(im.im_id)?;
+                let mask_visib = scene.mask_path("mask_visib", im.im_id, gt_idx);
+                if !mask_visib.is_file() {
+                    bail!("{}: missing visible mask (render masks with `dpvl render-gt --dataset {}`)", mask_visib.display(), dir.display());
+                }
+                let size = image::image_dimensions(&rgb)
+                    .with_context(|| format!("cannot read {}", rgb.display()))?;
+                match &image_size {
+                    None => image_size = Some((size, rgb.clone())),
+                    Some((s, first)) if *s != size => bail!(
+                        "{} is {}x{} but {} is {}x{}: training images must share one size (one camera)",
+                        rgb.display(),
+                        size.0,
+                        size.1,
+                        first.display(),
+                        s.0,
+                        s.1
+                    ),
+                    _ => {}
+                }
+                let camera = ds.camera(im)?;
+                samples.push(SampleRef {
+                    rgb,
+                    mask_visib,
+                    camera: Camera {
+                        width: size.0,
+                        height: size.1,
+                        ..camera
+                    },
+                    pose: g.pose,
+                });
+            }
+        }
+        let Some((image_size, _)) = image_size else {
+            bail!(
+                "no visible instance of object {obj_id} in {}",
+                dirs.iter()
+                    .map(|d| d.display().to_string())
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            );
+        };
+        Ok(TrainingSet {
+            samples,
+            keypoints_3d,
+            image_size,
+        })
+    }
+
+    /// The image, visible mask and 2D keypoints of sample `i`.
+    pub fn load(&self, i: usize) -> Result<LabelledImage> {
+        let s = &self.samples[i];
+        let image = read_rgb(&s.rgb)?;
+        let mask_img = image::open(&s.mask_visib)
+            .with_context(|| format!("cannot read {}", s.mask_visib.display()))?
+            .to_luma8();
+        if mask_img.dimensions() != image.dimensions() {
+            bail!(
+                "{} and {} differ in size",
+                s.mask_visib.display(),
+                s.rgb.display()
+            );
+        }
+        let mask = mask_img.into_raw().into_iter().map(|v| v > 0).collect();
+        let keypoints = self
+            .keypoints_3d
+            .iter()
+            .map(|k| {
+                s.camera
+                    .project(&s.pose.transform(k))
+                    .unwrap_or(Point2::new(f64::NAN, f64::NAN))
+            })
+            .collect();
+        Ok(LabelledImage {
+            image,
+            mask,
+            keypoints,
+        })
+    }
+}
+
+/// A batch as tensors: images `[B, 3, H, W]` in [0, 1], masks `[B, H, W]` (0/1), vector
+/// targets `[B, 18, H, W]`, keypoints `[B, 9, 2]` (pixels).
+pub struct Batch {
+    pub images: Tensor,
+    pub masks: Tensor,
+    pub vectors: Tensor,
+    pub keypoints: Tensor,
+}
+
+impl Batch {
+    pub fn to_device(&self, d: Device) -> Batch {
+        Batch {
+            images: self.images.to_device(d),
+            masks: self.masks.to_device(d),
+            vectors: self.vectors.to_device(d),
+            keypoints: self.keypoints.to_device(d),
+        }
+    }
+}
+
+/// The random stream of one sample of one step.
+fn sample_rng(seed: u64, step: usize, slot: usize) -> ChaCha8Rng {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x5EED_0F_DA7A);
+    rng.set_stream(((step as u64) << 16) | slot as u64);
+    rng
+}
+
+/// Batch `step` of a run: which samples, which size, which augmentation.
+pub fn make_batch(
+    set: &TrainingSet,
+    seed: u64,
+    step: usize,
+    batch: usize,
+    size: BatchSize,
+    aug: Option<&AugmentConfig>,
+) -> Result<Batch> {
+    let mut rng = sample_rng(seed, step, 0xFFFF);
+    let (h, w) = match size {
+        BatchSize::Fixed(h, w) => (h, w),
+        BatchSize::Random => {
+            let (w, h) = random_batch_size(&mut rng);
+            (h, w)
+        }
+    };
+    let picks: Vec<usize> = (0..batch)
+        .map(|_| rng.gen_range(0..set.samples.len()))
+        .collect();
+    let items: Vec<LabelledImage> = picks
+        .par_iter()
+        .enumerate()
+        .map(|(slot, &i)| -> Result<LabelledImage> {
+            let input = set.load(i)?;
+            let mut rng = sample_rng(seed, step, slot);
+            let cfg = aug.cloned().unwrap_or(AugmentConfig {
+                rotation_deg: 0.0,
+                scale: (1.0, 1.0),
+                blur_probability: 0.0,
+                brightness: 0.0,
+                contrast: 0.0,
+                saturation: 0.0,
+                hue: 0.0,
+                ..Default::default()
+            });
+            Ok(augment(&mut rng, &input, w, h, &cfg))
+        })
+        .collect::<Result<_>>()?;
+    let hw = (h * w) as usize;
+    let mut images = Vec::with_capacity(batch * 3 * hw);
+    let mut masks = Vec::with_capacity(batch * hw);
+    let mut vectors = Vec::with_capacity(batch * 18 * hw);
+    let mut keypoints = Vec::with_capacity(batch * 18);
+    for it in &items {
+        let raw = it.image.as_raw();
+        for c in 0..3 {
+            images.extend((0..hw).map(|p| raw[3 * p + c] as f32 / 255.0));
+        }
+        masks.extend(it.mask.iter().map(|&m| m as u8 as f32));
+        vectors.extend(vector_targets(&it.mask, &it.keypoints, w, h));
+        keypoints.extend(it.keypoints.iter().flat_map(|k| [k.x as f32, k.y as f32]));
+    }
+    let (b, h, w) = (batch as i64, h as i64, w as i64);
+    Ok(Batch {
+        images: Tensor::from_slice(&images).view([b, 3, h, w]),
+        masks: Tensor::from_slice(&masks).view([b, h, w]),
+        vectors: Tensor::from_slice(&vectors).view([b, 18, h, w]),
+        keypoints: Tensor::from_slice(&keypoints).view([b, 9, 2]),
+    })
+}

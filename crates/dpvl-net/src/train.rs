@@ -1,0 +1,426 @@
+//! Training (paper Sec. 3.3-4.1): L = L_seg + L_vf + lambda * L_pv with Adam, PVNet's
+//! schedule, batches prepared on worker threads, a CSV log of every loss component (the proxy
+//! voting distance too, even at lambda = 0, as the paper's Fig. 4), and atomic checkpoints that
+//! a killed run resumes from exactly.
+
+use crate::adam::{learning_rate, Adam};
+use crate::checkpoint::{self, Meta};
+use crate::loss::{proxy_voting_loss, segmentation_loss, vector_loss};
+use crate::network::PvNet;
+use crate::samples::{make_batch, Batch, BatchSize, TrainingSet};
+use anyhow::{bail, Context, Result};
+use dpvl_data::augment::AugmentConfig;
+use serde::{Deserialize, Serialize};
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+use tch::{nn, Device, Tensor};
+
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+pub struct TrainConfig {
+    /// DPVL's weight (the paper: 1e-3).
+    pub lambda: f64,
+    pub epochs: usize,
+    pub batch: usize,
+    pub size: BatchSize,
+    pub lr: f64,
+    pub lr_decay: f64,
+    pub lr_every_epochs: usize,
+    pub lr_min: f64,
+    pub seed: u64,
+    /// Steps between checkpoints.
+    pub checkpoint_every: usize,
+    pub augment: bool,
+}
+
+impl Default for TrainConfig {
+    fn default() -> Self {
+        TrainConfig {
+            lambda: 1e-3,
+            epochs: 100,
+            batch: 16,
+            size: BatchSize::Random,
+            lr: 1e-3,
+            lr_decay: 0.85,
+            lr_every_epochs: 5,
+            lr_min: 1e-5,
+            seed: 0,
+            checkpoint_every: 100,
+            augment: true,
+        }
+    }
+}
+
+/// The object a run learns, stored in its checkpoints.
+#[derive(Clone, Debug)]
+pub struct ObjectSpec {
+    pub obj_id: u32,
+    pub diameter: f64,
+    pub symmetric: bool,
+}
+
+/// One step's numbers, as logged.
+#[derive(Clone, Debug, Serialize)]
+pub struct StepRecord {
+    pub step: usize,
+    pub epoch: usize,
+    pub lr: f64,
+    pub seg: f64,
+    pub vector: f64,
+    pub proxy_voting: f64,
+    /// Mean distance (px) from the keypoints to the foreground pixels' lines.
+    pub proxy_distance_px: f64,
+    pub total: f64,
+    pub images_per_s: f64,
+}
+
+const LOG_HEADER: &str =
+    "step,epoch,lr,seg,vector,proxy_voting,proxy_distance_px,total,images_per_s";
+
+/// A network with its variables in a fixed order (sorted by name, so that optimiser state
+/// lines up across runs).
+pub struct Model {
+    pub vs: nn::VarStore,
+    pub net: PvNet,
+}
+
+/// libtorch draws initial weights from one process-wide generator; building under this lock
+/// keeps two models built at once (tests, experiments) from drawing from each other's stream.
+static INIT: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+impl Model {
+    /// A freshly initialised network; the same seed gives the same weights.
+    pub fn new(device: Device, seed: u64) -> Model {
+        let _guard = INIT.lock().unwrap_or_else(|e| e.into_inner());
+        tch::manual_seed(seed as i64);
+        let vs = nn::VarStore::new(device);
+        let net = PvNet::new(&vs.root());
+        Model { vs, net }
+    }
+
+    /// Trainable parameters, sorted by name.
+    pub fn parameters(&self) -> Vec<(String, Tensor)> {
+        let trainable: Vec<Tensor> = self.vs.trainable_variables();
+        let mut named: Vec<(String, Tensor)> = self
+            .vs
+            .variables()
+            .into_iter()
+            .filter(|(_, t)| trainable.iter().any(|p| p.data_ptr() == t.data_ptr()))
+            .collect();
+        named.sort_by(|a, b| a.0.cmp(&b.0));
+        named
+    }
+
+    /// Every variable (parameters and BN statistics), sorted by name.
+    pub fn variables(&self) -> Vec<(String, Tensor)> {
+        let mut v: Vec<(String, Tensor)> = self.vs.variables().into_iter().collect();
+        v.sort_by(|a, b| a.0.cmp(&b.0));
+        v
+    }
+
+    /// Copies `model.*` tensors of a checkpoint into the variables; every one must be there.
+    pub fn load_weights(
+        &mut self,
+        tensors: &std::collections::HashMap<String, Tensor>,
+        source: &Path,
+    ) -> Result<()> {
+        tch::no_grad(|| -> Result<()> {
+            for (name, mut var) in self.variables() {
+                let src = tensors
+                    .get(&format!("model.{name}"))
+                    .with_context(|| format!("{}: no weights for {name}", source.display()))?;
+                if src.size() != var.size() {
+                    bail!(
+                        "{}: {name} has shape {:?}, expected {:?}",
+                        source.display(),
+                        src.size(),
+                        var.size()
+                    );
+                }
+                var.copy_(&src.to_device(var.device()));
+            }
+            Ok(())
+        })
+    }
+}
+
+/// Where a run keeps its files.
+pub fn checkpoint_path(run: &Path) -> PathBuf {
+    run.join("checkpoint.safetensors")
+}
+
+pub fn log_path(run: &Path) -> PathBuf {
+    run.join("log.csv")
+}
+
+/// The losses of one batch: (total, seg, vector, proxy voting, mean proxy distance).
+pub fn losses(net: &PvNet, b: &Batch, lambda: f64, train: bool) -> Result<(Tensor, [f64; 4])> {
+    let out = net.forward_t(&b.images, train)?;
+    let seg = segmentation_loss(&out.segmentation, &b.masks);
+    let vec = vector_loss(&out.vectors, &b.vectors, &b.masks);
+    let (pv, dist) = proxy_voting_loss(&out.vectors, &b.keypoints, &b.masks);
+    let total = &seg + &vec + &pv * lambda;
+    let f = |t: &Tensor| t.double_value(&[]);
+    let parts = [f(&seg), f(&vec), f(&pv), f(&dist)];
+    Ok((total, parts))
+}
+
+fn steps_per_epoch(set: &TrainingSet, batch: usize) -> usize {
+    set.samples.len().div_ceil(batch.max(1)).max(1)
+}
+
+/// How to run a training, beyond what the run is (those settings are in [`TrainConfig`]).
+#[derive(Clone, Debug)]
+pub struct RunOptions {
+    /// Continue the run's checkpoint when it has one.
+    pub resume: bool,
+    pub device: Device,
+    /// Stop after this many steps in all (resumed ones included).
+    pub max_steps: Option<usize>,
+    pub deadline: Option<Instant>,
+    /// ImageNet weights for the backbone (torchvision's resnet18 names), for a fresh run.
+    pub backbone_weights: Option<PathBuf>,
+}
+
+impl Default for RunOptions {
+    fn default() -> Self {
+        RunOptions {
+            resume: false,
+            device: Device::Cpu,
+            max_steps: None,
+            deadline: None,
+            backbone_weights: None,
+        }
+    }
+}
+
+/// Trains, or continues a run when `opts.resume` is set and the run has a checkpoint. Stops
+/// after the configured epochs, at `max_steps`, or at the deadline, whichever comes first,
+/// always with a final checkpoint. `on_step(record, total_steps)` reports progress.
+pub fn train(
+    set: &TrainingSet,
+    object: &ObjectSpec,
+    cfg: &TrainConfig,
+    run: &Path,
+    opts: &RunOptions,
+    mut on_step: impl FnMut(&StepRecord, usize),
+) -> Result<Model> {
+    let (resume, device, max_steps, deadline) =
+        (opts.resume, opts.device, opts.max_steps, opts.deadline);
+    if cfg.batch == 0 || cfg.epochs == 0 || cfg.checkpoint_every == 0 {
+        bail!("batch, epochs and checkpoint interval must be at least 1");
+    }
+    if let BatchSize::Fixed(h, w) = cfg.size {
+        if h % 8 != 0 || w % 8 != 0 || h == 0 || w == 0 {
+            bail!("--size {h}x{w}: both sides must be positive multiples of 8");
+        }
+    }
+    std::fs::create_dir_all(run).with_context(|| format!("cannot create {}", run.display()))?;
+    let mut model = Model::new(device, cfg.seed);
+    let params: Vec<Tensor> = model.parameters().into_iter().map(|(_, t)| t).collect();
+    let names: Vec<String> = model.parameters().into_iter().map(|(n, _)| n).collect();
+    let mut adam = Adam::new(&params);
+    let ckpt = checkpoint_path(run);
+    let mut start = 0;
+    if resume && ckpt.is_file() {
+        let (meta, tensors) = checkpoint::load(&ckpt)?;
+        let saved: TrainConfig = serde_json::from_value(meta.config.clone())
+            .with_context(|| format!("{}: unreadable config", ckpt.display()))?;
+        if &saved != cfg {
+            bail!(
+                "{} was trained with different settings ({}); resume with the same ones",
+                ckpt.display(),
+                meta.config
+            );
+        }
+        model.load_weights(&tensors, &ckpt)?;
+        tch::no_grad(|| -> Result<()> {
+            for (i, n) in names.iter().enumerate() {
+                let m = tensors
+                    .get(&format!("adam.m.{n}"))
+                    .with_context(|| format!("{}: no optimiser state for {n}", ckpt.display()))?;
+                let v = tensors
+                    .get(&format!("adam.v.{n}"))
+                    .with_context(|| format!("{}: no optimiser state for {n}", ckpt.display()))?;
+                adam.m[i].copy_(&m.to_device(device));
+                adam.v[i].copy_(&v.to_device(device));
+            }
+            Ok(())
+        })?;
+        adam.t = meta.adam_t;
+        start = meta.step;
+    } else if !resume && ckpt.is_file() {
+        bail!(
+            "{} already holds a run; pass --resume to continue it, or choose another --out",
+            run.display()
+        );
+    } else if let Some(w) = &opts.backbone_weights {
+        crate::weights::load_backbone(&mut model, w)?;
+    }
+    let per_epoch = steps_per_epoch(set, cfg.batch);
+    let total_steps = (cfg.epochs * per_epoch).min(max_steps.unwrap_or(usize::MAX));
+    let log = log_path(run);
+    let mut kept = String::from(LOG_HEADER);
+    kept.push('\n');
+    if start > 0 {
+        // Rows past the checkpoint belong to steps that will be run again.
+        if let Ok(text) = std::fs::read_to_string(&log) {
+            for line in text.lines().skip(1) {
+                if line
+                    .split(',')
+                    .next()
+                    .and_then(|s| s.parse::<usize>().ok())
+                    .is_some_and(|s| s < start)
+                {
+                    kept += line;
+                    kept.push('\n');
+                }
+            }
+        }
+    }
+    std::fs::write(&log, kept).with_context(|| format!("cannot write {}", log.display()))?;
+    let mut log_file = std::fs::OpenOptions::new().append(true).open(&log)?;
+
+    let aug = cfg.augment.then(AugmentConfig::default);
+    let save = |model: &Model, adam: &Adam, next_step: usize| -> Result<()> {
+        let mut named: Vec<(String, Tensor)> = model
+            .variables()
+            .into_iter()
+            .map(|(n, t)| (format!("model.{n}"), t))
+            .collect();
+        for (i, n) in names.iter().enumerate() {
+            named.push((format!("adam.m.{n}"), adam.m[i].shallow_clone()));
+            named.push((format!("adam.v.{n}"), adam.v[i].shallow_clone()));
+        }
+        let c = set.samples[0].camera;
+        let meta = Meta {
+            format: checkpoint::FORMAT.into(),
+            obj_id: object.obj_id,
+            keypoints_3d: set.keypoints_3d.iter().map(|k| [k.x, k.y, k.z]).collect(),
+            diameter: object.diameter,
+            symmetric: object.symmetric,
+            camera_k: c.k_row_major(),
+            image_size: set.image_size,
+            config: serde_json::to_value(cfg)?,
+            step: next_step,
+            adam_t: adam.t,
+        };
+        checkpoint::save(&ckpt, &meta, &named)
+    };
+
+    std::thread::scope(|scope| -> Result<()> {
+        let (send, receive) = std::sync::mpsc::sync_channel::<Result<Batch>>(2);
+        let producer = scope.spawn(move || {
+            for step in start..total_steps {
+                let b = make_batch(set, cfg.seed, step, cfg.batch, cfg.size, aug.as_ref());
+                if send.send(b).is_err() {
+                    break;
+                }
+            }
+        });
+        let mut last_saved = start;
+        for step in start..total_steps {
+            let t0 = Instant::now();
+            let batch = receive
+                .recv()
+                .context("the batch producer stopped")??
+                .to_device(device);
+            let epoch = step / per_epoch;
+            let lr = learning_rate(cfg.lr, cfg.lr_decay, cfg.lr_every_epochs, cfg.lr_min, epoch);
+            for p in &params {
+                let mut g = p.grad();
+                if g.defined() {
+                    let _ = g.zero_();
+                }
+            }
+            let (total, [seg, vector, pv, dist]) = losses(&model.net, &batch, cfg.lambda, true)?;
+            let total_v = total.double_value(&[]);
+            if !total_v.is_finite() {
+                bail!(
+                    "the loss is {total_v} at step {step} (seg {seg}, vector {vector}, proxy voting {pv}); training stopped. The last good checkpoint, {}, is from step {last_saved}",
+                    ckpt.display()
+                );
+            }
+            total.backward();
+            adam.step(&params, lr);
+            let rec = StepRecord {
+                step,
+                epoch,
+                lr,
+                seg,
+                vector,
+                proxy_voting: pv,
+                proxy_distance_px: dist,
+                total: total_v,
+                images_per_s: cfg.batch as f64 / t0.elapsed().as_secs_f64(),
+            };
+            writeln!(
+                log_file,
+                "{},{},{},{},{},{},{},{},{}",
+                rec.step,
+                rec.epoch,
+                rec.lr,
+                rec.seg,
+                rec.vector,
+                rec.proxy_voting,
+                rec.proxy_distance_px,
+                rec.total,
+                rec.images_per_s
+            )?;
+            on_step(&rec, total_steps);
+            let done = step + 1;
+            let out_of_time = deadline.is_some_and(|d| Instant::now() >= d);
+            if done % cfg.checkpoint_every == 0 || done == total_steps || out_of_time {
+                save(&model, &adam, done)?;
+                last_saved = done;
+            }
+            if out_of_time {
+                break;
+            }
+        }
+        drop(receive);
+        let _ = producer.join();
+        Ok(())
+    })?;
+    Ok(model)
+}
+
+/// Segmentation IoU (object class, argmax) over whole images of `set` (its first `count`
+/// samples, in order), as a check on held-out data.
+pub fn segmentation_iou(model: &Model, set: &TrainingSet, count: usize) -> Result<f64> {
+    let (mut inter, mut union) = (0u64, 0u64);
+    for i in 0..count.min(set.samples.len()) {
+        let s = set.load(i)?;
+        let (w, h) = s.image.dimensions();
+        let raw: Vec<f32> = (0..3)
+            .flat_map(|c| {
+                s.image
+                    .as_raw()
+                    .iter()
+                    .skip(c)
+                    .step_by(3)
+                    .map(|&v| v as f32 / 255.0)
+                    .collect::<Vec<_>>()
+            })
+            .collect();
+        let x = Tensor::from_slice(&raw)
+            .view([1, 3, h as i64, w as i64])
+            .to_device(model.vs.device());
+        let pred = tch::no_grad(|| model.net.forward_t(&x, false))?
+            .segmentation
+            .argmax(1, false)
+            .flatten(0, -1)
+            .to_device(Device::Cpu);
+        let pred = Vec::<i64>::try_from(&pred)?;
+        for (p, m) in pred.iter().zip(&s.mask) {
+            let (p, m) = (*p == 1, *m);
+            inter += (p && m) as u64;
+            union += (p || m) as u64;
+        }
+    }
+    Ok(if union == 0 {
+        1.0
+    } else {
+        inter as f64 / union as f64
+    })
+}

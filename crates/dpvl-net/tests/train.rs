@@ -1,0 +1,263 @@
+//! Training end to end on a tiny synthetic set: resume is exact, and bad input stops with a
+//! clear error.
+
+use dpvl_data::Mesh;
+use dpvl_geometry::object_keypoints;
+use dpvl_net::samples::{BatchSize, TrainingSet};
+use dpvl_net::train::{checkpoint_path, train, Model, ObjectSpec, RunOptions, TrainConfig};
+use dpvl_render::background::Backgrounds;
+use dpvl_render::compose::{Mode, SceneObject, SynthConfig};
+use dpvl_render::dataset::{write_synthetic_dataset, SynthJob};
+use std::path::{Path, PathBuf};
+
+const APE: &[u8] = include_bytes!("../../../assets/models/obj_000001.ply");
+
+fn tmp(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("dpvl-train-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+fn dataset(dir: &Path, count: usize, mode: Mode) -> PathBuf {
+    let mesh = Mesh::parse_ply(APE, "ape").unwrap();
+    let target = SceneObject::new(1, mesh).unwrap();
+    let cfg = SynthConfig {
+        mode,
+        ..Default::default()
+    };
+    let job = SynthJob {
+        cfg,
+        count,
+        seed: 1,
+        target: &target,
+        distractors: &[],
+        backgrounds: &Backgrounds::Procedural,
+    };
+    let out = dir.join("data");
+    write_synthetic_dataset(&out, &job, |_| {}).unwrap();
+    out
+}
+
+fn training_set(data: &Path, obj_id: u32) -> anyhow::Result<TrainingSet> {
+    let mesh = Mesh::parse_ply(APE, "ape").unwrap();
+    TrainingSet::open(
+        &[data.to_path_buf()],
+        obj_id,
+        object_keypoints(&mesh.vertices_f64()).unwrap(),
+    )
+}
+
+fn small_config() -> TrainConfig {
+    TrainConfig {
+        batch: 2,
+        size: BatchSize::Fixed(64, 64),
+        checkpoint_every: 1,
+        epochs: 10,
+        ..Default::default()
+    }
+}
+
+fn object() -> ObjectSpec {
+    ObjectSpec {
+        obj_id: 1,
+        diameter: 102.099,
+        symmetric: false,
+    }
+}
+
+fn weights(m: &Model) -> Vec<(String, Vec<f32>)> {
+    m.variables()
+        .into_iter()
+        .map(|(n, t)| {
+            (
+                n,
+                Vec::<f32>::try_from(t.to_kind(tch::Kind::Float).flatten(0, -1)).unwrap(),
+            )
+        })
+        .collect()
+}
+
+#[test]
+fn a_resumed_run_equals_an_uninterrupted_one() {
+    let dir = tmp("resume");
+    let data = dataset(&dir, 6, Mode::Paste);
+    let set = training_set(&data, 1).unwrap();
+    let cfg = small_config();
+    let straight = train(
+        &set,
+        &object(),
+        &cfg,
+        &dir.join("a"),
+        &RunOptions {
+            resume: false,
+            max_steps: Some(4),
+            ..Default::default()
+        },
+        |_, _| {},
+    )
+    .unwrap();
+    // The "killed" run stops after 2 steps (its checkpoint is the last thing it wrote) ...
+    let _ = train(
+        &set,
+        &object(),
+        &cfg,
+        &dir.join("b"),
+        &RunOptions {
+            resume: false,
+            max_steps: Some(2),
+            ..Default::default()
+        },
+        |_, _| {},
+    )
+    .unwrap();
+    // ... and resumes for the other 2.
+    let mut steps = vec![];
+    let resumed = train(
+        &set,
+        &object(),
+        &cfg,
+        &dir.join("b"),
+        &RunOptions {
+            resume: true,
+            max_steps: Some(4),
+            ..Default::default()
+        },
+        |r, _| steps.push(r.step),
+    )
+    .unwrap();
+    assert_eq!(steps, vec![2, 3]);
+    let (wa, wb) = (weights(&straight), weights(&resumed));
+    let diffs: Vec<(String, f32)> = wa
+        .iter()
+        .zip(&wb)
+        .filter(|(a, b)| a.1 != b.1)
+        .map(|(a, b)| {
+            (
+                a.0.clone(),
+                a.1.iter()
+                    .zip(&b.1)
+                    .map(|(x, y)| (x - y).abs())
+                    .fold(0.0f32, f32::max),
+            )
+        })
+        .collect();
+    assert!(
+        diffs.is_empty(),
+        "resume is not bit-exact: {} of {} tensors differ, e.g. {:?}",
+        diffs.len(),
+        wa.len(),
+        &diffs[..diffs.len().min(5)]
+    );
+    // The logs agree too, row for row.
+    let la = std::fs::read_to_string(dir.join("a/log.csv")).unwrap();
+    let lb = std::fs::read_to_string(dir.join("b/log.csv")).unwrap();
+    let strip = |s: &str| {
+        s.lines()
+            .map(|l| l.rsplit_once(',').unwrap().0.to_string())
+            .collect::<Vec<_>>()
+    };
+    assert_eq!(strip(&la), strip(&lb));
+    // Without --resume an existing run is not overwritten; with other settings it is refused.
+    assert!(train(
+        &set,
+        &object(),
+        &cfg,
+        &dir.join("b"),
+        &RunOptions {
+            resume: false,
+            max_steps: Some(4),
+            ..Default::default()
+        },
+        |_, _| {}
+    )
+    .is_err());
+    let other = TrainConfig { lambda: 0.0, ..cfg };
+    let e = train(
+        &set,
+        &object(),
+        &other,
+        &dir.join("b"),
+        &RunOptions {
+            resume: true,
+            max_steps: Some(5),
+            ..Default::default()
+        },
+        |_, _| {},
+    )
+    .err()
+    .unwrap();
+    assert!(e.to_string().contains("different settings"), "{e}");
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
+fn bad_training_input_is_a_clear_error() {
+    let dir = tmp("bad");
+    let data = dataset(&dir, 3, Mode::Render);
+    // No instance of the object.
+    let e = training_set(&data, 99).err().unwrap();
+    assert!(
+        e.to_string().contains("no visible instance of object 99"),
+        "{e}"
+    );
+    // Images of mixed sizes.
+    let rgb = data.join("train/000000/rgb/000001.png");
+    image::RgbImage::new(320, 240).save(&rgb).unwrap();
+    let e = training_set(&data, 1).err().unwrap();
+    assert!(e.to_string().contains("must share one size"), "{e}");
+    let data = dataset(&dir, 3, Mode::Render);
+    let set = training_set(&data, 1).unwrap();
+    // A corrupt checkpoint.
+    let run = dir.join("corrupt");
+    std::fs::create_dir_all(&run).unwrap();
+    std::fs::write(checkpoint_path(&run), b"not a checkpoint").unwrap();
+    let e = train(
+        &set,
+        &object(),
+        &small_config(),
+        &run,
+        &RunOptions {
+            resume: true,
+            max_steps: Some(1),
+            ..Default::default()
+        },
+        |_, _| {},
+    )
+    .err()
+    .unwrap();
+    assert!(e.to_string().contains("checkpoint"), "{e}");
+    // A NaN loss: an absurd learning rate blows the weights up after the first step.
+    let run = dir.join("nan");
+    let cfg = TrainConfig {
+        lr: 1e30,
+        lr_min: 1e30,
+        ..small_config()
+    };
+    let e = train(
+        &set,
+        &object(),
+        &cfg,
+        &run,
+        &RunOptions {
+            resume: false,
+            max_steps: Some(6),
+            ..Default::default()
+        },
+        |_, _| {},
+    )
+    .err()
+    .unwrap();
+    let msg = e.to_string();
+    assert!(
+        msg.contains("at step") && msg.contains("last good checkpoint"),
+        "{msg}"
+    );
+    assert!(
+        checkpoint_path(&run).is_file(),
+        "the last good checkpoint is kept"
+    );
+    let (meta, _) = dpvl_net::checkpoint::load(&checkpoint_path(&run)).unwrap();
+    assert!(msg.contains(&format!("from step {}", meta.step)), "{msg}");
+    std::fs::remove_dir_all(&dir).unwrap();
+}

@@ -1,0 +1,172 @@
+//! `dpvl train`: trains the network on BOP datasets, with a progress bar (losses, learning
+//! rate, images per second, ETA), a CSV log and checkpoints in the run folder.
+
+use crate::synth::object_id_from_path;
+use anyhow::{bail, Context, Result};
+use dpvl_data::bop::read_models_info;
+use dpvl_data::{BopDataset, Mesh};
+use dpvl_geometry::object_keypoints;
+use dpvl_net::samples::{BatchSize, TrainingSet};
+use dpvl_net::train::{train, ObjectSpec, RunOptions, TrainConfig};
+use indicatif::{ProgressBar, ProgressStyle};
+use std::path::PathBuf;
+use std::time::{Duration, Instant};
+use tch::Device;
+
+/// `HxW` or `random`.
+pub fn parse_size(s: &str) -> Result<BatchSize> {
+    if s == "random" {
+        return Ok(BatchSize::Random);
+    }
+    let (h, w) = s
+        .split_once('x')
+        .with_context(|| format!("--size '{s}': expected HxW (e.g. 256x256) or 'random'"))?;
+    let (h, w): (u32, u32) = (
+        h.parse().with_context(|| format!("--size '{s}'"))?,
+        w.parse().with_context(|| format!("--size '{s}'"))?,
+    );
+    if h == 0 || w == 0 || h % 8 != 0 || w % 8 != 0 {
+        bail!("--size {s}: both sides must be positive multiples of 8");
+    }
+    Ok(BatchSize::Fixed(h, w))
+}
+
+pub fn parse_device(s: &str) -> Result<Device> {
+    match s {
+        "cpu" => Ok(Device::Cpu),
+        "cuda" if tch::Cuda::is_available() => Ok(Device::Cuda(0)),
+        "cuda" => bail!("--device cuda: no CUDA device is available here (libtorch sees none); use --device cpu"),
+        other => bail!("--device '{other}': expected cpu or cuda"),
+    }
+}
+
+/// The mesh, id, diameter and symmetry of `--object`: a model file, or an id looked up in the
+/// first dataset's `models/`.
+pub fn resolve_object(object: &str, data: &[PathBuf]) -> Result<(Mesh, ObjectSpec)> {
+    let (path, id) = match object.parse::<u32>() {
+        Ok(id) => {
+            let first = data.first().context("--data is empty")?;
+            (BopDataset::open(first)?.model_path(id, false)?, id)
+        }
+        Err(_) => {
+            let p = PathBuf::from(object);
+            let id = object_id_from_path(&p).unwrap_or(1);
+            (p, id)
+        }
+    };
+    let mesh = Mesh::read_ply(&path)?;
+    let info = path
+        .parent()
+        .map(|d| d.join("models_info.json"))
+        .filter(|p| p.is_file());
+    let (diameter, symmetric) = match info
+        .map(|p| read_models_info(&p))
+        .transpose()?
+        .and_then(|m| m.get(&id).cloned())
+    {
+        Some(i) => (i.diameter, i.is_symmetric()),
+        None => (mesh.diameter(), false),
+    };
+    Ok((
+        mesh,
+        ObjectSpec {
+            obj_id: id,
+            diameter,
+            symmetric,
+        },
+    ))
+}
+
+pub struct TrainArgs {
+    pub data: Vec<PathBuf>,
+    pub object: String,
+    pub out: PathBuf,
+    pub config: TrainConfig,
+    pub device: String,
+    pub resume: bool,
+    pub minutes: Option<f64>,
+    pub max_steps: Option<usize>,
+    pub backbone_weights: Option<PathBuf>,
+    /// Held-out datasets for a segmentation IoU after training.
+    pub val: Vec<PathBuf>,
+    pub val_count: usize,
+}
+
+pub fn run(a: TrainArgs) -> Result<()> {
+    let device = parse_device(&a.device)?;
+    let (mesh, object) = resolve_object(&a.object, &a.data)?;
+    let kps = object_keypoints(&mesh.vertices_f64()).map_err(anyhow::Error::msg)?;
+    let set = TrainingSet::open(&a.data, object.obj_id, kps)?;
+    let opts = RunOptions {
+        resume: a.resume,
+        device,
+        max_steps: a.max_steps,
+        deadline: a
+            .minutes
+            .map(|m| Instant::now() + Duration::from_secs_f64(m * 60.0)),
+        backbone_weights: a.backbone_weights.clone(),
+    };
+    eprintln!(
+        "training object {} on {} instances ({}x{} images), {} on {:?}",
+        object.obj_id,
+        set.samples.len(),
+        set.image_size.0,
+        set.image_size.1,
+        if a.resume { "resuming" } else { "starting" },
+        device
+    );
+    let pb = ProgressBar::new(0);
+    pb.set_style(
+        ProgressStyle::with_template(
+            "train {bar:30} {pos}/{len} {msg} [{elapsed_precise} < {eta_precise}]",
+        )
+        .expect("valid template"),
+    );
+    let start = Instant::now();
+    let mut last = None;
+    let model = train(&set, &object, &a.config, &a.out, &opts, |r, total| {
+        pb.set_length(total as u64);
+        pb.set_position(r.step as u64 + 1);
+        pb.set_message(format!(
+            "seg {:.4} vec {:.4} pv {:.3} ({:.1} px) lr {:.1e} {:.1} img/s",
+            r.seg, r.vector, r.proxy_voting, r.proxy_distance_px, r.lr, r.images_per_s
+        ));
+        last = Some(r.clone());
+    })?;
+    pb.finish_and_clear();
+    if !a.val.is_empty() {
+        let kps = set.keypoints_3d.clone();
+        let val = TrainingSet::open(&a.val, object.obj_id, kps)?;
+        let iou = dpvl_net::train::segmentation_iou(&model, &val, a.val_count)?;
+        let n = a.val_count.min(val.samples.len());
+        std::fs::write(
+            a.out.join("val.json"),
+            serde_json::to_string_pretty(
+                &serde_json::json!({"segmentation_iou": iou, "images": n, "data": a.val}),
+            )?,
+        )?;
+        println!("held-out segmentation IoU {iou:.3} on {n} whole images");
+    }
+    let plot = crate::plot::plot_training_log(
+        &dpvl_net::train::log_path(&a.out),
+        &a.out.join("curves.png"),
+    );
+    match last {
+        Some(r) => println!(
+            "trained to step {} in {:.1} min: seg {:.4}, vector {:.4}, proxy voting {:.3} ({:.2} px); checkpoint {}{}",
+            r.step + 1,
+            start.elapsed().as_secs_f64() / 60.0,
+            r.seg,
+            r.vector,
+            r.proxy_voting,
+            r.proxy_distance_px,
+            dpvl_net::train::checkpoint_path(&a.out).display(),
+            match plot {
+                Ok(p) => format!(", curves {}", p.display()),
+                Err(e) => format!(" (no plot: {e})"),
+            }
+        ),
+        None => println!("nothing to do: {} is already trained to its last step", a.out.display()),
+    }
+    Ok(())
+}

@@ -1,0 +1,118 @@
+//! `dpvl train` as a user runs it: a short run writes its checkpoint, log and curves, resumes,
+//! and refuses bad settings with a clear error.
+
+use std::path::PathBuf;
+use std::process::{Command, Output};
+
+fn dpvl(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_dpvl"))
+        .args(args)
+        .output()
+        .unwrap()
+}
+
+fn tmp(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("dpvl-train-cli-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+const APE: &str = concat!(
+    env!("CARGO_MANIFEST_DIR"),
+    "/../../assets/models/obj_000001.ply"
+);
+
+fn ok(o: &Output) -> String {
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    String::from_utf8_lossy(&o.stdout).to_string()
+}
+
+fn fails_cleanly(o: &Output, needle: &str) {
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(1), "{err}");
+    assert!(err.contains(needle), "expected '{needle}' in {err}");
+}
+
+#[test]
+fn a_short_run_checkpoints_logs_plots_and_resumes() {
+    let dir = tmp("run");
+    let data = dir.join("data");
+    ok(&dpvl(&[
+        "synth",
+        "--model",
+        APE,
+        "--out",
+        data.to_str().unwrap(),
+        "--count",
+        "6",
+        "--seed",
+        "2",
+    ]));
+    let run = dir.join("run");
+    let common = [
+        "train",
+        "--data",
+        data.to_str().unwrap(),
+        "--object",
+        "1",
+        "--out",
+        run.to_str().unwrap(),
+        "--size",
+        "64x64",
+        "--batch",
+        "2",
+        "--checkpoint-every",
+        "2",
+    ];
+    let mut first = common.to_vec();
+    first.extend([
+        "--max-steps",
+        "2",
+        "--val",
+        data.to_str().unwrap(),
+        "--val-count",
+        "1",
+    ]);
+    let out = ok(&dpvl(&first));
+    assert!(
+        out.contains("trained to step 2") && out.contains("segmentation IoU"),
+        "{out}"
+    );
+    for f in [
+        "checkpoint.safetensors",
+        "log.csv",
+        "curves.png",
+        "val.json",
+    ] {
+        assert!(run.join(f).is_file(), "missing {f}");
+    }
+    let mut again = common.to_vec();
+    again.extend(["--max-steps", "3", "--resume"]);
+    assert!(ok(&dpvl(&again)).contains("trained to step 3"));
+    let log = std::fs::read_to_string(run.join("log.csv")).unwrap();
+    assert_eq!(log.lines().count(), 1 + 3, "{log}");
+    // Without --resume the run is not overwritten.
+    fails_cleanly(&dpvl(&common), "--resume");
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
+fn bad_train_settings_are_errors() {
+    let dir = tmp("bad");
+    let d = dir.to_str().unwrap();
+    let base = |extra: &[&'static str]| {
+        let mut a = vec!["train", "--data", d, "--object", APE, "--out", d];
+        a.extend_from_slice(extra);
+        a
+    };
+    fails_cleanly(&dpvl(&base(&["--size", "100x100"])), "multiples of 8");
+    fails_cleanly(&dpvl(&base(&["--size", "big"])), "HxW");
+    if !tch::Cuda::is_available() {
+        fails_cleanly(&dpvl(&base(&["--device", "cuda"])), "no CUDA device");
+    }
+    fails_cleanly(&dpvl(&base(&["--device", "tpu"])), "expected cpu or cuda");
+    // A folder that is not a BOP dataset.
+    fails_cleanly(&dpvl(&base(&[])), "no BOP scene");
+    std::fs::remove_dir_all(&dir).unwrap();
+}
