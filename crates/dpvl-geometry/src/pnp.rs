@@ -257,37 +257,29 @@ fn betas_approx_1(l: &Mat6x10, rho: &[f64; 6]) -> Option<[f64; 4]> {
     Some([b0, sign * b[1] / b0, sign * b[2] / b0, sign * b[3] / b0])
 }
 
+/// beta1 and beta2 from b11, b12, b22 (the first three unknowns of both the N = 2 and N = 3
+/// linearisations): square roots of the diagonal terms, with b11's sign deciding which
+/// branch and b12's the relative sign.
+fn first_two_betas(b11: f64, b12: f64, b22: f64) -> (f64, f64) {
+    let (b0, b1) = if b11 < 0.0 {
+        ((-b11).sqrt(), if b22 < 0.0 { (-b22).sqrt() } else { 0.0 })
+    } else {
+        (b11.sqrt(), if b22 > 0.0 { b22.sqrt() } else { 0.0 })
+    };
+    (if b12 < 0.0 { -b0 } else { b0 }, b1)
+}
+
 /// Two null vectors, through b11, b12, b22.
 fn betas_approx_2(l: &Mat6x10, rho: &[f64; 6]) -> Option<[f64; 4]> {
     let b = solve_columns(l, rho, [0, 1, 2])?;
-    let (mut b0, b1) = if b[0] < 0.0 {
-        (
-            (-b[0]).sqrt(),
-            if b[2] < 0.0 { (-b[2]).sqrt() } else { 0.0 },
-        )
-    } else {
-        (b[0].sqrt(), if b[2] > 0.0 { b[2].sqrt() } else { 0.0 })
-    };
-    if b[1] < 0.0 {
-        b0 = -b0;
-    }
+    let (b0, b1) = first_two_betas(b[0], b[1], b[2]);
     Some([b0, b1, 0.0, 0.0])
 }
 
 /// Three null vectors, through b11, b12, b22, b13, b23.
 fn betas_approx_3(l: &Mat6x10, rho: &[f64; 6]) -> Option<[f64; 4]> {
     let b = solve_columns(l, rho, [0, 1, 2, 3, 4])?;
-    let (mut b0, b1) = if b[0] < 0.0 {
-        (
-            (-b[0]).sqrt(),
-            if b[2] < 0.0 { (-b[2]).sqrt() } else { 0.0 },
-        )
-    } else {
-        (b[0].sqrt(), if b[2] > 0.0 { b[2].sqrt() } else { 0.0 })
-    };
-    if b[1] < 0.0 {
-        b0 = -b0;
-    }
+    let (b0, b1) = first_two_betas(b[0], b[1], b[2]);
     if b0 == 0.0 {
         return None;
     }

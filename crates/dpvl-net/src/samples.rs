@@ -164,7 +164,7 @@ impl Batch {
 
 /// The random stream of one sample of one step.
 fn sample_rng(seed: u64, step: usize, slot: usize) -> ChaCha8Rng {
-    let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x5EED_0F_DA7A);
+    let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x005E_ED0F_DA7A);
     rng.set_stream(((step as u64) << 16) | slot as u64);
     rng
 }

@@ -84,18 +84,55 @@ pub struct Model {
     pub net: PvNet,
 }
 
-/// libtorch draws initial weights from one process-wide generator; building under this lock
-/// keeps two models built at once (tests, experiments) from drawing from each other's stream.
-static INIT: std::sync::Mutex<()> = std::sync::Mutex::new(());
-
 impl Model {
     /// A freshly initialised network; the same seed gives the same weights.
+    ///
+    /// The weights are drawn from our own generator, not libtorch's: that one is shared by the
+    /// whole process, so two models built at once (tests, experiments) would draw from each
+    /// other's stream. The distributions are PyTorch's defaults: convolutions uniform in
+    /// +/- 1/sqrt(fan_in) (kaiming_uniform with a = sqrt(5)), BN scale 1 and shift 0.
     pub fn new(device: Device, seed: u64) -> Model {
-        let _guard = INIT.lock().unwrap_or_else(|e| e.into_inner());
-        tch::manual_seed(seed as i64);
         let vs = nn::VarStore::new(device);
         let net = PvNet::new(&vs.root());
-        Model { vs, net }
+        let model = Model { vs, net };
+        model.initialise(seed);
+        model
+    }
+
+    fn initialise(&self, seed: u64) {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+        let vars = self.variables();
+        let is_bn = |name: &str| {
+            let prefix = name.rsplit_once('.').map_or("", |p| p.0);
+            vars.iter()
+                .any(|(n, _)| n == &format!("{prefix}.running_mean"))
+        };
+        tch::no_grad(|| {
+            for (name, var) in &vars {
+                let mut var = var.shallow_clone();
+                let n = var.numel();
+                let values: Vec<f32> =
+                    if name.ends_with("running_mean") || (is_bn(name) && name.ends_with(".bias")) {
+                        vec![0.0; n]
+                    } else if name.ends_with("running_var")
+                        || (is_bn(name) && name.ends_with(".weight"))
+                    {
+                        vec![1.0; n]
+                    } else {
+                        // A conv weight [out, in, k, k], or the head's bias (fan-in 32).
+                        let s = var.size();
+                        let fan_in = if s.len() == 4 { s[1] * s[2] * s[3] } else { 32 };
+                        let bound = 1.0 / (fan_in as f32).sqrt();
+                        (0..n).map(|_| rng.gen_range(-bound..bound)).collect()
+                    };
+                let t = Tensor::from_slice(&values)
+                    .view(var.size().as_slice())
+                    .to_kind(var.kind())
+                    .to_device(var.device());
+                var.copy_(&t);
+            }
+        });
     }
 
     /// Trainable parameters, sorted by name.
@@ -116,6 +153,12 @@ impl Model {
         let mut v: Vec<(String, Tensor)> = self.vs.variables().into_iter().collect();
         v.sort_by(|a, b| a.0.cmp(&b.0));
         v
+    }
+
+    /// Whether two models hold exactly the same values.
+    pub fn same_values(&self, other: &Model) -> bool {
+        let (a, b) = (self.variables(), other.variables());
+        a.len() == b.len() && a.iter().zip(&b).all(|(x, y)| x.0 == y.0 && x.1.equal(&y.1))
     }
 
     /// Copies `model.*` tensors of a checkpoint into the variables; every one must be there.
@@ -423,4 +466,29 @@ pub fn segmentation_iou(model: &Model, set: &TrainingSet, count: usize) -> Resul
     } else {
         inter as f64 / union as f64
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn initialisation_depends_on_the_seed_only() {
+        // Built concurrently, as tests and experiments do: each seed still gives its weights.
+        let (a, b) = std::thread::scope(|s| {
+            let a = s.spawn(|| Model::new(Device::Cpu, 5));
+            let b = s.spawn(|| Model::new(Device::Cpu, 5));
+            let _noise = s.spawn(|| Tensor::rand([1000], (tch::Kind::Float, Device::Cpu)));
+            (a.join().unwrap(), b.join().unwrap())
+        });
+        assert!(a.same_values(&b));
+        assert!(!a.same_values(&Model::new(Device::Cpu, 6)));
+        let vars = a.vs.variables();
+        assert!(vars["resnet18_8s.bn1.weight"]
+            .equal(&Tensor::ones([64], (tch::Kind::Float, Device::Cpu))));
+        let w = &vars["resnet18_8s.layer1.0.conv1.weight"];
+        let bound = 1.0 / (64.0f64 * 9.0).sqrt();
+        assert!(w.abs().max().double_value(&[]) <= bound);
+        assert!(w.std(true).double_value(&[]) > bound / 3.0);
+    }
 }

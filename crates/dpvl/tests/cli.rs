@@ -1,41 +1,11 @@
 //! The `dpvl` binary as a user runs it: good input works, bad input is a clear error (exit 1),
 //! never a panic (exit 101).
 
-use std::io::Write;
-use std::process::{Command, Output, Stdio};
-
-fn dpvl(args: &[&str], stdin: &str) -> Output {
-    let mut child = Command::new(env!("CARGO_BIN_EXE_dpvl"))
-        .args(args)
-        .stdin(Stdio::piped())
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
-    child
-        .stdin
-        .take()
-        .unwrap()
-        .write_all(stdin.as_bytes())
-        .unwrap();
-    child.wait_with_output().unwrap()
-}
-
-fn fails_cleanly(out: &Output, needle: &str) {
-    let err = String::from_utf8_lossy(&out.stderr);
-    assert_eq!(out.status.code(), Some(1), "stderr: {err}");
-    assert!(err.contains(needle), "expected '{needle}' in: {err}");
-    assert!(!err.contains("panicked"), "{err}");
-}
+mod common;
+use common::{dpvl_with_stdin as dpvl, fails_cleanly};
 
 fn tmp() -> std::path::PathBuf {
-    let d = std::env::temp_dir().join(format!(
-        "dpvl-cli-{}-{:?}",
-        std::process::id(),
-        std::thread::current().id()
-    ));
-    std::fs::create_dir_all(&d).unwrap();
-    d
+    common::tmp(&format!("cli-{:?}", std::thread::current().id()))
 }
 
 #[test]

@@ -5,26 +5,9 @@
 use dpvl_data::{BopDataset, Mesh};
 use dpvl_render::silhouette;
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
 
-fn dpvl(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_dpvl"))
-        .args(args)
-        .output()
-        .unwrap()
-}
-
-fn tmp(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("dpvl-synth-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).unwrap();
-    d
-}
-
-const APE: &str = concat!(
-    env!("CARGO_MANIFEST_DIR"),
-    "/../../assets/models/obj_000001.ply"
-);
+mod common;
+use common::{dpvl, fails_cleanly, tmp, APE};
 
 fn synth(out: &Path, extra: &[&str]) {
     let mut args = vec![
@@ -121,12 +104,6 @@ fn the_same_seed_gives_the_same_bytes() {
     assert!(ta == tb, "same seed, different bytes");
     assert!(ta != tc, "different seeds, same bytes");
     std::fs::remove_dir_all(&dir).unwrap();
-}
-
-fn fails_cleanly(o: &Output, needle: &str) {
-    let err = String::from_utf8_lossy(&o.stderr);
-    assert_eq!(o.status.code(), Some(1), "{err}");
-    assert!(err.contains(needle), "expected '{needle}' in {err}");
 }
 
 #[test]

@@ -1,38 +1,8 @@
 //! `dpvl train` as a user runs it: a short run writes its checkpoint, log and curves, resumes,
 //! and refuses bad settings with a clear error.
 
-use std::path::PathBuf;
-use std::process::{Command, Output};
-
-fn dpvl(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_dpvl"))
-        .args(args)
-        .output()
-        .unwrap()
-}
-
-fn tmp(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("dpvl-train-cli-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).unwrap();
-    d
-}
-
-const APE: &str = concat!(
-    env!("CARGO_MANIFEST_DIR"),
-    "/../../assets/models/obj_000001.ply"
-);
-
-fn ok(o: &Output) -> String {
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    String::from_utf8_lossy(&o.stdout).to_string()
-}
-
-fn fails_cleanly(o: &Output, needle: &str) {
-    let err = String::from_utf8_lossy(&o.stderr);
-    assert_eq!(o.status.code(), Some(1), "{err}");
-    assert!(err.contains(needle), "expected '{needle}' in {err}");
-}
+mod common;
+use common::{dpvl, fails_cleanly, ok, tmp, APE};
 
 #[test]
 fn a_short_run_checkpoints_logs_plots_and_resumes() {
