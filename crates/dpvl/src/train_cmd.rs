@@ -139,13 +139,23 @@ pub fn run(a: TrainArgs) -> Result<()> {
         let val = TrainingSet::open(&a.val, object.obj_id, kps)?;
         let iou = dpvl_net::train::segmentation_iou(&model, &val, a.val_count)?;
         let n = a.val_count.min(val.samples.len());
-        std::fs::write(
-            a.out.join("val.json"),
-            serde_json::to_string_pretty(
-                &serde_json::json!({"segmentation_iou": iou, "images": n, "data": a.val}),
-            )?,
-        )?;
+        // And on crops like the training ones, when training used one fixed size.
+        let crops = match a.config.size {
+            BatchSize::Fixed(h, w) => Some((h, w, dpvl_net::train::segmentation_iou_crops(&model, &val, a.val_count, h, w)?)),
+            BatchSize::Random => None,
+        };
+        let report = serde_json::json!({
+            "segmentation_iou_whole_images": iou,
+            "images": n,
+            "segmentation_iou_crops": crops.map(|c| c.2),
+            "crop_size": crops.map(|c| format!("{}x{}", c.0, c.1)),
+            "data": a.val,
+        });
+        std::fs::write(a.out.join("val.json"), serde_json::to_string_pretty(&report)?)?;
         println!("held-out segmentation IoU {iou:.3} on {n} whole images");
+        if let Some((h, w, c)) = crops {
+            println!("held-out segmentation IoU {c:.3} on {n} {h}x{w} crops around the object (as in training, unaugmented)");
+        }
     }
     let plot = crate::plot::plot_training_log(
         &dpvl_net::train::log_path(&a.out),
