@@ -22,5 +22,5 @@ if [ "$have" != "$want" ]; then
     echo "dpvl setup: installing torch==$want into .venv (once; about 90 s)" >&2
     .venv/bin/pip install -q -r requirements.txt
 fi
-torch_dir=$(.venv/bin/python -c 'import torch, os; print(os.path.dirname(torch.__file__))')
+torch_dir=$(.venv/bin/python -c 'import torch, os; print(os.path.dirname(torch.__file__))' 2>/dev/null)
 ln -sfn "$torch_dir" .venv/torch

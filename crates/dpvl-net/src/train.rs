@@ -431,11 +431,25 @@ pub fn train(
 /// Segmentation IoU (object class, argmax) on crops of `h x w` around the object, made as
 /// training batches are but without augmentation (`count` of them, samples drawn with a fixed
 /// seed): the network's accuracy in the regime it was trained in.
-pub fn segmentation_iou_crops(model: &Model, set: &TrainingSet, count: usize, h: u32, w: u32) -> Result<f64> {
+pub fn segmentation_iou_crops(
+    model: &Model,
+    set: &TrainingSet,
+    count: usize,
+    h: u32,
+    w: u32,
+) -> Result<f64> {
     let (mut inter, mut union) = (0u64, 0u64);
     for i in 0..count {
         let b = make_batch(set, 0, i, 1, BatchSize::Fixed(h, w), None)?;
-        let pred = tch::no_grad(|| model.net.forward_t(&b.images.to_device(model.vs.device()), false))?.segmentation.argmax(1, false).flatten(0, -1).to_device(Device::Cpu);
+        let pred = tch::no_grad(|| {
+            model
+                .net
+                .forward_t(&b.images.to_device(model.vs.device()), false)
+        })?
+        .segmentation
+        .argmax(1, false)
+        .flatten(0, -1)
+        .to_device(Device::Cpu);
         let pred = Vec::<i64>::try_from(&pred)?;
         let mask = Vec::<f32>::try_from(b.masks.flatten(0, -1))?;
         for (p, m) in pred.iter().zip(&mask) {
@@ -444,7 +458,11 @@ pub fn segmentation_iou_crops(model: &Model, set: &TrainingSet, count: usize, h:
             union += (p || m) as u64;
         }
     }
-    Ok(if union == 0 { 1.0 } else { inter as f64 / union as f64 })
+    Ok(if union == 0 {
+        1.0
+    } else {
+        inter as f64 / union as f64
+    })
 }
 
 /// Segmentation IoU (object class, argmax) over whole images of `set` (its first `count`

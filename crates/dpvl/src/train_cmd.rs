@@ -141,7 +141,11 @@ pub fn run(a: TrainArgs) -> Result<()> {
         let n = a.val_count.min(val.samples.len());
         // And on crops like the training ones, when training used one fixed size.
         let crops = match a.config.size {
-            BatchSize::Fixed(h, w) => Some((h, w, dpvl_net::train::segmentation_iou_crops(&model, &val, a.val_count, h, w)?)),
+            BatchSize::Fixed(h, w) => Some((
+                h,
+                w,
+                dpvl_net::train::segmentation_iou_crops(&model, &val, a.val_count, h, w)?,
+            )),
             BatchSize::Random => None,
         };
         let report = serde_json::json!({
@@ -151,7 +155,10 @@ pub fn run(a: TrainArgs) -> Result<()> {
             "crop_size": crops.map(|c| format!("{}x{}", c.0, c.1)),
             "data": a.val,
         });
-        std::fs::write(a.out.join("val.json"), serde_json::to_string_pretty(&report)?)?;
+        std::fs::write(
+            a.out.join("val.json"),
+            serde_json::to_string_pretty(&report)?,
+        )?;
         println!("held-out segmentation IoU {iou:.3} on {n} whole images");
         if let Some((h, w, c)) = crops {
             println!("held-out segmentation IoU {c:.3} on {n} {h}x{w} crops around the object (as in training, unaugmented)");
