@@ -428,6 +428,47 @@ pub fn train(
     Ok(model)
 }
 
+/// Running intersection and union of the object class over several images.
+#[derive(Default)]
+struct Iou {
+    intersection: u64,
+    union: u64,
+}
+
+impl Iou {
+    /// Adds one image: `images` `[1, 3, H, W]`, `mask` its `H * W` ground truth.
+    fn add(
+        &mut self,
+        model: &Model,
+        images: &Tensor,
+        mask: impl Iterator<Item = bool>,
+    ) -> Result<()> {
+        let pred = tch::no_grad(|| {
+            model
+                .net
+                .forward_t(&images.to_device(model.vs.device()), false)
+        })?
+        .segmentation
+        .argmax(1, false)
+        .flatten(0, -1)
+        .to_device(Device::Cpu);
+        for (p, m) in Vec::<i64>::try_from(&pred)?.iter().zip(mask) {
+            let p = *p == 1;
+            self.intersection += (p && m) as u64;
+            self.union += (p || m) as u64;
+        }
+        Ok(())
+    }
+
+    fn value(&self) -> f64 {
+        if self.union == 0 {
+            1.0
+        } else {
+            self.intersection as f64 / self.union as f64
+        }
+    }
+}
+
 /// Segmentation IoU (object class, argmax) on crops of `h x w` around the object, made as
 /// training batches are but without augmentation (`count` of them, samples drawn with a fixed
 /// seed): the network's accuracy in the regime it was trained in.
@@ -438,71 +479,30 @@ pub fn segmentation_iou_crops(
     h: u32,
     w: u32,
 ) -> Result<f64> {
-    let (mut inter, mut union) = (0u64, 0u64);
+    let mut iou = Iou::default();
     for i in 0..count {
         let b = make_batch(set, 0, i, 1, BatchSize::Fixed(h, w), None)?;
-        let pred = tch::no_grad(|| {
-            model
-                .net
-                .forward_t(&b.images.to_device(model.vs.device()), false)
-        })?
-        .segmentation
-        .argmax(1, false)
-        .flatten(0, -1)
-        .to_device(Device::Cpu);
-        let pred = Vec::<i64>::try_from(&pred)?;
         let mask = Vec::<f32>::try_from(b.masks.flatten(0, -1))?;
-        for (p, m) in pred.iter().zip(&mask) {
-            let (p, m) = (*p == 1, *m > 0.5);
-            inter += (p && m) as u64;
-            union += (p || m) as u64;
-        }
+        iou.add(model, &b.images, mask.iter().map(|&m| m > 0.5))?;
     }
-    Ok(if union == 0 {
-        1.0
-    } else {
-        inter as f64 / union as f64
-    })
+    Ok(iou.value())
 }
 
 /// Segmentation IoU (object class, argmax) over whole images of `set` (its first `count`
 /// samples, in order), as a check on held-out data.
 pub fn segmentation_iou(model: &Model, set: &TrainingSet, count: usize) -> Result<f64> {
-    let (mut inter, mut union) = (0u64, 0u64);
+    let mut iou = Iou::default();
     for i in 0..count.min(set.samples.len()) {
         let s = set.load(i)?;
         let (w, h) = s.image.dimensions();
-        let raw: Vec<f32> = (0..3)
-            .flat_map(|c| {
-                s.image
-                    .as_raw()
-                    .iter()
-                    .skip(c)
-                    .step_by(3)
-                    .map(|&v| v as f32 / 255.0)
-                    .collect::<Vec<_>>()
-            })
+        let raw = s.image.as_raw();
+        let planar: Vec<f32> = (0..3)
+            .flat_map(|c| raw.iter().skip(c).step_by(3).map(|&v| v as f32 / 255.0))
             .collect();
-        let x = Tensor::from_slice(&raw)
-            .view([1, 3, h as i64, w as i64])
-            .to_device(model.vs.device());
-        let pred = tch::no_grad(|| model.net.forward_t(&x, false))?
-            .segmentation
-            .argmax(1, false)
-            .flatten(0, -1)
-            .to_device(Device::Cpu);
-        let pred = Vec::<i64>::try_from(&pred)?;
-        for (p, m) in pred.iter().zip(&s.mask) {
-            let (p, m) = (*p == 1, *m);
-            inter += (p && m) as u64;
-            union += (p || m) as u64;
-        }
+        let x = Tensor::from_slice(&planar).view([1, 3, h as i64, w as i64]);
+        iou.add(model, &x, s.mask.iter().copied())?;
     }
-    Ok(if union == 0 {
-        1.0
-    } else {
-        inter as f64 / union as f64
-    })
+    Ok(iou.value())
 }
 
 #[cfg(test)]
