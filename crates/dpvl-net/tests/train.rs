@@ -66,6 +66,22 @@ fn object() -> ObjectSpec {
     }
 }
 
+/// Trains `run` up to `steps` steps in all, with no progress callback.
+fn run_steps(
+    set: &TrainingSet,
+    cfg: &TrainConfig,
+    run: &Path,
+    resume: bool,
+    steps: usize,
+) -> anyhow::Result<Model> {
+    let opts = RunOptions {
+        resume,
+        max_steps: Some(steps),
+        ..Default::default()
+    };
+    train(set, &object(), cfg, run, &opts, |_, _| {})
+}
+
 fn weights(m: &Model) -> Vec<(String, Vec<f32>)> {
     m.variables()
         .into_iter()
@@ -84,33 +100,9 @@ fn a_resumed_run_equals_an_uninterrupted_one() {
     let data = dataset(&dir, 6, Mode::Paste);
     let set = training_set(&data, 1).unwrap();
     let cfg = small_config();
-    let straight = train(
-        &set,
-        &object(),
-        &cfg,
-        &dir.join("a"),
-        &RunOptions {
-            resume: false,
-            max_steps: Some(4),
-            ..Default::default()
-        },
-        |_, _| {},
-    )
-    .unwrap();
+    let straight = run_steps(&set, &cfg, &dir.join("a"), false, 4).unwrap();
     // The "killed" run stops after 2 steps (its checkpoint is the last thing it wrote) ...
-    let _ = train(
-        &set,
-        &object(),
-        &cfg,
-        &dir.join("b"),
-        &RunOptions {
-            resume: false,
-            max_steps: Some(2),
-            ..Default::default()
-        },
-        |_, _| {},
-    )
-    .unwrap();
+    let _ = run_steps(&set, &cfg, &dir.join("b"), false, 2).unwrap();
     // ... and resumes for the other 2.
     let mut steps = vec![];
     let resumed = train(
@@ -159,34 +151,11 @@ fn a_resumed_run_equals_an_uninterrupted_one() {
     };
     assert_eq!(strip(&la), strip(&lb));
     // Without --resume an existing run is not overwritten; with other settings it is refused.
-    assert!(train(
-        &set,
-        &object(),
-        &cfg,
-        &dir.join("b"),
-        &RunOptions {
-            resume: false,
-            max_steps: Some(4),
-            ..Default::default()
-        },
-        |_, _| {}
-    )
-    .is_err());
+    assert!(run_steps(&set, &cfg, &dir.join("b"), false, 4).is_err());
     let other = TrainConfig { lambda: 0.0, ..cfg };
-    let e = train(
-        &set,
-        &object(),
-        &other,
-        &dir.join("b"),
-        &RunOptions {
-            resume: true,
-            max_steps: Some(5),
-            ..Default::default()
-        },
-        |_, _| {},
-    )
-    .err()
-    .unwrap();
+    let e = run_steps(&set, &other, &dir.join("b"), true, 5)
+        .err()
+        .unwrap();
     assert!(e.to_string().contains("different settings"), "{e}");
     std::fs::remove_dir_all(&dir).unwrap();
 }
@@ -212,20 +181,9 @@ fn bad_training_input_is_a_clear_error() {
     let run = dir.join("corrupt");
     std::fs::create_dir_all(&run).unwrap();
     std::fs::write(checkpoint_path(&run), b"not a checkpoint").unwrap();
-    let e = train(
-        &set,
-        &object(),
-        &small_config(),
-        &run,
-        &RunOptions {
-            resume: true,
-            max_steps: Some(1),
-            ..Default::default()
-        },
-        |_, _| {},
-    )
-    .err()
-    .unwrap();
+    let e = run_steps(&set, &small_config(), &run, true, 1)
+        .err()
+        .unwrap();
     assert!(e.to_string().contains("checkpoint"), "{e}");
     // A NaN loss: an absurd learning rate blows the weights up after the first step.
     let run = dir.join("nan");
@@ -234,20 +192,7 @@ fn bad_training_input_is_a_clear_error() {
         lr_min: 1e30,
         ..small_config()
     };
-    let e = train(
-        &set,
-        &object(),
-        &cfg,
-        &run,
-        &RunOptions {
-            resume: false,
-            max_steps: Some(6),
-            ..Default::default()
-        },
-        |_, _| {},
-    )
-    .err()
-    .unwrap();
+    let e = run_steps(&set, &cfg, &run, false, 6).err().unwrap();
     let msg = e.to_string();
     assert!(
         msg.contains("at step") && msg.contains("last good checkpoint"),
