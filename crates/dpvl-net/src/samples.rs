@@ -186,6 +186,18 @@ pub fn make_batch(
             (h, w)
         }
     };
+    // Without augmentation, the same warp with every random part switched off: a crop of the
+    // output size around the object.
+    let cfg = aug.cloned().unwrap_or(AugmentConfig {
+        rotation_deg: 0.0,
+        scale: (1.0, 1.0),
+        blur_probability: 0.0,
+        brightness: 0.0,
+        contrast: 0.0,
+        saturation: 0.0,
+        hue: 0.0,
+        ..Default::default()
+    });
     let picks: Vec<usize> = (0..batch)
         .map(|_| rng.gen_range(0..set.samples.len()))
         .collect();
@@ -195,16 +207,6 @@ pub fn make_batch(
         .map(|(slot, &i)| -> Result<LabelledImage> {
             let input = set.load(i)?;
             let mut rng = sample_rng(seed, step, slot);
-            let cfg = aug.cloned().unwrap_or(AugmentConfig {
-                rotation_deg: 0.0,
-                scale: (1.0, 1.0),
-                blur_probability: 0.0,
-                brightness: 0.0,
-                contrast: 0.0,
-                saturation: 0.0,
-                hue: 0.0,
-                ..Default::default()
-            });
             Ok(augment(&mut rng, &input, w, h, &cfg))
         })
         .collect::<Result<_>>()?;

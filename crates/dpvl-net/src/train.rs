@@ -260,8 +260,7 @@ pub fn train(
     }
     std::fs::create_dir_all(run).with_context(|| format!("cannot create {}", run.display()))?;
     let mut model = Model::new(device, cfg.seed);
-    let params: Vec<Tensor> = model.parameters().into_iter().map(|(_, t)| t).collect();
-    let names: Vec<String> = model.parameters().into_iter().map(|(n, _)| n).collect();
+    let (names, params): (Vec<String>, Vec<Tensor>) = model.parameters().into_iter().unzip();
     let mut adam = Adam::new(&params);
     let ckpt = checkpoint_path(run);
     let mut start = 0;
