@@ -14,6 +14,10 @@ pub struct AugmentConfig {
     pub scale: (f64, f64),
     /// The share of the object's box that must stay inside the crop.
     pub min_overlap: f64,
+    /// The share of samples whose window is placed anywhere in the image instead of around
+    /// the object. Object-centred crops alone never show the network large stretches of
+    /// background, and on whole images it then fires on them.
+    pub background_crops: f64,
     pub blur_probability: f64,
     pub brightness: f32,
     pub contrast: f32,
@@ -27,6 +31,7 @@ impl Default for AugmentConfig {
             rotation_deg: 30.0,
             scale: (0.8, 1.2),
             min_overlap: 0.8,
+            background_crops: 0.0,
             blur_probability: 0.5,
             brightness: 0.1,
             contrast: 0.1,
@@ -127,8 +132,38 @@ pub fn augment<R: Rng>(
             a
         }
     };
-    let ox = place(rng, x0, x1, width as f64);
-    let oy = place(rng, y0, y1, height as f64);
+    let anywhere = cfg.background_crops > 0.0 && rng.gen_bool(cfg.background_crops.min(1.0));
+    let (ox, oy) = if anywhere {
+        // The whole transformed image's box: any window over it.
+        let corners = [
+            (0.0, 0.0),
+            (iw as f64, 0.0),
+            (0.0, ih as f64),
+            (iw as f64, ih as f64),
+        ]
+        .map(|(x, y)| apply(&a, x, y));
+        let lo_x = corners.iter().map(|c| c.0).fold(f64::MAX, f64::min);
+        let hi_x = corners.iter().map(|c| c.0).fold(f64::MIN, f64::max);
+        let lo_y = corners.iter().map(|c| c.1).fold(f64::MAX, f64::min);
+        let hi_y = corners.iter().map(|c| c.1).fold(f64::MIN, f64::max);
+        let uniform = |rng: &mut R, lo: f64, hi: f64, size: f64| {
+            let (a, b) = (lo.min(hi - size), lo.max(hi - size));
+            if b - a > 1e-9 {
+                rng.gen_range(a..=b)
+            } else {
+                a
+            }
+        };
+        (
+            uniform(rng, lo_x, hi_x, width as f64),
+            uniform(rng, lo_y, hi_y, height as f64),
+        )
+    } else {
+        (
+            place(rng, x0, x1, width as f64),
+            place(rng, y0, y1, height as f64),
+        )
+    };
     let shift = Matrix3::new(1.0, 0.0, -ox, 0.0, 1.0, -oy, 0.0, 0.0, 1.0);
     let forward = shift * a;
     let inverse = forward.try_inverse().unwrap_or(Matrix3::identity());
@@ -328,6 +363,42 @@ mod tests {
                 zoomed > 0.5 * before * 0.8 * 0.8,
                 "seed {seed}: {zoomed} of {before}"
             );
+        }
+    }
+
+    #[test]
+    fn background_crops_show_background_and_keep_the_targets_exact() {
+        let (mut empty, mut partial) = (0, 0);
+        let cfg = AugmentConfig {
+            background_crops: 1.0,
+            ..Default::default()
+        };
+        for seed in 0..60 {
+            let mut rng = ChaCha8Rng::seed_from_u64(seed);
+            let input = sample(&mut rng);
+            let out = augment(&mut rng, &input, 96, 96, &cfg);
+            let fg = out.mask.iter().filter(|&&m| m).count();
+            empty += (fg == 0) as usize;
+            partial += (fg > 0) as usize;
+            // Wherever the window falls, targets still point at the warped keypoints.
+            let t = vector_targets(&out.mask, &out.keypoints, 96, 96);
+            if let Some(idx) = out.mask.iter().position(|&m| m) {
+                let p = Point2::new((idx % 96) as f64 + 0.5, (idx / 96) as f64 + 0.5);
+                let d = (out.keypoints[0] - p).normalize();
+                assert!((t[idx] as f64 - d.x).abs() < 1e-5, "seed {seed}");
+            }
+        }
+        // A 96x96 window anywhere in 320x240 misses a 50-120 px blob often, but not always.
+        assert!(
+            empty >= 15 && partial >= 5,
+            "{empty} empty, {partial} with the object"
+        );
+        // Object-centred windows never miss it.
+        for seed in 0..20 {
+            let mut rng = ChaCha8Rng::seed_from_u64(seed);
+            let input = sample(&mut rng);
+            let out = augment(&mut rng, &input, 96, 96, &AugmentConfig::default());
+            assert!(out.mask.iter().any(|&m| m), "seed {seed}");
         }
     }
 

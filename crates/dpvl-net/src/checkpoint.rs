@@ -21,6 +21,10 @@ pub struct Meta {
     pub keypoints_3d: Vec<[f64; 3]>,
     pub diameter: f64,
     pub symmetric: bool,
+    /// The model's axis-aligned box (mm): min corner, then max corner, for drawing 3D boxes.
+    /// Checkpoints from before it was stored lack it.
+    #[serde(default)]
+    pub model_box: Option<[[f64; 3]; 2]>,
     /// The training camera, row-major K, and the image size.
     pub camera_k: [f64; 9],
     pub image_size: (u32, u32),

@@ -31,6 +31,10 @@ pub struct TrainConfig {
     /// Steps between checkpoints.
     pub checkpoint_every: usize,
     pub augment: bool,
+    /// The share of training crops placed anywhere in the image rather than around the object
+    /// (see [`AugmentConfig::background_crops`]).
+    #[serde(default)]
+    pub background_crops: f64,
 }
 
 impl Default for TrainConfig {
@@ -47,6 +51,7 @@ impl Default for TrainConfig {
             seed: 0,
             checkpoint_every: 100,
             augment: true,
+            background_crops: 0.25,
         }
     }
 }
@@ -57,6 +62,8 @@ pub struct ObjectSpec {
     pub obj_id: u32,
     pub diameter: f64,
     pub symmetric: bool,
+    /// The mesh's axis-aligned box (mm): min corner, then max corner.
+    pub model_box: [[f64; 3]; 2],
 }
 
 /// One step's numbers, as logged.
@@ -323,7 +330,10 @@ pub fn train(
     std::fs::write(&log, kept).with_context(|| format!("cannot write {}", log.display()))?;
     let mut log_file = std::fs::OpenOptions::new().append(true).open(&log)?;
 
-    let aug = cfg.augment.then(AugmentConfig::default);
+    let aug = cfg.augment.then(|| AugmentConfig {
+        background_crops: cfg.background_crops,
+        ..Default::default()
+    });
     let save = |model: &Model, adam: &Adam, next_step: usize| -> Result<()> {
         let mut named: Vec<(String, Tensor)> = model
             .variables()
@@ -341,6 +351,7 @@ pub fn train(
             keypoints_3d: set.keypoints_3d.iter().map(|k| [k.x, k.y, k.z]).collect(),
             diameter: object.diameter,
             symmetric: object.symmetric,
+            model_box: Some(object.model_box),
             camera_k: c.k_row_major(),
             image_size: set.image_size,
             config: serde_json::to_value(cfg)?,

@@ -63,6 +63,7 @@ fn object() -> ObjectSpec {
         obj_id: 1,
         diameter: 102.099,
         symmetric: false,
+        model_box: [[-37.9, -38.8, -45.9], [37.9, 38.8, 45.9]],
     }
 }
 

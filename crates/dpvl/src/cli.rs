@@ -1,15 +1,13 @@
 //! The `dpvl` command line: one subcommand per pipeline stage, each reading and writing the
 //! files the neighbouring stages use (PLY, BOP datasets, BOP results CSV, JSON).
 
-use crate::{assets, bench, eval};
+use crate::{bench, eval};
 use anyhow::{bail, Context, Result};
 use clap::{Parser, Subcommand};
 use dpvl_data::{BopDataset, Mesh};
-use dpvl_geometry::metrics::{add, projection_2d, Thresholds};
-use dpvl_geometry::{object_keypoints, solve_pnp, Camera, ModelPoints, Pose};
+use dpvl_geometry::metrics::Thresholds;
+use dpvl_geometry::{object_keypoints, solve_pnp, Camera};
 use nalgebra::{Matrix2, Point2, Vector3};
-use rand::{Rng, SeedableRng};
-use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 use std::io::Read;
 use std::path::PathBuf;
@@ -40,17 +38,56 @@ pub enum Command {
         #[arg(long)]
         no_refine: bool,
     },
-    /// Scores a BOP results CSV against a BOP dataset's ground truth, as the paper's tables do.
+    /// Estimates the pose in one image (--image; JSON on stdout, an overlay PNG) or in every
+    /// image of a folder (--images; one JSON per image, a summary.json).
+    Predict {
+        /// A checkpoint written by `dpvl train`.
+        #[arg(long)]
+        checkpoint: PathBuf,
+        #[arg(long, conflicts_with = "images")]
+        image: Option<PathBuf>,
+        #[arg(long)]
+        images: Option<PathBuf>,
+        /// The camera: {"cam_K": [9]} or {"fx","fy","cx","cy"} (+ "width", "height").
+        /// Default: the checkpoint's training camera.
+        #[arg(long)]
+        camera: Option<PathBuf>,
+        /// The true pose {"cam_R_m2c": [9], "cam_t_m2c": [3]}: drawn in green, errors reported.
+        #[arg(long)]
+        gt: Option<PathBuf>,
+        /// The overlay PNG (--image; default I_dpvl.png next to it) or the output folder
+        /// (--images; default DIR/dpvl_predictions).
+        #[arg(long)]
+        out: Option<PathBuf>,
+        #[command(flatten)]
+        flags: PredictFlags,
+    },
+    /// Scores poses against a BOP dataset's ground truth as the paper's tables do: from a BOP
+    /// results CSV (--results), or by running checkpoints over the dataset (--checkpoint).
     Eval {
         /// BOP-challenge results (scene_id,im_id,obj_id,score,R,t,time).
-        #[arg(long)]
-        results: PathBuf,
+        #[arg(long, conflicts_with = "checkpoint")]
+        results: Option<PathBuf>,
+        /// Checkpoints to run (one per object).
+        #[arg(long, num_args = 1..)]
+        checkpoint: Vec<PathBuf>,
         /// The BOP dataset (its root, a split folder, or a scene folder).
         #[arg(long)]
         dataset: PathBuf,
         /// Only these object ids (comma separated).
         #[arg(long, value_delimiter = ',')]
         objects: Option<Vec<u32>>,
+        /// With --checkpoint: where to write results.csv, report.json, table.txt, overlays/.
+        #[arg(long, default_value = "dpvl-eval")]
+        out: PathBuf,
+        /// With --checkpoint: how many overlay images to write.
+        #[arg(long, default_value_t = 12)]
+        overlays: usize,
+        /// With --checkpoint: only the first N images per object.
+        #[arg(long)]
+        max_images: Option<usize>,
+        #[command(flatten)]
+        flags: PredictFlags,
         /// Print JSON instead of the table.
         #[arg(long)]
         json: bool,
@@ -146,6 +183,10 @@ pub enum Command {
         /// Train without augmentation.
         #[arg(long)]
         no_augment: bool,
+        /// The share of crops placed anywhere in the image instead of around the object, so
+        /// that the network learns to reject background on whole images.
+        #[arg(long, default_value_t = 0.25)]
+        background_crops: f64,
         /// Held-out BOP datasets: after training, the segmentation IoU on their whole images.
         #[arg(long, num_args = 1..)]
         val: Vec<PathBuf>,
@@ -153,12 +194,58 @@ pub enum Command {
         #[arg(long, default_value_t = 50)]
         val_count: usize,
     },
-    /// The embedded default, end to end on the bundled LINEMOD ape.
+    /// The embedded default, end to end on the bundled LINEMOD ape: synthesise, train within
+    /// the time budget, evaluate on held-out synthetic images, write a report.
     Demo {
-        /// Random seed.
+        /// The report folder (cleared when a previous demo made it).
+        #[arg(long, default_value = "dpvl-demo")]
+        out: PathBuf,
+        /// The whole demo's budget, synthesis and evaluation included.
+        #[arg(long, default_value_t = 15.0)]
+        minutes: f64,
+        #[arg(long, default_value_t = 1000)]
+        train_images: usize,
+        #[arg(long, default_value_t = 50)]
+        test_images: usize,
         #[arg(long, default_value_t = 0)]
         seed: u64,
+        /// Stop training after this many steps.
+        #[arg(long)]
+        max_steps: Option<usize>,
+        #[arg(long, value_enum, default_value_t = crate::predict::PnpMode::Plain)]
+        pnp: crate::predict::PnpMode,
+        /// cpu or cuda.
+        #[arg(long, default_value = "cpu")]
+        device: String,
     },
+}
+
+/// The inference settings shared by `predict`, `eval` and `demo`.
+#[derive(clap::Args, Clone, Debug)]
+pub struct PredictFlags {
+    /// plain: EPnP + refinement; uncertainty: refinement weighted by the voting covariances.
+    #[arg(long, value_enum, default_value_t = crate::predict::PnpMode::Plain)]
+    pub pnp: crate::predict::PnpMode,
+    /// Fewer predicted object pixels than this: "not found".
+    #[arg(long, default_value_t = 30)]
+    pub min_foreground: usize,
+    /// Keep only mask regions with at least this share of the largest region's pixels (0 keeps all).
+    #[arg(long, default_value_t = 0.0)]
+    pub min_component_share: f64,
+    /// cpu or cuda.
+    #[arg(long, default_value = "cpu")]
+    pub device: String,
+}
+
+impl PredictFlags {
+    pub fn options(&self) -> crate::predict::PredictOptions {
+        crate::predict::PredictOptions {
+            pnp: self.pnp,
+            min_foreground: self.min_foreground,
+            min_component_share: self.min_component_share,
+            ..Default::default()
+        }
+    }
 }
 
 #[derive(Clone, Copy, clap::ValueEnum)]
@@ -208,12 +295,68 @@ pub fn run(cli: Cli) -> Result<()> {
     match cli.command {
         Command::Keypoints { model } => keypoints(&model),
         Command::Pnp { no_refine } => pnp(!no_refine),
+        Command::Predict {
+            checkpoint,
+            image,
+            images,
+            camera,
+            gt,
+            out,
+            flags,
+        } => crate::predict_cmd::run(crate::predict_cmd::PredictArgs {
+            checkpoint,
+            image,
+            images,
+            camera,
+            gt,
+            out,
+            device: flags.device.clone(),
+            options: flags.options(),
+        }),
         Command::Eval {
             results,
+            checkpoint,
             dataset,
             objects,
+            out,
+            overlays,
+            max_images,
+            flags,
             json,
-        } => eval_results(&results, &dataset, objects.as_deref(), json),
+        } => match results {
+            Some(results) => eval_results(&results, &dataset, objects.as_deref(), json),
+            None if checkpoint.is_empty() => bail!("give --results R.csv or --checkpoint C"),
+            None => {
+                let e = crate::eval_cmd::evaluate_checkpoints(&crate::eval_cmd::EvalArgs {
+                    checkpoints: &checkpoint,
+                    dataset: &dataset,
+                    objects: objects.as_deref(),
+                    out: &out,
+                    device: crate::train_cmd::parse_device(&flags.device)?,
+                    options: flags.options(),
+                    overlays,
+                    max_images,
+                    progress: !json,
+                })?;
+                if json {
+                    println!("{}", serde_json::to_string_pretty(&e)?);
+                } else {
+                    print!("{}", eval::format_table(&e.report));
+                    println!(
+                        "{} images, {} estimates ({} not found), mean network {:.0} ms, voting {:.1} ms, PnP {:.2} ms; results {}, report {}",
+                        e.images,
+                        e.estimates,
+                        e.not_found,
+                        e.mean_network_ms,
+                        e.mean_voting_ms,
+                        e.mean_pnp_ms,
+                        e.results_csv.display(),
+                        out.join("report.json").display()
+                    );
+                }
+                Ok(())
+            }
+        },
         Command::Bench { which } => match which {
             BenchCommand::Pnp {
                 cases,
@@ -265,7 +408,39 @@ pub fn run(cli: Cli) -> Result<()> {
                 Ok(())
             }
         },
-        Command::Demo { seed } => demo(seed),
+        Command::Demo {
+            out,
+            minutes,
+            train_images,
+            test_images,
+            seed,
+            max_steps,
+            pnp,
+            device,
+        } => {
+            let o = crate::demo::run(&crate::demo::DemoArgs {
+                out,
+                minutes,
+                train_images,
+                test_images,
+                seed,
+                device: crate::train_cmd::parse_device(&device)?,
+                pnp,
+                max_steps,
+            })?;
+            print!("{}", eval::format_table(&o.eval.report));
+            println!(
+                "dpvl demo: ape, {} steps in {:.1} min of training ({:.1} min in all); held-out synthetic ADD(-S) {:.1}%, 2D projection {:.1}% on {} images; report {}",
+                o.steps,
+                o.train_minutes,
+                o.total_minutes,
+                o.eval.report.mean_add_s,
+                o.eval.report.mean_projection_2d,
+                o.eval.images,
+                o.report.display()
+            );
+            Ok(())
+        }
         Command::Train {
             data,
             object,
@@ -283,6 +458,7 @@ pub fn run(cli: Cli) -> Result<()> {
             max_steps,
             backbone_weights,
             no_augment,
+            background_crops,
             val,
             val_count,
         } => {
@@ -295,6 +471,7 @@ pub fn run(cli: Cli) -> Result<()> {
                 seed,
                 checkpoint_every,
                 augment: !no_augment,
+                background_crops,
                 ..Default::default()
             };
             crate::train_cmd::run(crate::train_cmd::TrainArgs {
@@ -429,75 +606,4 @@ fn eval_results(
         );
     }
     Ok(())
-}
-
-/// For now the geometry half of the pipeline on the embedded ape: keypoints, projection under
-/// random LM-O-like poses with 1 px noise, EPnP + refinement, and the paper's metrics.
-fn demo(seed: u64) -> Result<()> {
-    let mesh = assets::ape_mesh();
-    let info = assets::ape_info();
-    let verts = mesh.vertices_f64();
-    let kps = object_keypoints(&verts).map_err(anyhow::Error::msg)?;
-    let model = ModelPoints::new(verts).map_err(anyhow::Error::msg)?;
-    let cam = Camera::LINEMOD;
-    let mut rng = ChaCha8Rng::seed_from_u64(seed);
-    let trials = 200;
-    let (mut add_ok, mut proj_ok) = (0, 0);
-    for _ in 0..trials {
-        let axis = Vector3::new(
-            rng.gen_range(-1.0..1.0),
-            rng.gen_range(-1.0..1.0),
-            rng.gen_range(-1.0..1.0),
-        );
-        if axis.norm() < 1e-3 {
-            continue;
-        }
-        let z = rng.gen_range(400.0..1500.0);
-        let gt = Pose::from_axis_angle(
-            &(axis.normalize() * rng.gen_range(0.0..std::f64::consts::PI)),
-            Vector3::new(
-                rng.gen_range(-0.15..0.15) * z,
-                rng.gen_range(-0.1..0.1) * z,
-                z,
-            ),
-        );
-        let p2: Vec<Point2<f64>> = kps
-            .iter()
-            .map(|k| {
-                let p = cam.project(&gt.transform(k)).expect("in front");
-                Point2::new(p.x + gaussian(&mut rng), p.y + gaussian(&mut rng))
-            })
-            .collect();
-        let est = solve_pnp(&kps, &p2, &cam, None)?;
-        add_ok += (add(&model, &est, &gt) < 0.1 * info.diameter) as usize;
-        proj_ok += (projection_2d(&model, &est, &gt, &cam) < 5.0) as usize;
-    }
-    if trials == 0 {
-        bail!("no trials");
-    }
-    println!(
-        "dpvl demo (geometry stage): LINEMOD ape, {} vertices, diameter {:.1} mm",
-        mesh.vertices.len(),
-        info.diameter
-    );
-    println!(
-        "keypoints (mm): {}",
-        kps.iter()
-            .map(|k| format!("[{:.1}, {:.1}, {:.1}]", k.x, k.y, k.z))
-            .collect::<Vec<_>>()
-            .join(" ")
-    );
-    println!(
-        "{trials} random poses, keypoints projected with 1 px noise, EPnP + LM: ADD {:.1}%, 2D projection {:.1}%",
-        100.0 * add_ok as f64 / trials as f64,
-        100.0 * proj_ok as f64 / trials as f64
-    );
-    Ok(())
-}
-
-fn gaussian(rng: &mut ChaCha8Rng) -> f64 {
-    // Box-Muller: one standard normal sample.
-    let u1: f64 = rng.gen_range(f64::EPSILON..1.0);
-    let u2: f64 = rng.gen_range(0.0..1.0);
-    (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()
 }

@@ -8,7 +8,12 @@
 pub mod assets;
 pub mod bench;
 pub mod cli;
+pub mod demo;
 pub mod eval;
+pub mod eval_cmd;
+pub mod overlay;
 pub mod plot;
+pub mod predict;
+pub mod predict_cmd;
 pub mod synth;
 pub mod train_cmd;

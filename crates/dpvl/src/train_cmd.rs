@@ -67,14 +67,28 @@ pub fn resolve_object(object: &str, data: &[PathBuf]) -> Result<(Mesh, ObjectSpe
         Some(i) => (i.diameter, i.is_symmetric()),
         None => (mesh.diameter(), false),
     };
+    let model_box = mesh_box(&mesh);
     Ok((
         mesh,
         ObjectSpec {
             obj_id: id,
             diameter,
             symmetric,
+            model_box,
         },
     ))
+}
+
+/// The mesh's axis-aligned box: min corner, then max corner.
+pub fn mesh_box(mesh: &Mesh) -> [[f64; 3]; 2] {
+    let mut b = [[f64::MAX; 3], [f64::MIN; 3]];
+    for v in &mesh.vertices {
+        for a in 0..3 {
+            b[0][a] = b[0][a].min(v[a] as f64);
+            b[1][a] = b[1][a].max(v[a] as f64);
+        }
+    }
+    b
 }
 
 pub struct TrainArgs {

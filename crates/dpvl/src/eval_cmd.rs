@@ -1,0 +1,184 @@
+//! `dpvl eval --checkpoint`: runs the pipeline over a BOP test set, writes the BOP-challenge
+//! results CSV, scores it with [`crate::eval::evaluate`] (the same code `dpvl eval --results`
+//! runs on that CSV), and writes the table, a JSON report and a sample of overlays.
+
+use crate::eval::{evaluate, format_table, EvalReport};
+use crate::predict::{PredictOptions, Predictor};
+use crate::predict_cmd::write_overlay;
+use anyhow::{bail, Context, Result};
+use dpvl_data::bop::read_rgb;
+use dpvl_data::{BopDataset, BopResult};
+use dpvl_geometry::metrics::Thresholds;
+use indicatif::{ProgressBar, ProgressStyle};
+use serde::Serialize;
+use std::path::{Path, PathBuf};
+
+/// What an evaluation run wrote and found.
+#[derive(Serialize)]
+pub struct CheckpointEval {
+    pub report: EvalReport,
+    pub images: usize,
+    pub estimates: usize,
+    pub not_found: usize,
+    pub mean_network_ms: f64,
+    pub mean_voting_ms: f64,
+    pub mean_pnp_ms: f64,
+    pub results_csv: PathBuf,
+    pub pnp: crate::predict::PnpMode,
+}
+
+pub struct EvalArgs<'a> {
+    pub checkpoints: &'a [PathBuf],
+    pub dataset: &'a Path,
+    pub objects: Option<&'a [u32]>,
+    pub out: &'a Path,
+    pub device: tch::Device,
+    pub options: PredictOptions,
+    /// How many overlay images to write (spread over the images).
+    pub overlays: usize,
+    /// Score only the first this many images (per object) that show the object.
+    pub max_images: Option<usize>,
+    pub progress: bool,
+}
+
+pub fn evaluate_checkpoints(a: &EvalArgs) -> Result<CheckpointEval> {
+    let ds = BopDataset::open(a.dataset)?;
+    let mut predictors = vec![];
+    for c in a.checkpoints {
+        let p = Predictor::load(c, a.device)?;
+        if a.objects.is_none_or(|o| o.contains(&p.meta.obj_id)) {
+            predictors.push(p);
+        }
+    }
+    if predictors.is_empty() {
+        bail!("none of the checkpoints is for the objects asked for");
+    }
+    let obj_ids: Vec<u32> = predictors.iter().map(|p| p.meta.obj_id).collect();
+    std::fs::create_dir_all(a.out).with_context(|| format!("cannot create {}", a.out.display()))?;
+
+    // The images that show each object, as BOP's test targets do.
+    let mut jobs = vec![];
+    for (pi, p) in predictors.iter().enumerate() {
+        let mut n = 0;
+        for scene in &ds.scenes {
+            for im in scene.images.values() {
+                if im.instances.iter().any(|g| g.obj_id == p.meta.obj_id)
+                    && a.max_images.is_none_or(|m| n < m)
+                {
+                    jobs.push((pi, scene, im));
+                    n += 1;
+                }
+            }
+        }
+    }
+    if jobs.is_empty() {
+        bail!(
+            "{}: no image shows object(s) {obj_ids:?}",
+            a.dataset.display()
+        );
+    }
+    let every = (jobs.len() / a.overlays.max(1)).max(1);
+    let pb = if a.progress {
+        ProgressBar::new(jobs.len() as u64)
+    } else {
+        ProgressBar::hidden()
+    };
+    pb.set_style(
+        ProgressStyle::with_template(
+            "eval {bar:30} {pos}/{len} {msg} [{elapsed_precise} < {eta_precise}]",
+        )
+        .expect("valid template"),
+    );
+    let mut results = vec![];
+    let (mut not_found, mut timings) = (0usize, [0f64; 3]);
+    for (n, (pi, scene, im)) in jobs.iter().enumerate() {
+        let predictor = &predictors[*pi];
+        let img = read_rgb(&scene.rgb_path(im.im_id)?)?;
+        let camera = ds.camera(im)?;
+        let p = predictor
+            .predict(&img, &camera, &a.options)
+            .with_context(|| format!("scene {} image {}", scene.id, im.im_id))?;
+        timings[0] += p.timings.network_ms;
+        timings[1] += p.timings.voting_ms;
+        timings[2] += p.timings.pnp_ms;
+        match &p.estimate {
+            Ok(e) => results.push(BopResult {
+                scene_id: scene.id,
+                im_id: im.im_id,
+                obj_id: predictor.meta.obj_id,
+                score: e.score,
+                pose: e.pose,
+                time: (p.timings.network_ms + p.timings.voting_ms + p.timings.pnp_ms) / 1e3,
+            }),
+            Err(_) => not_found += 1,
+        }
+        if a.overlays > 0 && n % every == 0 && n / every < a.overlays {
+            let gt = im
+                .instances
+                .iter()
+                .find(|g| g.obj_id == predictor.meta.obj_id)
+                .map(|g| g.pose);
+            let path = a.out.join("overlays").join(format!(
+                "{:06}_{:06}_obj{:06}.png",
+                scene.id, im.im_id, predictor.meta.obj_id
+            ));
+            write_overlay(predictor, &img, &camera, &p, gt.as_ref(), &path)?;
+        }
+        pb.set_message(format!("{} estimates", results.len()));
+        pb.inc(1);
+    }
+    pb.finish_and_clear();
+    let csv = a.out.join("results.csv");
+    dpvl_data::results::write_results(&csv, &results)?;
+    // Scored from the CSV just written, so that the table is exactly what `--results` gives.
+    let back = dpvl_data::results::read_results(&csv)?;
+    let scored: std::collections::HashSet<(u32, u32, u32)> = jobs
+        .iter()
+        .map(|(pi, s, im)| (s.id, im.im_id, predictors[*pi].meta.obj_id))
+        .collect();
+    let report = evaluate(
+        &restrict(&ds, &scored),
+        &back,
+        Some(&obj_ids),
+        &Thresholds::default(),
+    )?;
+    let n = jobs.len() as f64;
+    let out = CheckpointEval {
+        images: jobs.len(),
+        estimates: results.len(),
+        not_found,
+        mean_network_ms: timings[0] / n,
+        mean_voting_ms: timings[1] / n,
+        mean_pnp_ms: timings[2] / n,
+        results_csv: csv,
+        pnp: a.options.pnp,
+        report,
+    };
+    std::fs::write(a.out.join("table.txt"), format_table(&out.report))
+        .with_context(|| format!("cannot write {}", a.out.display()))?;
+    dpvl_data::bop::write_json(&a.out.join("report.json"), &out)?;
+    Ok(out)
+}
+
+/// The dataset with only the (scene, image, object) instances that were predicted, so that
+/// `--max-images` does not count the instances it skipped as misses.
+fn restrict(ds: &BopDataset, kept: &std::collections::HashSet<(u32, u32, u32)>) -> BopDataset {
+    let mut d = ds.clone();
+    for s in &mut d.scenes {
+        for (&im_id, im) in s.images.iter_mut() {
+            let keep: Vec<bool> = im
+                .instances
+                .iter()
+                .map(|g| kept.contains(&(s.id, im_id, g.obj_id)))
+                .collect();
+            let mut k = keep.iter();
+            im.instances.retain(|_| *k.next().unwrap_or(&false));
+            if let Some(info) = &mut im.info {
+                let mut k = keep.iter();
+                info.retain(|_| *k.next().unwrap_or(&false));
+            }
+        }
+        s.images.retain(|_, im| !im.instances.is_empty());
+    }
+    d
+}

@@ -1,0 +1,440 @@
+//! The inference pipeline (paper Sec. 3.1 and 3.4): an image goes through the network, the
+//! foreground pixels' vectors vote for the 9 keypoints (RANSAC), and EPnP with refinement
+//! turns the keypoints into a pose. Optionally the voting covariances weight the refinement,
+//! as PVNet's uncertainty-driven PnP does.
+
+use anyhow::{bail, Context, Result};
+use dpvl_geometry::pnp::solve_pnp;
+use dpvl_geometry::voting::{vote_keypoints, VectorField, VoteConfig, VotedKeypoint};
+use dpvl_geometry::{Camera, Pose};
+use dpvl_net::checkpoint::{self, Meta};
+use dpvl_net::train::Model;
+use image::RgbImage;
+use nalgebra::{Matrix2, Point2, Vector3};
+use serde::Serialize;
+use std::path::Path;
+use std::time::Instant;
+use tch::{Device, Kind, Tensor};
+
+/// How the keypoints become a pose.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum, Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum PnpMode {
+    /// EPnP, then Levenberg-Marquardt on the plain reprojection error.
+    Plain,
+    /// EPnP, then Levenberg-Marquardt with each keypoint's inverse voting covariance as its
+    /// weight (PVNet's uncertainty-driven PnP).
+    Uncertainty,
+}
+
+#[derive(Clone, Debug)]
+pub struct PredictOptions {
+    pub pnp: PnpMode,
+    pub vote: VoteConfig,
+    /// Fewer predicted foreground pixels than this: "not found".
+    pub min_foreground: usize,
+    /// Keep only the connected foreground regions of at least this share of the largest one:
+    /// stray detections elsewhere in the image would otherwise join the vote. 0 keeps all.
+    pub min_component_share: f64,
+}
+
+impl Default for PredictOptions {
+    fn default() -> Self {
+        PredictOptions {
+            pnp: PnpMode::Plain,
+            vote: VoteConfig::default(),
+            min_foreground: 30,
+            min_component_share: 0.0,
+        }
+    }
+}
+
+/// Milliseconds spent in each stage.
+#[derive(Clone, Copy, Debug, Default, Serialize)]
+pub struct Timings {
+    pub network_ms: f64,
+    pub voting_ms: f64,
+    pub pnp_ms: f64,
+}
+
+/// A found object.
+#[derive(Clone, Debug)]
+pub struct Estimate {
+    pub pose: Pose,
+    pub keypoints: Vec<VotedKeypoint>,
+    /// The mean inlier ratio of the 9 keypoints' votes, in [0, 1].
+    pub score: f64,
+}
+
+/// What one image gave: a pose, or the reason there is none.
+#[derive(Clone, Debug)]
+pub struct Prediction {
+    pub estimate: std::result::Result<Estimate, String>,
+    /// The predicted object mask after filtering, `height * width` row-major.
+    pub mask: Vec<bool>,
+    pub foreground_pixels: usize,
+    pub timings: Timings,
+}
+
+/// A trained network with the object it knows, ready to predict.
+pub struct Predictor {
+    model: Model,
+    pub meta: Meta,
+    pub keypoints_3d: Vec<Vector3<f64>>,
+}
+
+impl Predictor {
+    pub fn load(path: &Path, device: Device) -> Result<Predictor> {
+        let (meta, tensors) = checkpoint::load(path)?;
+        if meta.keypoints_3d.len() != 9 {
+            bail!(
+                "{}: {} keypoints stored, expected 9",
+                path.display(),
+                meta.keypoints_3d.len()
+            );
+        }
+        let mut model = Model::new(device, 0);
+        model.load_weights(&tensors, path)?;
+        let keypoints_3d = meta
+            .keypoints_3d
+            .iter()
+            .map(|k| Vector3::new(k[0], k[1], k[2]))
+            .collect();
+        Ok(Predictor {
+            model,
+            meta,
+            keypoints_3d,
+        })
+    }
+
+    /// The camera the network was trained with.
+    pub fn training_camera(&self) -> Result<Camera> {
+        let (w, h) = self.meta.image_size;
+        Camera::from_k(&self.meta.camera_k, w, h).map_err(anyhow::Error::msg)
+    }
+
+    /// The 8 corners of the model's box (mm, model frame); the keypoints' box for checkpoints
+    /// that do not store it.
+    pub fn box_corners(&self) -> [Vector3<f64>; 8] {
+        let [lo, hi] = self.meta.model_box.unwrap_or_else(|| {
+            let mut b = [[f64::MAX; 3], [f64::MIN; 3]];
+            for k in &self.meta.keypoints_3d {
+                for a in 0..3 {
+                    b[0][a] = b[0][a].min(k[a]);
+                    b[1][a] = b[1][a].max(k[a]);
+                }
+            }
+            b
+        });
+        box_corners(lo, hi)
+    }
+
+    /// The network's output on `image`: the argmax mask and the `18 x H x W` vector field.
+    /// Sides that are not multiples of 8 are padded (the network's stride) and cropped back.
+    pub fn network(&self, image: &RgbImage) -> Result<(Vec<bool>, Vec<f32>)> {
+        let (w, h) = image.dimensions();
+        let (pw, ph) = (w.div_ceil(8) * 8, h.div_ceil(8) * 8);
+        let raw = image.as_raw();
+        let mut planar = vec![0f32; 3 * (pw * ph) as usize];
+        for c in 0..3 {
+            for y in 0..h {
+                for x in 0..w {
+                    planar[(c as u32 * pw * ph + y * pw + x) as usize] =
+                        raw[(3 * (y * w + x) + c as u32) as usize] as f32 / 255.0;
+                }
+            }
+        }
+        let device = self.model.vs.device();
+        let x = Tensor::from_slice(&planar)
+            .view([1, 3, ph as i64, pw as i64])
+            .to_device(device);
+        let out = tch::no_grad(|| self.model.net.forward_t(&x, false))?;
+        let crop = |t: &Tensor| t.narrow(2, 0, h as i64).narrow(3, 0, w as i64);
+        let seg = crop(&out.segmentation).argmax(1, false).flatten(0, -1);
+        let vectors = crop(&out.vectors).contiguous().flatten(0, -1);
+        let mask: Vec<i64> = Vec::try_from(seg.to_device(Device::Cpu))?;
+        let field: Vec<f32> = Vec::try_from(vectors.to_kind(Kind::Float).to_device(Device::Cpu))?;
+        Ok((mask.iter().map(|&m| m == 1).collect(), field))
+    }
+
+    /// The whole pipeline on one image taken with `camera`.
+    pub fn predict(
+        &self,
+        image: &RgbImage,
+        camera: &Camera,
+        opts: &PredictOptions,
+    ) -> Result<Prediction> {
+        let (w, h) = image.dimensions();
+        if (w, h) != (camera.width, camera.height) {
+            bail!(
+                "the image is {w}x{h} but the camera is for {}x{} images; pass the camera of this image with --camera",
+                camera.width,
+                camera.height
+            );
+        }
+        let mut timings = Timings::default();
+        let t0 = Instant::now();
+        let (mask, field) = self.network(image)?;
+        timings.network_ms = ms(t0);
+
+        let t1 = Instant::now();
+        let mask = keep_large_components(&mask, w as usize, h as usize, opts.min_component_share);
+        let foreground_pixels = mask.iter().filter(|&&m| m).count();
+        let mut prediction = Prediction {
+            estimate: Err(String::new()),
+            mask,
+            foreground_pixels,
+            timings,
+        };
+        if foreground_pixels < opts.min_foreground.max(2) {
+            prediction.estimate = Err(format!(
+                "object not found: {foreground_pixels} foreground pixels (at least {} needed)",
+                opts.min_foreground
+            ));
+            prediction.timings.voting_ms = ms(t1);
+            return Ok(prediction);
+        }
+        let field = VectorField::from_dense(&prediction.mask, &field, w as usize, h as usize, 9)
+            .map_err(anyhow::Error::msg)?;
+        let voted = vote_keypoints(&field, &opts.vote);
+        prediction.timings.voting_ms = ms(t1);
+        let Some(keypoints) = voted.into_iter().collect::<Option<Vec<VotedKeypoint>>>() else {
+            prediction.estimate =
+                Err("object not found: the vectors do not agree on every keypoint".into());
+            return Ok(prediction);
+        };
+
+        let t2 = Instant::now();
+        let points_2d: Vec<Point2<f64>> = keypoints.iter().map(|k| k.location).collect();
+        let weights: Option<Vec<Matrix2<f64>>> = match opts.pnp {
+            PnpMode::Plain => None,
+            PnpMode::Uncertainty => Some(keypoints.iter().map(information_matrix).collect()),
+        };
+        let pose = solve_pnp(&self.keypoints_3d, &points_2d, camera, weights.as_deref());
+        prediction.timings.pnp_ms = ms(t2);
+        prediction.estimate = match pose {
+            Ok(pose) if pose.is_finite() && pose.t.z > 0.0 => Ok(Estimate {
+                pose,
+                score: keypoints.iter().map(|k| k.inlier_ratio).sum::<f64>() / 9.0,
+                keypoints,
+            }),
+            Ok(_) => Err("object not found: PnP put the object behind the camera".into()),
+            Err(e) => Err(format!("object not found: PnP failed ({e})")),
+        };
+        Ok(prediction)
+    }
+}
+
+fn ms(t: Instant) -> f64 {
+    t.elapsed().as_secs_f64() * 1e3
+}
+
+/// The PnP weight of a keypoint: the inverse of its voting covariance, floored at a quarter
+/// pixel squared so that a keypoint whose hypotheses all coincide does not take all weight.
+fn information_matrix(k: &VotedKeypoint) -> Matrix2<f64> {
+    let floored = k.covariance + Matrix2::identity() * 0.25;
+    floored.try_inverse().unwrap_or_else(Matrix2::identity)
+}
+
+pub fn box_corners(lo: [f64; 3], hi: [f64; 3]) -> [Vector3<f64>; 8] {
+    std::array::from_fn(|i| {
+        Vector3::new(
+            if i & 1 == 0 { lo[0] } else { hi[0] },
+            if i & 2 == 0 { lo[1] } else { hi[1] },
+            if i & 4 == 0 { lo[2] } else { hi[2] },
+        )
+    })
+}
+
+/// Keeps the 4-connected regions of `mask` with at least `min_share` of the largest one's
+/// pixels.
+pub fn keep_large_components(mask: &[bool], w: usize, h: usize, min_share: f64) -> Vec<bool> {
+    if min_share <= 0.0 {
+        return mask.to_vec();
+    }
+    let mut label = vec![0u32; mask.len()];
+    let mut sizes = vec![0usize];
+    let mut stack = Vec::new();
+    for start in 0..mask.len() {
+        if !mask[start] || label[start] != 0 {
+            continue;
+        }
+        let id = sizes.len() as u32;
+        let mut n = 0;
+        label[start] = id;
+        stack.push(start);
+        while let Some(p) = stack.pop() {
+            n += 1;
+            let (x, y) = (p % w, p / w);
+            let mut visit = |q: usize| {
+                if mask[q] && label[q] == 0 {
+                    label[q] = id;
+                    stack.push(q);
+                }
+            };
+            if x > 0 {
+                visit(p - 1);
+            }
+            if x + 1 < w {
+                visit(p + 1);
+            }
+            if y > 0 {
+                visit(p - w);
+            }
+            if y + 1 < h {
+                visit(p + w);
+            }
+        }
+        sizes.push(n);
+    }
+    let largest = sizes.iter().copied().max().unwrap_or(0) as f64;
+    label
+        .iter()
+        .map(|&l| l != 0 && sizes[l as usize] as f64 >= min_share * largest)
+        .collect()
+}
+
+/// Reads a camera: BOP's `{"cam_K": [9 values]}` (a `scene_camera.json` entry) or
+/// `{"fx", "fy", "cx", "cy"}`, with optional `"width"` and `"height"` (default: the image's).
+pub fn read_camera(path: &Path, image_size: (u32, u32)) -> Result<Camera> {
+    let text = std::fs::read_to_string(path)
+        .with_context(|| format!("cannot read the camera file {}", path.display()))?;
+    let v: serde_json::Value = serde_json::from_str(&text)
+        .with_context(|| format!("{}: not valid JSON", path.display()))?;
+    let num = |key: &str| v.get(key).and_then(|x| x.as_f64());
+    let size = |key: &str, default: u32| -> Result<u32> {
+        match v.get(key) {
+            None => Ok(default),
+            Some(x) => x
+                .as_u64()
+                .and_then(|n| u32::try_from(n).ok())
+                .filter(|&n| n > 0)
+                .with_context(|| {
+                    format!("{}: \"{key}\" must be a positive integer", path.display())
+                }),
+        }
+    };
+    let (w, h) = (size("width", image_size.0)?, size("height", image_size.1)?);
+    let k: [f64; 9] = if let Some(k) = v.get("cam_K") {
+        let k: Vec<f64> = serde_json::from_value(k.clone())
+            .with_context(|| format!("{}: cam_K must be 9 numbers", path.display()))?;
+        k.try_into()
+            .map_err(|_| anyhow::anyhow!("{}: cam_K must be 9 numbers", path.display()))?
+    } else {
+        match (num("fx"), num("fy"), num("cx"), num("cy")) {
+            (Some(fx), Some(fy), Some(cx), Some(cy)) => [fx, 0.0, cx, 0.0, fy, cy, 0.0, 0.0, 1.0],
+            _ => bail!(
+                "{}: expected \"cam_K\" (9 numbers) or \"fx\", \"fy\", \"cx\", \"cy\"",
+                path.display()
+            ),
+        }
+    };
+    Camera::from_k(&k, w, h).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))
+}
+
+/// A pose file: `{"cam_R_m2c": [9], "cam_t_m2c": [3]}` (BOP's `scene_gt.json` entry; mm).
+pub fn read_pose(path: &Path) -> Result<Pose> {
+    #[derive(serde::Deserialize)]
+    struct PoseFile {
+        cam_r_m2c: [f64; 9],
+        cam_t_m2c: [f64; 3],
+    }
+    let text = std::fs::read_to_string(path)
+        .with_context(|| format!("cannot read the pose file {}", path.display()))?;
+    let text = text.replace("cam_R_m2c", "cam_r_m2c");
+    let p: PoseFile = serde_json::from_str(&text).with_context(|| {
+        format!(
+            "{}: expected {{\"cam_R_m2c\": [9 numbers], \"cam_t_m2c\": [3 numbers]}}",
+            path.display()
+        )
+    })?;
+    let pose = Pose::from_bop(&p.cam_r_m2c, &p.cam_t_m2c);
+    if !pose.is_finite() {
+        bail!("{}: the pose is not finite", path.display());
+    }
+    Ok(pose)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn small_components_are_dropped() {
+        // A 5x4 grid: a 6-pixel region, a 2-pixel one, and a lone pixel.
+        let m: Vec<bool> = [
+            "11100", //
+            "11100", //
+            "00001", //
+            "01100",
+        ]
+        .concat()
+        .chars()
+        .map(|c| c == '1')
+        .collect();
+        let kept = keep_large_components(&m, 5, 4, 0.3);
+        assert_eq!(kept.iter().filter(|&&k| k).count(), 8);
+        assert!(!kept[14] && kept[16] && kept[17]);
+        assert_eq!(
+            keep_large_components(&m, 5, 4, 0.5)
+                .iter()
+                .filter(|&&k| k)
+                .count(),
+            6
+        );
+        assert_eq!(keep_large_components(&m, 5, 4, 0.0), m);
+    }
+
+    #[test]
+    fn information_matrices_invert_the_floored_covariance() {
+        let k = VotedKeypoint {
+            location: Point2::new(1.0, 2.0),
+            inlier_ratio: 0.5,
+            covariance: Matrix2::new(4.0, 1.0, 1.0, 2.0),
+            hypotheses: 10,
+        };
+        let i = information_matrix(&k);
+        let back = (k.covariance + Matrix2::identity() * 0.25) * i;
+        assert!((back - Matrix2::identity()).norm() < 1e-12);
+        let degenerate = VotedKeypoint {
+            covariance: Matrix2::zeros(),
+            ..k
+        };
+        assert!((information_matrix(&degenerate) - Matrix2::identity() * 4.0).norm() < 1e-12);
+    }
+
+    #[test]
+    fn camera_files_are_read_or_refused_clearly() {
+        let dir = std::env::temp_dir().join(format!("dpvl-cam-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let write = |name: &str, text: &str| {
+            let p = dir.join(name);
+            std::fs::write(&p, text).unwrap();
+            p
+        };
+        let bop = write(
+            "bop.json",
+            r#"{"cam_K": [572.4, 0, 325.3, 0, 573.6, 242.0, 0, 0, 1], "depth_scale": 0.1}"#,
+        );
+        let c = read_camera(&bop, (640, 480)).unwrap();
+        assert_eq!((c.fx, c.cy, c.width, c.height), (572.4, 242.0, 640, 480));
+        let simple = write(
+            "simple.json",
+            r#"{"fx": 500, "fy": 501, "cx": 160, "cy": 120, "width": 320, "height": 240}"#,
+        );
+        let c = read_camera(&simple, (640, 480)).unwrap();
+        assert_eq!((c.fy, c.width), (501.0, 320));
+        for (name, text, says) in [
+            ("short.json", r#"{"cam_K": [1, 2, 3]}"#, "9 numbers"),
+            ("none.json", r#"{"f": 3}"#, "expected"),
+            ("bad.json", "{", "not valid JSON"),
+            ("nan.json", r#"{"fx": 0, "fy": 1, "cx": 1, "cy": 1}"#, ""),
+        ] {
+            let e = read_camera(&write(name, text), (640, 480)).unwrap_err();
+            assert!(format!("{e:#}").contains(says), "{name}: {e:#}");
+        }
+        let e = read_camera(&dir.join("missing.json"), (640, 480)).unwrap_err();
+        assert!(format!("{e:#}").contains("cannot read the camera file"));
+        std::fs::remove_dir_all(&dir).ok();
+    }
+}

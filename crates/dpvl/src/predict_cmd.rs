@@ -1,0 +1,310 @@
+//! `dpvl predict`: one image (pose JSON on stdout and an overlay PNG), or a folder of images
+//! (one JSON per image, a summary, a progress bar).
+
+use crate::overlay::{self, Overlay};
+use crate::predict::{read_camera, read_pose, PredictOptions, Prediction, Predictor};
+use anyhow::{bail, Context, Result};
+use dpvl_data::bop::read_rgb;
+use dpvl_geometry::{Camera, Pose};
+use indicatif::{ProgressBar, ProgressStyle};
+use nalgebra::Point2;
+use serde::Serialize;
+use std::path::{Path, PathBuf};
+
+#[derive(Serialize)]
+pub struct KeypointJson {
+    pub x: f64,
+    pub y: f64,
+    pub inlier_ratio: f64,
+}
+
+#[derive(Serialize)]
+pub struct GtErrorsJson {
+    pub rotation_deg: f64,
+    pub translation_mm: f64,
+    /// Mean distance between the 9 keypoints projected with the estimate and with the GT.
+    pub keypoint_projection_px: f64,
+}
+
+/// What `predict` prints for one image.
+#[derive(Serialize)]
+pub struct PredictionJson {
+    pub image: String,
+    pub obj_id: u32,
+    pub found: bool,
+    /// Why there is no pose, when `found` is false.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub reason: Option<String>,
+    #[serde(rename = "R", skip_serializing_if = "Option::is_none")]
+    pub r: Option<[f64; 9]>,
+    /// mm, camera frame (BOP's cam_t_m2c).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub t: Option<[f64; 3]>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub score: Option<f64>,
+    pub keypoints: Vec<KeypointJson>,
+    pub foreground_pixels: usize,
+    pub timings_ms: crate::predict::Timings,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub gt_errors: Option<GtErrorsJson>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub overlay: Option<String>,
+}
+
+pub fn to_json(
+    predictor: &Predictor,
+    image: &Path,
+    p: &Prediction,
+    camera: &Camera,
+    gt: Option<&Pose>,
+) -> PredictionJson {
+    let est = p.estimate.as_ref().ok();
+    let (r, t) = est.map(|e| e.pose.to_bop()).unzip();
+    let gt_errors = est.zip(gt).map(|(e, g)| {
+        let proj = |pose: &Pose| -> Vec<Option<Point2<f64>>> {
+            predictor
+                .keypoints_3d
+                .iter()
+                .map(|k| camera.project(&pose.transform(k)))
+                .collect()
+        };
+        let (a, b) = (proj(&e.pose), proj(g));
+        let d: Vec<f64> = a
+            .iter()
+            .zip(&b)
+            .map(|(x, y)| match (x, y) {
+                (Some(x), Some(y)) => (x - y).norm(),
+                _ => f64::INFINITY,
+            })
+            .collect();
+        GtErrorsJson {
+            rotation_deg: e.pose.rotation_error_deg(g),
+            translation_mm: e.pose.translation_error(g),
+            keypoint_projection_px: d.iter().sum::<f64>() / d.len() as f64,
+        }
+    });
+    PredictionJson {
+        image: image.display().to_string(),
+        obj_id: predictor.meta.obj_id,
+        found: est.is_some(),
+        reason: p.estimate.as_ref().err().cloned(),
+        r,
+        t,
+        score: est.map(|e| e.score),
+        keypoints: est
+            .map(|e| {
+                e.keypoints
+                    .iter()
+                    .map(|k| KeypointJson {
+                        x: k.location.x,
+                        y: k.location.y,
+                        inlier_ratio: k.inlier_ratio,
+                    })
+                    .collect()
+            })
+            .unwrap_or_default(),
+        foreground_pixels: p.foreground_pixels,
+        timings_ms: p.timings,
+        gt_errors,
+        overlay: None,
+    }
+}
+
+/// Writes the paper-style overlay of one prediction.
+pub fn write_overlay(
+    predictor: &Predictor,
+    image: &image::RgbImage,
+    camera: &Camera,
+    p: &Prediction,
+    gt: Option<&Pose>,
+    path: &Path,
+) -> Result<()> {
+    let est = p.estimate.as_ref().ok();
+    let kps: Vec<Point2<f64>> = est
+        .map(|e| e.keypoints.iter().map(|k| k.location).collect())
+        .unwrap_or_default();
+    let corners = predictor.box_corners();
+    let out = overlay::draw(
+        image,
+        camera,
+        &Overlay {
+            mask: Some(&p.mask),
+            predicted: est.map(|e| &e.pose),
+            ground_truth: gt,
+            keypoints: &kps,
+            corners: &corners,
+        },
+    );
+    if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+    }
+    out.save(path)
+        .with_context(|| format!("cannot write {}", path.display()))
+}
+
+/// The camera of an image: `--camera`, or the training camera when the sizes agree.
+fn camera_for(predictor: &Predictor, camera: Option<&Path>, size: (u32, u32)) -> Result<Camera> {
+    match camera {
+        Some(c) => read_camera(c, size),
+        None => {
+            let cam = predictor.training_camera()?;
+            if (cam.width, cam.height) != size {
+                bail!(
+                    "the image is {}x{}, but the checkpoint's camera is for {}x{} images; pass this image's camera with --camera K.json",
+                    size.0,
+                    size.1,
+                    cam.width,
+                    cam.height
+                );
+            }
+            Ok(cam)
+        }
+    }
+}
+
+pub struct PredictArgs {
+    pub checkpoint: PathBuf,
+    pub image: Option<PathBuf>,
+    pub images: Option<PathBuf>,
+    pub camera: Option<PathBuf>,
+    pub gt: Option<PathBuf>,
+    pub out: Option<PathBuf>,
+    pub device: String,
+    pub options: PredictOptions,
+}
+
+pub fn run(a: PredictArgs) -> Result<()> {
+    let device = crate::train_cmd::parse_device(&a.device)?;
+    match (&a.image, &a.images) {
+        (Some(image), None) => {
+            let predictor = Predictor::load(&a.checkpoint, device)?;
+            let gt = a.gt.as_deref().map(read_pose).transpose()?;
+            let img = read_rgb(image)?;
+            let camera = camera_for(&predictor, a.camera.as_deref(), img.dimensions())?;
+            let p = predictor.predict(&img, &camera, &a.options)?;
+            let overlay_path = a.out.clone().unwrap_or_else(|| {
+                let stem = image.file_stem().unwrap_or_default().to_string_lossy();
+                image.with_file_name(format!("{stem}_dpvl.png"))
+            });
+            write_overlay(&predictor, &img, &camera, &p, gt.as_ref(), &overlay_path)?;
+            let mut j = to_json(&predictor, image, &p, &camera, gt.as_ref());
+            j.overlay = Some(overlay_path.display().to_string());
+            println!("{}", serde_json::to_string_pretty(&j)?);
+            Ok(())
+        }
+        (None, Some(dir)) => {
+            if a.gt.is_some() {
+                bail!("--gt is for one --image");
+            }
+            predict_folder(&a, dir, device)
+        }
+        _ => bail!("give either --image I.png or --images DIR"),
+    }
+}
+
+#[derive(Serialize)]
+struct FolderSummary {
+    images: usize,
+    found: usize,
+    not_found: usize,
+    failed: Vec<(String, String)>,
+    mean_timings_ms: crate::predict::Timings,
+}
+
+fn predict_folder(a: &PredictArgs, dir: &Path, device: tch::Device) -> Result<()> {
+    let mut files: Vec<PathBuf> = std::fs::read_dir(dir)
+        .with_context(|| format!("cannot read the folder {}", dir.display()))?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| {
+            p.extension()
+                .and_then(|e| e.to_str())
+                .is_some_and(|e| ["png", "jpg", "jpeg"].contains(&e.to_ascii_lowercase().as_str()))
+        })
+        .collect();
+    files.sort();
+    if files.is_empty() {
+        bail!("{}: no .png or .jpg images", dir.display());
+    }
+    let out = a
+        .out
+        .clone()
+        .unwrap_or_else(|| dir.join("dpvl_predictions"));
+    std::fs::create_dir_all(&out).with_context(|| format!("cannot create {}", out.display()))?;
+    let predictor = Predictor::load(&a.checkpoint, device)?;
+    let pb = ProgressBar::new(files.len() as u64);
+    pb.set_style(
+        ProgressStyle::with_template(
+            "predict {bar:30} {pos}/{len} {msg} [{elapsed_precise} < {eta_precise}]",
+        )
+        .expect("valid template"),
+    );
+    let mut summary = FolderSummary {
+        images: files.len(),
+        found: 0,
+        not_found: 0,
+        failed: vec![],
+        mean_timings_ms: Default::default(),
+    };
+    let mut timed = 0usize;
+    for f in &files {
+        let stem = f
+            .file_stem()
+            .unwrap_or_default()
+            .to_string_lossy()
+            .to_string();
+        // One bad file is reported in the summary; the others still run.
+        let one = || -> Result<PredictionJson> {
+            let img = read_rgb(f)?;
+            let camera = camera_for(&predictor, a.camera.as_deref(), img.dimensions())?;
+            let p = predictor.predict(&img, &camera, &a.options)?;
+            let overlay_path = out.join(format!("{stem}_overlay.png"));
+            write_overlay(&predictor, &img, &camera, &p, None, &overlay_path)?;
+            let mut j = to_json(&predictor, f, &p, &camera, None);
+            j.overlay = Some(overlay_path.display().to_string());
+            Ok(j)
+        };
+        match one() {
+            Ok(j) => {
+                if j.found {
+                    summary.found += 1;
+                } else {
+                    summary.not_found += 1;
+                }
+                let t = &mut summary.mean_timings_ms;
+                t.network_ms += j.timings_ms.network_ms;
+                t.voting_ms += j.timings_ms.voting_ms;
+                t.pnp_ms += j.timings_ms.pnp_ms;
+                timed += 1;
+                dpvl_data::bop::write_json(&out.join(format!("{stem}.json")), &j)?;
+            }
+            Err(e) => summary
+                .failed
+                .push((f.display().to_string(), format!("{e:#}"))),
+        }
+        pb.set_message(format!("{} found", summary.found));
+        pb.inc(1);
+    }
+    pb.finish_and_clear();
+    if timed > 0 {
+        let t = &mut summary.mean_timings_ms;
+        t.network_ms /= timed as f64;
+        t.voting_ms /= timed as f64;
+        t.pnp_ms /= timed as f64;
+    }
+    dpvl_data::bop::write_json(&out.join("summary.json"), &summary)?;
+    println!(
+        "{} images: {} found, {} not found, {} failed; mean network {:.0} ms, voting {:.1} ms, PnP {:.2} ms; JSON and overlays in {}",
+        summary.images,
+        summary.found,
+        summary.not_found,
+        summary.failed.len(),
+        summary.mean_timings_ms.network_ms,
+        summary.mean_timings_ms.voting_ms,
+        summary.mean_timings_ms.pnp_ms,
+        out.display()
+    );
+    for (f, e) in &summary.failed {
+        eprintln!("{f}: {e}");
+    }
+    Ok(())
+}
