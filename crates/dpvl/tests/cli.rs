@@ -136,15 +136,3 @@ fn eval_rejects_bad_files() {
     }
     std::fs::remove_dir_all(&d).unwrap();
 }
-
-#[test]
-fn demo_runs_on_the_embedded_object() {
-    let out = dpvl(&["demo"], "");
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let s = String::from_utf8_lossy(&out.stdout);
-    assert!(s.contains("2D projection"), "{s}");
-}

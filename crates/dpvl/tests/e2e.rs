@@ -1,0 +1,313 @@
+//! The whole pipeline as a user runs it, on a tiny model trained here in seconds: `predict`
+//! gives a pose or an explicit "not found" (never a panic or a made-up pose), batch predict
+//! writes one JSON per image, `eval --checkpoint` agrees with `eval --results` on the CSV it
+//! wrote, bad inputs are refused clearly, and `demo` runs end to end.
+
+mod common;
+use common::{dpvl, fails_cleanly, ok, tmp, APE};
+use serde_json::Value;
+use std::path::{Path, PathBuf};
+use std::sync::OnceLock;
+
+/// A training set, a held-out set of 3 images, and a checkpoint after 3 steps.
+struct Fixture {
+    test: PathBuf,
+    checkpoint: PathBuf,
+    dir: PathBuf,
+}
+
+fn fixture() -> &'static Fixture {
+    static F: OnceLock<Fixture> = OnceLock::new();
+    F.get_or_init(|| {
+        let dir = tmp("pipeline");
+        let (train, test, run) = (dir.join("train"), dir.join("test"), dir.join("run"));
+        for (out, count, seed) in [(&train, "6", "1"), (&test, "3", "2")] {
+            ok(&dpvl(&[
+                "synth",
+                "--model",
+                APE,
+                "--out",
+                s(out),
+                "--count",
+                count,
+                "--seed",
+                seed,
+            ]));
+        }
+        ok(&dpvl(&[
+            "train",
+            "--data",
+            s(&train),
+            "--object",
+            "1",
+            "--out",
+            s(&run),
+            "--size",
+            "64x64",
+            "--batch",
+            "2",
+            "--max-steps",
+            "3",
+        ]));
+        Fixture {
+            test: test.join("train/000000"),
+            checkpoint: run.join("checkpoint.safetensors"),
+            dir,
+        }
+    })
+}
+
+fn s(p: &Path) -> &str {
+    p.to_str().unwrap()
+}
+
+fn json(stdout: &str) -> Value {
+    serde_json::from_str(stdout).unwrap_or_else(|e| panic!("{e}: {stdout}"))
+}
+
+/// A found pose is a rotation and a translation in front of the camera; a missing one has a
+/// reason and no pose at all.
+fn check_prediction(j: &Value) {
+    assert_eq!(j["obj_id"], 1);
+    if j["found"].as_bool().unwrap() {
+        let r: Vec<f64> = serde_json::from_value(j["R"].clone()).unwrap();
+        let t: Vec<f64> = serde_json::from_value(j["t"].clone()).unwrap();
+        let m = nalgebra::Matrix3::from_row_slice(&r);
+        assert!((m.transpose() * m - nalgebra::Matrix3::identity()).norm() < 1e-6);
+        assert!((m.determinant() - 1.0).abs() < 1e-6);
+        assert!(t[2] > 0.0 && t.iter().all(|v| v.is_finite()));
+        assert_eq!(j["keypoints"].as_array().unwrap().len(), 9);
+        let score = j["score"].as_f64().unwrap();
+        assert!((0.0..=1.0).contains(&score));
+    } else {
+        assert!(j["reason"].as_str().unwrap().contains("not found"), "{j}");
+        assert!(j.get("R").is_none() && j.get("t").is_none(), "{j}");
+    }
+    for k in ["network_ms", "voting_ms", "pnp_ms"] {
+        assert!(j["timings_ms"][k].as_f64().unwrap() >= 0.0);
+    }
+}
+
+#[test]
+fn predict_gives_a_pose_or_not_found_and_an_overlay() {
+    let f = fixture();
+    let image = f.test.join("rgb/000000.png");
+    let gt = f.dir.join("gt.json");
+    let scene: Value =
+        serde_json::from_str(&std::fs::read_to_string(f.test.join("scene_gt.json")).unwrap())
+            .unwrap();
+    std::fs::write(&gt, scene["0"][0].to_string()).unwrap();
+    let overlay = f.dir.join("overlay.png");
+    for pnp in ["plain", "uncertainty"] {
+        let out = ok(&dpvl(&[
+            "predict",
+            "--checkpoint",
+            s(&f.checkpoint),
+            "--image",
+            s(&image),
+            "--gt",
+            s(&gt),
+            "--out",
+            s(&overlay),
+            "--pnp",
+            pnp,
+        ]));
+        let j = json(&out);
+        check_prediction(&j);
+        if j["found"].as_bool().unwrap() {
+            assert!(j["gt_errors"]["rotation_deg"].as_f64().unwrap() >= 0.0);
+        }
+        let img = image::open(&overlay).unwrap();
+        assert_eq!((img.width(), img.height()), (640, 480));
+    }
+    // Too few object pixels: "not found", exit 0, and no pose.
+    let out = ok(&dpvl(&[
+        "predict",
+        "--checkpoint",
+        s(&f.checkpoint),
+        "--image",
+        s(&image),
+        "--out",
+        s(&overlay),
+        "--min-foreground",
+        "100000000",
+    ]));
+    let j = json(&out);
+    assert_eq!(j["found"], false);
+    check_prediction(&j);
+}
+
+#[test]
+fn batch_predict_writes_one_json_per_image_and_a_summary() {
+    let f = fixture();
+    let out = f.dir.join("batch");
+    let images = f.dir.join("batch_in");
+    std::fs::create_dir_all(&images).unwrap();
+    for i in 0..2 {
+        let name = format!("{i:06}.png");
+        std::fs::copy(f.test.join("rgb").join(&name), images.join(&name)).unwrap();
+    }
+    // One unreadable file does not stop the others.
+    std::fs::write(images.join("broken.png"), b"not a png").unwrap();
+    let stdout = ok(&dpvl(&[
+        "predict",
+        "--checkpoint",
+        s(&f.checkpoint),
+        "--images",
+        s(&images),
+        "--out",
+        s(&out),
+    ]));
+    assert!(stdout.contains("3 images"), "{stdout}");
+    for i in 0..2 {
+        let j: Value = serde_json::from_str(
+            &std::fs::read_to_string(out.join(format!("{i:06}.json"))).unwrap(),
+        )
+        .unwrap();
+        check_prediction(&j);
+        assert!(out.join(format!("{i:06}_overlay.png")).is_file());
+    }
+    let summary: Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
+    assert_eq!(summary["images"], 3);
+    assert_eq!(
+        summary["found"].as_u64().unwrap() + summary["not_found"].as_u64().unwrap(),
+        2
+    );
+    assert_eq!(summary["failed"].as_array().unwrap().len(), 1);
+}
+
+#[test]
+fn eval_with_a_checkpoint_agrees_with_eval_of_its_csv() {
+    let f = fixture();
+    let out = f.dir.join("eval");
+    let direct = json(&ok(&dpvl(&[
+        "eval",
+        "--checkpoint",
+        s(&f.checkpoint),
+        "--dataset",
+        s(&f.test),
+        "--out",
+        s(&out),
+        "--overlays",
+        "2",
+        "--json",
+    ])));
+    let csv = out.join("results.csv");
+    let again = json(&ok(&dpvl(&[
+        "eval",
+        "--results",
+        s(&csv),
+        "--dataset",
+        s(&f.test),
+        "--json",
+    ])));
+    assert_eq!(direct["report"]["objects"], again["objects"]);
+    assert_eq!(direct["report"]["instances"], again["instances"]);
+    assert_eq!(direct["images"], 3);
+    let estimates = direct["estimates"].as_u64().unwrap();
+    let csv_rows = std::fs::read_to_string(&csv).unwrap().lines().count() as u64 - 1;
+    assert_eq!(estimates, csv_rows);
+    assert_eq!(estimates + direct["not_found"].as_u64().unwrap(), 3);
+    assert!(out.join("table.txt").is_file() && out.join("report.json").is_file());
+    assert_eq!(std::fs::read_dir(out.join("overlays")).unwrap().count(), 2);
+}
+
+#[test]
+fn bad_inputs_are_refused_clearly() {
+    let f = fixture();
+    let image = f.test.join("rgb/000000.png");
+    let rgb = image::open(&image).unwrap().to_rgb8();
+    let small = f.dir.join("small.png");
+    image::imageops::crop_imm(&rgb, 0, 0, 320, 240)
+        .to_image()
+        .save(&small)
+        .unwrap();
+    let grey = f.dir.join("grey.png");
+    image::DynamicImage::ImageRgb8(rgb)
+        .to_luma8()
+        .save(&grey)
+        .unwrap();
+    let ck = s(&f.checkpoint);
+    let run = |extra: &[&str]| {
+        let mut a = vec!["predict", "--checkpoint", ck];
+        a.extend_from_slice(extra);
+        dpvl(&a)
+    };
+    fails_cleanly(&run(&["--image", s(&small)]), "camera is for 640x480");
+    fails_cleanly(&run(&["--image", s(&grey)]), "expected an 8-bit RGB image");
+    fails_cleanly(
+        &run(&["--image", s(&image), "--camera", "/no/such/camera.json"]),
+        "cannot read the camera file",
+    );
+    fails_cleanly(
+        &run(&["--image", "/no/such/image.png"]),
+        "cannot open image",
+    );
+    // A camera for another size than the image.
+    let cam = f.dir.join("cam.json");
+    std::fs::write(
+        &cam,
+        r#"{"fx": 572.4, "fy": 573.6, "cx": 325.3, "cy": 242.0, "width": 320, "height": 240}"#,
+    )
+    .unwrap();
+    fails_cleanly(
+        &run(&["--image", s(&image), "--camera", s(&cam)]),
+        "the image is 640x480",
+    );
+    // The small image with a camera of its size is fine.
+    let j = json(&ok(&run(&["--image", s(&small), "--camera", s(&cam)])));
+    check_prediction(&j);
+    // A corrupt checkpoint.
+    let bad = f.dir.join("bad.safetensors");
+    std::fs::write(&bad, b"garbage").unwrap();
+    fails_cleanly(
+        &dpvl(&["predict", "--checkpoint", s(&bad), "--image", s(&image)]),
+        "bad.safetensors",
+    );
+    fails_cleanly(&run(&[]), "either --image");
+}
+
+#[test]
+fn the_demo_runs_end_to_end_and_writes_its_report() {
+    let out = tmp("demo");
+    let stdout = ok(&dpvl(&[
+        "demo",
+        "--out",
+        s(&out),
+        "--minutes",
+        "3",
+        "--train-images",
+        "6",
+        "--test-images",
+        "2",
+        "--max-steps",
+        "2",
+    ]));
+    assert!(stdout.contains("held-out synthetic ADD(-S)"), "{stdout}");
+    let report = std::fs::read_to_string(out.join("report.md")).unwrap();
+    assert!(report.contains("| ape | 2 |"), "{report}");
+    assert!(report.contains("run/curves.png") && out.join("run/curves.png").is_file());
+    assert!(out.join("eval/results.csv").is_file());
+    // A rerun clears its own folder; a foreign folder is refused.
+    ok(&dpvl(&[
+        "demo",
+        "--out",
+        s(&out),
+        "--minutes",
+        "3",
+        "--train-images",
+        "2",
+        "--test-images",
+        "1",
+        "--max-steps",
+        "1",
+    ]));
+    let foreign = tmp("foreign");
+    std::fs::write(foreign.join("keep.txt"), "mine").unwrap();
+    fails_cleanly(
+        &dpvl(&["demo", "--out", s(&foreign), "--minutes", "3"]),
+        "was not made by `dpvl demo`",
+    );
+    assert!(foreign.join("keep.txt").is_file());
+}
