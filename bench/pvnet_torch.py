@@ -120,6 +120,42 @@ def time_torch(b, h, w, steps, warmup):
     return times[len(times) // 2] * 1e3, sum(p.numel() for p in net.parameters())
 
 
+def time_forward(h, w, runs, warmup):
+    torch.manual_seed(0)
+    net = PVNet().eval()
+    x = torch.rand(1, 3, h, w)
+    times = []
+    with torch.no_grad():
+        for i in range(warmup + runs):
+            t0 = time.perf_counter()
+            seg, ver = net(x)
+            seg.argmax(1)
+            if i >= warmup:
+                times.append(time.perf_counter() - t0)
+    times.sort()
+    return times[len(times) // 2] * 1e3
+
+
+def forward_main(args):
+    """Inference latency at 640x480: PyTorch's forward of the same network, and dpvl's three
+    stages (`BINARY bench predict`) in the same run."""
+    h, w = map(int, args.forward.split("x"))
+    torch_ms = time_forward(h, w, args.steps, args.warmup)
+    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, {args.forward}, median of {args.steps} after {args.warmup}")
+    print(f"PyTorch forward (eval, no_grad, + argmax): {torch_ms:.1f} ms")
+    if args.compare:
+        cmd = [args.compare, "bench", "predict", "--runs", str(args.steps), "--warmup", str(args.warmup), "--json"]
+        if args.checkpoint:
+            cmd += ["--checkpoint", args.checkpoint, "--image", args.image]
+        ours = json.loads(subprocess.run(cmd, check=True, capture_output=True, text=True).stdout)
+        print(f"dpvl ({'trained checkpoint' if ours['trained'] else 'random weights'}, {ours['width']}x{ours['height']}, "
+              f"{ours['foreground_pixels']} object pixels): network {ours['network_ms']:.1f} ms (ratio to PyTorch "
+              f"{ours['network_ms'] / torch_ms:.3f}), voting {ours['voting_ms']:.2f} ms, PnP {ours['pnp_ms']:.3f} ms, "
+              f"total {ours['total_ms']:.1f} ms")
+        print("PVNet's reported: network 27 ms + voting 14 ms + PnP 1.6 ms = 42.6 ms (GTX 1080 Ti, CUDA voting)")
+    return 0
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--batch", type=int, default=4)
@@ -127,7 +163,12 @@ def main():
     ap.add_argument("--steps", type=int, default=10)
     ap.add_argument("--warmup", type=int, default=3)
     ap.add_argument("--compare", metavar="BINARY")
+    ap.add_argument("--forward", metavar="HxW", help="time inference at this size instead of training")
+    ap.add_argument("--checkpoint", help="with --forward --compare: a dpvl checkpoint ...")
+    ap.add_argument("--image", help="... and an image, to time the real pipeline")
     args = ap.parse_args()
+    if args.forward:
+        return forward_main(args)
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, batch {args.batch}, median of {args.steps} steps after {args.warmup}")
     for size in args.sizes.split(","):
         h, w = map(int, size.split("x"))

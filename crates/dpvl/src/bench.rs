@@ -283,3 +283,114 @@ pub fn bench_train(
         threads: tch::get_num_threads(),
     })
 }
+
+#[derive(Debug, Serialize)]
+pub struct PredictBench {
+    pub width: u32,
+    pub height: u32,
+    pub runs: usize,
+    pub threads: i32,
+    /// Whether a trained checkpoint and a real image were used (otherwise: random weights on
+    /// a blank image, and the 3,000-pixel synthetic field for voting).
+    pub trained: bool,
+    pub foreground_pixels: usize,
+    /// Medians over the runs.
+    pub network_ms: f64,
+    pub voting_ms: f64,
+    pub pnp_ms: f64,
+    pub total_ms: f64,
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(f64::total_cmp);
+    v[v.len() / 2]
+}
+
+/// Latency of the three stages of `predict` at the image's size on the CPU: with a checkpoint
+/// and an image, the real pipeline; without, a fresh network at 640x480 and the synthetic
+/// voting field (what the stages cost, not what they find).
+pub fn bench_predict(
+    checkpoint: Option<&Path>,
+    image: Option<&Path>,
+    runs: usize,
+    warmup: usize,
+) -> Result<PredictBench> {
+    use crate::predict::{PredictOptions, Predictor};
+    let runs = runs.max(1);
+    let (mut net, mut vote, mut pnp) = (vec![], vec![], vec![]);
+    let (w, h, fg, trained);
+    match (checkpoint, image) {
+        (Some(c), Some(i)) => {
+            let p = Predictor::load(c, tch::Device::Cpu)?;
+            let img = dpvl_data::bop::read_rgb(i)?;
+            let cam = p.training_camera()?;
+            let cam = Camera {
+                width: img.width(),
+                height: img.height(),
+                ..cam
+            };
+            let opts = PredictOptions::default();
+            let mut last = 0;
+            for r in 0..warmup + runs {
+                let out = p.predict(&img, &cam, &opts)?;
+                last = out.foreground_pixels;
+                if r >= warmup {
+                    net.push(out.timings.network_ms);
+                    vote.push(out.timings.voting_ms);
+                    pnp.push(out.timings.pnp_ms);
+                }
+            }
+            (w, h, fg, trained) = (img.width(), img.height(), last, true);
+        }
+        (None, None) => {
+            use tch::{Device, Kind, Tensor};
+            let model = dpvl_net::train::Model::new(Device::Cpu, 0);
+            let x = Tensor::rand([1, 3, 480, 640], (Kind::Float, Device::Cpu));
+            let field = benchmark_field(3000, 9, 7);
+            let cfg = VoteConfig::default();
+            let cam = Camera::LINEMOD;
+            let kps = dpvl_geometry::object_keypoints(&crate::assets::ape_mesh().vertices_f64())
+                .map_err(anyhow::Error::msg)?;
+            let pose = Pose::from_axis_angle(
+                &Vector3::new(0.4, -0.3, 0.2),
+                Vector3::new(20.0, -10.0, 800.0),
+            );
+            let uv: Vec<_> = kps
+                .iter()
+                .map(|k| cam.project(&pose.transform(k)).expect("in front"))
+                .collect();
+            for r in 0..warmup + runs {
+                let t = Instant::now();
+                let out = tch::no_grad(|| model.net.forward_t(&x, false))?;
+                let _ = out.segmentation.argmax(1, false);
+                let n = t.elapsed().as_secs_f64() * 1e3;
+                let t = Instant::now();
+                std::hint::black_box(vote_keypoints(&field, &cfg));
+                let v = t.elapsed().as_secs_f64() * 1e3;
+                let t = Instant::now();
+                std::hint::black_box(solve_pnp(&kps, &uv, &cam, None)?);
+                let p = t.elapsed().as_secs_f64() * 1e3;
+                if r >= warmup {
+                    net.push(n);
+                    vote.push(v);
+                    pnp.push(p);
+                }
+            }
+            (w, h, fg, trained) = (640, 480, field.pixels.len(), false);
+        }
+        _ => anyhow::bail!("give both --checkpoint and --image, or neither"),
+    }
+    let (n, v, p) = (median(net), median(vote), median(pnp));
+    Ok(PredictBench {
+        width: w,
+        height: h,
+        runs,
+        threads: tch::get_num_threads(),
+        trained,
+        foreground_pixels: fg,
+        network_ms: n,
+        voting_ms: v,
+        pnp_ms: p,
+        total_ms: n + v + p,
+    })
+}

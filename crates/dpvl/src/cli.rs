@@ -282,6 +282,20 @@ pub enum BenchCommand {
         #[arg(long)]
         json: bool,
     },
+    /// Latency of predict's stages (network, voting, PnP) on the CPU; with --checkpoint and
+    /// --image on a real image, else with random weights at 640x480.
+    Predict {
+        #[arg(long, requires = "image")]
+        checkpoint: Option<PathBuf>,
+        #[arg(long, requires = "checkpoint")]
+        image: Option<PathBuf>,
+        #[arg(long, default_value_t = 10)]
+        runs: usize,
+        #[arg(long, default_value_t = 2)]
+        warmup: usize,
+        #[arg(long)]
+        json: bool,
+    },
     /// RANSAC voting, 9 keypoints, 3,000 foreground pixels.
     Voting {
         #[arg(long, default_value_t = 31)]
@@ -392,6 +406,34 @@ pub fn run(cli: Cli) -> Result<()> {
                     println!("{}", serde_json::to_string_pretty(&b)?);
                 } else {
                     println!("training step, batch {} at {}x{}: {:.0} ms (median of {steps}, {} threads)", b.batch, b.height, b.width, b.ms_per_step, b.threads);
+                }
+                Ok(())
+            }
+            BenchCommand::Predict {
+                checkpoint,
+                image,
+                runs,
+                warmup,
+                json,
+            } => {
+                let b =
+                    bench::bench_predict(checkpoint.as_deref(), image.as_deref(), runs, warmup)?;
+                if json {
+                    println!("{}", serde_json::to_string_pretty(&b)?);
+                } else {
+                    println!(
+                        "predict at {}x{} ({}, {} object pixels), median of {} on {} threads: network {:.1} ms, voting {:.2} ms, PnP {:.3} ms, total {:.1} ms",
+                        b.width,
+                        b.height,
+                        if b.trained { "trained checkpoint" } else { "random weights" },
+                        b.foreground_pixels,
+                        b.runs,
+                        b.threads,
+                        b.network_ms,
+                        b.voting_ms,
+                        b.pnp_ms,
+                        b.total_ms
+                    );
                 }
                 Ok(())
             }
