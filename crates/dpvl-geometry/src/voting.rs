@@ -105,6 +105,29 @@ impl VectorField {
         let n = self.pixels.len();
         &self.vectors[k * n..(k + 1) * n]
     }
+
+    /// The share of (pixel, keypoint) pairs whose vector points towards the true keypoint
+    /// rather than away from it (positive dot product with `keypoint - pixel`): the direction
+    /// that DPVL alone cannot see, since v and -v draw the same line (paper Sec. 3.4). `None`
+    /// when there is no pixel or the keypoint count differs.
+    pub fn consistency(&self, truth: &[Point2<f64>]) -> Option<f64> {
+        if truth.len() != self.keypoints || self.pixels.is_empty() {
+            return None;
+        }
+        let mut towards = 0usize;
+        for (k, t) in truth.iter().enumerate() {
+            towards += self
+                .pixels
+                .iter()
+                .zip(self.vectors_of(k))
+                .filter(|(p, v)| {
+                    let d = (t.x - p[0] as f64, t.y - p[1] as f64);
+                    v[0] as f64 * d.0 + v[1] as f64 * d.1 > 0.0
+                })
+                .count();
+        }
+        Some(towards as f64 / (self.pixels.len() * self.keypoints) as f64)
+    }
 }
 
 /// Votes every keypoint of `field`. `None` marks a keypoint that could not be found: too few
@@ -337,6 +360,27 @@ mod tests {
             vectors,
             keypoints: kps.len(),
         }
+    }
+
+    #[test]
+    fn consistency_counts_vectors_that_point_towards_the_keypoints() {
+        let mut rng = ChaCha8Rng::seed_from_u64(4);
+        let kps = [[300.0f32, 200.0], [100.0, 50.0]];
+        let truth: Vec<Point2<f64>> = kps
+            .iter()
+            .map(|k| Point2::new(k[0] as f64, k[1] as f64))
+            .collect();
+        let mut field = synthetic_field(&mut rng, &kps);
+        assert_eq!(field.consistency(&truth), Some(1.0));
+        // Flip the second keypoint's vectors: the same lines, half the pairs now point away.
+        let n = field.pixels.len();
+        for v in &mut field.vectors[n..] {
+            *v = [-v[0], -v[1]];
+        }
+        let c = field.consistency(&truth).unwrap();
+        assert!((c - 0.5).abs() < 1e-3, "{c}");
+        assert_eq!(field.consistency(&truth[..1]), None);
+        assert_eq!(VectorField::default().consistency(&[]), None);
     }
 
     fn random_keypoints(rng: &mut ChaCha8Rng) -> Vec<[f32; 2]> {

@@ -33,6 +33,9 @@ pub struct Meta {
     /// The next step to run.
     pub step: usize,
     pub adam_t: i64,
+    /// GradNorm's task weights and state, for runs that balance with it.
+    #[serde(default)]
+    pub gradnorm: Option<crate::gradnorm::GradNorm>,
 }
 
 /// Writes `path` atomically: `named` tensors plus the meta.

@@ -4,6 +4,7 @@
 
 pub mod adam;
 pub mod checkpoint;
+pub mod gradnorm;
 pub mod loss;
 pub mod network;
 pub mod samples;

@@ -165,6 +165,13 @@ impl PvNet {
         }
     }
 
+    /// The weight of the last layer both outputs share (the decoder's final 3x3 conv, before
+    /// the 1x1 head that splits into segmentation and vectors): where GradNorm measures the
+    /// tasks' gradient norms.
+    pub fn last_shared_weight(&self) -> &Tensor {
+        &self.convraw.conv.ws
+    }
+
     /// `image`: `[B, 3, H, W]` RGB in [0, 1], H and W multiples of 8.
     pub fn forward_t(&self, image: &Tensor, train: bool) -> Result<Output> {
         let size = image.size();

@@ -5,6 +5,7 @@
 
 use crate::adam::{learning_rate, Adam};
 use crate::checkpoint::{self, Meta};
+use crate::gradnorm::GradNorm;
 use crate::loss::{proxy_voting_loss, segmentation_loss, vector_loss};
 use crate::network::PvNet;
 use crate::samples::{make_batch, Batch, BatchSize, TrainingSet};
@@ -35,6 +36,56 @@ pub struct TrainConfig {
     /// (see [`AugmentConfig::background_crops`]).
     #[serde(default)]
     pub background_crops: f64,
+    /// How the segmentation and vector-field tasks are weighted against each other.
+    #[serde(default)]
+    pub balance: Balance,
+    /// GradNorm's asymmetry alpha (used with [`Balance::GradNorm`]).
+    #[serde(default = "default_gradnorm_alpha")]
+    pub gradnorm_alpha: f64,
+    /// The learning rate of GradNorm's task weights.
+    #[serde(default = "default_gradnorm_lr")]
+    pub gradnorm_lr: f64,
+    /// Whether the smooth-L1 vector loss is trained; without it the vector field learns from
+    /// DPVL alone (the paper's Sec. 3.4 reports that this does not converge).
+    #[serde(default = "default_true")]
+    pub vector_loss: bool,
+}
+
+fn default_gradnorm_alpha() -> f64 {
+    1.5
+}
+
+fn default_gradnorm_lr() -> f64 {
+    0.01
+}
+
+fn default_true() -> bool {
+    true
+}
+
+/// Task balancing (paper Sec. 3.3). The two tasks are the segmentation and the vector field;
+/// DPVL rides on the vector task (`L_vf + lambda L_pv`), because it is a loss on the same
+/// output, the vectors, and the paper balances "these two tasks". Balancing DPVL as a third
+/// task would let GradNorm undo lambda, the weight the paper's ablation is about.
+#[derive(Clone, Copy, Debug, Default, Serialize, Deserialize, PartialEq, Eq)]
+#[serde(rename_all = "lowercase")]
+pub enum Balance {
+    /// `L_seg + L_vf + lambda L_pv`, as clean-pvnet trains.
+    #[default]
+    Fixed,
+    /// GradNorm's learnable task weights.
+    GradNorm,
+}
+
+impl std::str::FromStr for Balance {
+    type Err = anyhow::Error;
+    fn from_str(s: &str) -> Result<Balance> {
+        match s {
+            "fixed" => Ok(Balance::Fixed),
+            "gradnorm" => Ok(Balance::GradNorm),
+            other => bail!("--balance '{other}': expected fixed or gradnorm"),
+        }
+    }
 }
 
 impl Default for TrainConfig {
@@ -52,6 +103,10 @@ impl Default for TrainConfig {
             checkpoint_every: 100,
             augment: true,
             background_crops: 0.25,
+            balance: Balance::Fixed,
+            gradnorm_alpha: default_gradnorm_alpha(),
+            gradnorm_lr: default_gradnorm_lr(),
+            vector_loss: true,
         }
     }
 }
@@ -79,10 +134,12 @@ pub struct StepRecord {
     pub proxy_distance_px: f64,
     pub total: f64,
     pub images_per_s: f64,
+    /// The task weights this step used (1 and 1 with fixed balancing).
+    pub weight_seg: f64,
+    pub weight_vector: f64,
 }
 
-const LOG_HEADER: &str =
-    "step,epoch,lr,seg,vector,proxy_voting,proxy_distance_px,total,images_per_s";
+const LOG_HEADER: &str = "step,epoch,lr,seg,vector,proxy_voting,proxy_distance_px,total,images_per_s,weight_seg,weight_vector";
 
 /// A network with its variables in a fixed order (sorted by name, so that optimiser state
 /// lines up across runs).
@@ -203,16 +260,55 @@ pub fn log_path(run: &Path) -> PathBuf {
     run.join("log.csv")
 }
 
-/// The losses of one batch: (total, seg, vector, proxy voting, mean proxy distance).
+/// The loss terms of one batch.
+pub struct Losses {
+    pub seg: Tensor,
+    pub vector: Tensor,
+    pub proxy_voting: Tensor,
+    /// The mean proxy distance (px), detached.
+    pub proxy_distance: Tensor,
+}
+
+impl Losses {
+    pub fn of(net: &PvNet, b: &Batch, train: bool) -> Result<Losses> {
+        let out = net.forward_t(&b.images, train)?;
+        let (proxy_voting, proxy_distance) =
+            proxy_voting_loss(&out.vectors, &b.keypoints, &b.masks);
+        Ok(Losses {
+            seg: segmentation_loss(&out.segmentation, &b.masks),
+            vector: vector_loss(&out.vectors, &b.vectors, &b.masks),
+            proxy_voting,
+            proxy_distance,
+        })
+    }
+
+    /// The vector-field task's loss: `L_vf + lambda L_pv`, or `lambda L_pv` alone.
+    pub fn vector_task(&self, lambda: f64, with_vector_loss: bool) -> Tensor {
+        let pv = &self.proxy_voting * lambda;
+        if with_vector_loss {
+            &self.vector + pv
+        } else {
+            pv
+        }
+    }
+
+    /// (seg, vector, proxy voting, mean proxy distance) as numbers.
+    pub fn values(&self) -> [f64; 4] {
+        let f = |t: &Tensor| t.double_value(&[]);
+        [
+            f(&self.seg),
+            f(&self.vector),
+            f(&self.proxy_voting),
+            f(&self.proxy_distance),
+        ]
+    }
+}
+
+/// The loss of one batch with fixed weights, `L_seg + L_vf + lambda L_pv`, and its parts
+/// (seg, vector, proxy voting, mean proxy distance).
 pub fn losses(net: &PvNet, b: &Batch, lambda: f64, train: bool) -> Result<(Tensor, [f64; 4])> {
-    let out = net.forward_t(&b.images, train)?;
-    let seg = segmentation_loss(&out.segmentation, &b.masks);
-    let vec = vector_loss(&out.vectors, &b.vectors, &b.masks);
-    let (pv, dist) = proxy_voting_loss(&out.vectors, &b.keypoints, &b.masks);
-    let total = &seg + &vec + &pv * lambda;
-    let f = |t: &Tensor| t.double_value(&[]);
-    let parts = [f(&seg), f(&vec), f(&pv), f(&dist)];
-    Ok((total, parts))
+    let l = Losses::of(net, b, train)?;
+    Ok((&l.seg + l.vector_task(lambda, true), l.values()))
 }
 
 fn steps_per_epoch(set: &TrainingSet, batch: usize) -> usize {
@@ -260,6 +356,27 @@ pub fn train(
     if cfg.batch == 0 || cfg.epochs == 0 || cfg.checkpoint_every == 0 {
         bail!("batch, epochs and checkpoint interval must be at least 1");
     }
+    if !(0.0..=1.0).contains(&cfg.background_crops) {
+        bail!(
+            "the share of background crops must be in [0, 1], got {}",
+            cfg.background_crops
+        );
+    }
+    if !cfg.lambda.is_finite() || cfg.lambda < 0.0 {
+        bail!("lambda must be a non-negative number, got {}", cfg.lambda);
+    }
+    if !cfg.vector_loss && cfg.lambda == 0.0 {
+        bail!("without the vector loss, lambda must be positive: nothing would train the vectors");
+    }
+    if cfg.balance == Balance::GradNorm
+        && !(cfg.gradnorm_alpha.is_finite() && cfg.gradnorm_lr > 0.0 && cfg.gradnorm_lr.is_finite())
+    {
+        bail!(
+            "GradNorm needs a finite alpha and a positive learning rate, got alpha {} and lr {}",
+            cfg.gradnorm_alpha,
+            cfg.gradnorm_lr
+        );
+    }
     if let BatchSize::Fixed(h, w) = cfg.size {
         if h % 8 != 0 || w % 8 != 0 || h == 0 || w == 0 {
             bail!("--size {h}x{w}: both sides must be positive multiples of 8");
@@ -271,6 +388,8 @@ pub fn train(
     let mut adam = Adam::new(&params);
     let ckpt = checkpoint_path(run);
     let mut start = 0;
+    let mut gradnorm = (cfg.balance == Balance::GradNorm)
+        .then(|| GradNorm::new(2, cfg.gradnorm_alpha, cfg.gradnorm_lr));
     if resume && ckpt.is_file() {
         let (meta, tensors) = checkpoint::load(&ckpt)?;
         let saved: TrainConfig = serde_json::from_value(meta.config.clone())
@@ -298,6 +417,14 @@ pub fn train(
         })?;
         adam.t = meta.adam_t;
         start = meta.step;
+        if gradnorm.is_some() {
+            gradnorm = Some(meta.gradnorm.clone().with_context(|| {
+                format!(
+                    "{}: a GradNorm run without its task weights",
+                    ckpt.display()
+                )
+            })?);
+        }
     } else if !resume && ckpt.is_file() {
         bail!(
             "{} already holds a run; pass --resume to continue it, or choose another --out",
@@ -334,32 +461,34 @@ pub fn train(
         background_crops: cfg.background_crops,
         ..Default::default()
     });
-    let save = |model: &Model, adam: &Adam, next_step: usize| -> Result<()> {
-        let mut named: Vec<(String, Tensor)> = model
-            .variables()
-            .into_iter()
-            .map(|(n, t)| (format!("model.{n}"), t))
-            .collect();
-        for (i, n) in names.iter().enumerate() {
-            named.push((format!("adam.m.{n}"), adam.m[i].shallow_clone()));
-            named.push((format!("adam.v.{n}"), adam.v[i].shallow_clone()));
-        }
-        let c = set.samples[0].camera;
-        let meta = Meta {
-            format: checkpoint::FORMAT.into(),
-            obj_id: object.obj_id,
-            keypoints_3d: set.keypoints_3d.iter().map(|k| [k.x, k.y, k.z]).collect(),
-            diameter: object.diameter,
-            symmetric: object.symmetric,
-            model_box: Some(object.model_box),
-            camera_k: c.k_row_major(),
-            image_size: set.image_size,
-            config: serde_json::to_value(cfg)?,
-            step: next_step,
-            adam_t: adam.t,
+    let save =
+        |model: &Model, adam: &Adam, gradnorm: &Option<GradNorm>, next_step: usize| -> Result<()> {
+            let mut named: Vec<(String, Tensor)> = model
+                .variables()
+                .into_iter()
+                .map(|(n, t)| (format!("model.{n}"), t))
+                .collect();
+            for (i, n) in names.iter().enumerate() {
+                named.push((format!("adam.m.{n}"), adam.m[i].shallow_clone()));
+                named.push((format!("adam.v.{n}"), adam.v[i].shallow_clone()));
+            }
+            let c = set.samples[0].camera;
+            let meta = Meta {
+                format: checkpoint::FORMAT.into(),
+                obj_id: object.obj_id,
+                keypoints_3d: set.keypoints_3d.iter().map(|k| [k.x, k.y, k.z]).collect(),
+                diameter: object.diameter,
+                symmetric: object.symmetric,
+                model_box: Some(object.model_box),
+                camera_k: c.k_row_major(),
+                image_size: set.image_size,
+                config: serde_json::to_value(cfg)?,
+                step: next_step,
+                adam_t: adam.t,
+                gradnorm: gradnorm.clone(),
+            };
+            checkpoint::save(&ckpt, &meta, &named)
         };
-        checkpoint::save(&ckpt, &meta, &named)
-    };
 
     std::thread::scope(|scope| -> Result<()> {
         let (send, receive) = std::sync::mpsc::sync_channel::<Result<Batch>>(2);
@@ -386,7 +515,20 @@ pub fn train(
                     let _ = g.zero_();
                 }
             }
-            let (total, [seg, vector, pv, dist]) = losses(&model.net, &batch, cfg.lambda, true)?;
+            let l = Losses::of(&model.net, &batch, true)?;
+            let [seg, vector, pv, dist] = l.values();
+            let tasks = [
+                l.seg.shallow_clone(),
+                l.vector_task(cfg.lambda, cfg.vector_loss),
+            ];
+            let (total, weights) = match &mut gradnorm {
+                None => (&tasks[0] + &tasks[1], [1.0, 1.0]),
+                Some(g) => {
+                    let total = g.weighted_total(&tasks);
+                    let s = g.step(&tasks, model.net.last_shared_weight())?;
+                    (total, [s.weights[0], s.weights[1]])
+                }
+            };
             let total_v = total.double_value(&[]);
             if !total_v.is_finite() {
                 bail!(
@@ -406,10 +548,12 @@ pub fn train(
                 proxy_distance_px: dist,
                 total: total_v,
                 images_per_s: cfg.batch as f64 / t0.elapsed().as_secs_f64(),
+                weight_seg: weights[0],
+                weight_vector: weights[1],
             };
             writeln!(
                 log_file,
-                "{},{},{},{},{},{},{},{},{}",
+                "{},{},{},{},{},{},{},{},{},{},{}",
                 rec.step,
                 rec.epoch,
                 rec.lr,
@@ -418,13 +562,15 @@ pub fn train(
                 rec.proxy_voting,
                 rec.proxy_distance_px,
                 rec.total,
-                rec.images_per_s
+                rec.images_per_s,
+                rec.weight_seg,
+                rec.weight_vector
             )?;
             on_step(&rec, total_steps);
             let done = step + 1;
             let out_of_time = deadline.is_some_and(|d| Instant::now() >= d);
             if done % cfg.checkpoint_every == 0 || done == total_steps || out_of_time {
-                save(&model, &adam, done)?;
+                save(&model, &adam, &gradnorm, done)?;
                 last_saved = done;
             }
             if out_of_time {

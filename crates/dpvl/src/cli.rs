@@ -187,6 +187,17 @@ pub enum Command {
         /// that the network learns to reject background on whole images.
         #[arg(long, default_value_t = 0.25)]
         background_crops: f64,
+        /// Task balancing between segmentation and the vector field (with DPVL): fixed
+        /// weights of 1, or GradNorm's learnable weights (paper Sec. 3.3).
+        #[arg(long, default_value = "fixed")]
+        balance: dpvl_net::train::Balance,
+        /// GradNorm's asymmetry alpha.
+        #[arg(long, default_value_t = 1.5)]
+        gradnorm_alpha: f64,
+        /// Train segmentation + lambda * DPVL only, without the smooth-L1 vector loss (the
+        /// paper's Sec. 3.4 claim that this does not converge); pass a larger --lambda with it.
+        #[arg(long)]
+        no_vector_loss: bool,
         /// Held-out BOP datasets: after training, the segmentation IoU on their whole images.
         #[arg(long, num_args = 1..)]
         val: Vec<PathBuf>,
@@ -367,6 +378,16 @@ pub fn run(cli: Cli) -> Result<()> {
                         e.results_csv.display(),
                         out.join("report.json").display()
                     );
+                    let d = &e.diagnostics;
+                    let f = |v: Option<f64>, digits: usize| {
+                        v.map_or("-".into(), |v| format!("{v:.digits$}"))
+                    };
+                    println!(
+                        "keypoint error {} px, hypothesis spread {} px, vector consistency {}",
+                        f(d.keypoint_error_px, 2),
+                        f(d.hypothesis_spread_px, 2),
+                        f(d.vector_consistency, 3)
+                    );
                 }
                 Ok(())
             }
@@ -501,6 +522,9 @@ pub fn run(cli: Cli) -> Result<()> {
             backbone_weights,
             no_augment,
             background_crops,
+            balance,
+            gradnorm_alpha,
+            no_vector_loss,
             val,
             val_count,
         } => {
@@ -514,6 +538,9 @@ pub fn run(cli: Cli) -> Result<()> {
                 checkpoint_every,
                 augment: !no_augment,
                 background_crops,
+                balance,
+                gradnorm_alpha,
+                vector_loss: !no_vector_loss,
                 ..Default::default()
             };
             crate::train_cmd::run(crate::train_cmd::TrainArgs {

@@ -25,6 +25,66 @@ pub struct CheckpointEval {
     pub mean_pnp_ms: f64,
     pub results_csv: PathBuf,
     pub pnp: crate::predict::PnpMode,
+    pub diagnostics: KeypointDiagnostics,
+}
+
+/// How good the voted keypoints and the vector field are, against the ground truth: the
+/// quantities behind the paper's claims (DPVL concentrates the hypotheses, Sec. 3.2; DPVL alone
+/// cannot tell v from -v, Sec. 3.4).
+#[derive(Clone, Debug, Default, Serialize)]
+pub struct KeypointDiagnostics {
+    /// Mean distance (px) of the voted keypoints from the GT keypoints' projections, over the
+    /// images with an estimate.
+    pub keypoint_error_px: Option<f64>,
+    /// Mean of sqrt(trace(covariance)) of the voting hypotheses around each keypoint (px).
+    pub hypothesis_spread_px: Option<f64>,
+    /// The share of predicted-foreground (pixel, keypoint) pairs whose vector points towards
+    /// the GT keypoint.
+    pub vector_consistency: Option<f64>,
+}
+
+/// Running sums for [`KeypointDiagnostics`].
+#[derive(Default)]
+struct DiagnosticSums {
+    error: (f64, usize),
+    spread: (f64, usize),
+    consistency: (f64, usize),
+}
+
+impl DiagnosticSums {
+    fn add(&mut self, p: &crate::predict::Prediction, truth: &[nalgebra::Point2<f64>]) {
+        if let Some(c) = p.field.as_ref().and_then(|f| f.consistency(truth)) {
+            self.consistency.0 += c;
+            self.consistency.1 += 1;
+        }
+        if let Ok(e) = &p.estimate {
+            let n = e.keypoints.len().max(1) as f64;
+            let err: f64 = e
+                .keypoints
+                .iter()
+                .zip(truth)
+                .map(|(k, t)| (k.location - t).norm())
+                .sum();
+            let spread: f64 = e
+                .keypoints
+                .iter()
+                .map(|k| k.covariance.trace().max(0.0).sqrt())
+                .sum();
+            self.error.0 += err / n;
+            self.error.1 += 1;
+            self.spread.0 += spread / n;
+            self.spread.1 += 1;
+        }
+    }
+
+    fn finish(&self) -> KeypointDiagnostics {
+        let mean = |(s, n): (f64, usize)| (n > 0).then(|| s / n as f64);
+        KeypointDiagnostics {
+            keypoint_error_px: mean(self.error),
+            hypothesis_spread_px: mean(self.spread),
+            vector_consistency: mean(self.consistency),
+        }
+    }
 }
 
 pub struct EvalArgs<'a> {
@@ -91,6 +151,7 @@ pub fn evaluate_checkpoints(a: &EvalArgs) -> Result<CheckpointEval> {
     );
     let mut results = vec![];
     let (mut not_found, mut timings) = (0usize, [0f64; 3]);
+    let mut diagnostics = DiagnosticSums::default();
     for (n, (pi, scene, im)) in jobs.iter().enumerate() {
         let predictor = &predictors[*pi];
         let img = read_rgb(&scene.rgb_path(im.im_id)?)?;
@@ -98,6 +159,21 @@ pub fn evaluate_checkpoints(a: &EvalArgs) -> Result<CheckpointEval> {
         let p = predictor
             .predict(&img, &camera, &a.options)
             .with_context(|| format!("scene {} image {}", scene.id, im.im_id))?;
+        let gt = im
+            .instances
+            .iter()
+            .find(|g| g.obj_id == predictor.meta.obj_id)
+            .map(|g| g.pose);
+        if let Some(gt) = &gt {
+            let truth: Option<Vec<_>> = predictor
+                .keypoints_3d
+                .iter()
+                .map(|k| camera.project(&gt.transform(k)))
+                .collect();
+            if let Some(truth) = truth {
+                diagnostics.add(&p, &truth);
+            }
+        }
         timings[0] += p.timings.network_ms;
         timings[1] += p.timings.voting_ms;
         timings[2] += p.timings.pnp_ms;
@@ -113,11 +189,6 @@ pub fn evaluate_checkpoints(a: &EvalArgs) -> Result<CheckpointEval> {
             Err(_) => not_found += 1,
         }
         if a.overlays > 0 && n % every == 0 && n / every < a.overlays {
-            let gt = im
-                .instances
-                .iter()
-                .find(|g| g.obj_id == predictor.meta.obj_id)
-                .map(|g| g.pose);
             let path = a.out.join("overlays").join(format!(
                 "{:06}_{:06}_obj{:06}.png",
                 scene.id, im.im_id, predictor.meta.obj_id
@@ -152,6 +223,7 @@ pub fn evaluate_checkpoints(a: &EvalArgs) -> Result<CheckpointEval> {
         mean_pnp_ms: timings[2] / n,
         results_csv: csv,
         pnp: a.options.pnp,
+        diagnostics: diagnostics.finish(),
         report,
     };
     std::fs::write(a.out.join("table.txt"), format_table(&out.report))

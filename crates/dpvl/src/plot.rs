@@ -150,7 +150,8 @@ where
     Ok(())
 }
 
-/// Plots a training log: loss components (log scale) and the mean proxy-voting distance.
+/// Plots a training log: loss components (log scale), the mean proxy-voting distance, and,
+/// for runs balanced by GradNorm, the task weights.
 pub fn plot_training_log(log: &Path, png: &Path) -> Result<PathBuf> {
     register_font();
     let cols = read_columns(log, &["seg", "vector", "proxy_voting", "proxy_distance_px"])?;
@@ -163,11 +164,23 @@ pub fn plot_training_log(log: &Path, png: &Path) -> Result<PathBuf> {
         })
         .collect();
     let (losses, dist) = smoothed.split_at(3);
-    let root = BitMapBackend::new(png, (1000, 420)).into_drawing_area();
+    // Logs from before the weights were logged, and fixed-weight runs, get no weight panel.
+    let weights = read_columns(log, &["weight_seg", "weight_vector"])
+        .ok()
+        .filter(|w| w.iter().any(|s| s.points.iter().any(|p| p.1 != 1.0)));
+    let width = if weights.is_some() { 1440 } else { 1000 };
+    let root = BitMapBackend::new(png, (width, 420)).into_drawing_area();
     root.fill(&WHITE).map_err(|e| anyhow::anyhow!("{e:?}"))?;
     let (left, right) = root.split_horizontally(560);
     panel(&left, "losses (smoothed)", losses, true)?;
-    panel(&right, "proxy-voting distance (px)", dist, false)?;
+    match &weights {
+        Some(w) => {
+            let (mid, last) = right.split_horizontally(440);
+            panel(&mid, "proxy-voting distance (px)", dist, false)?;
+            panel(&last, "GradNorm task weights", w, false)?;
+        }
+        None => panel(&right, "proxy-voting distance (px)", dist, false)?,
+    }
     root.present()
         .map_err(|e| anyhow::anyhow!("cannot write {}: {e:?}", png.display()))?;
     Ok(png.to_path_buf())

@@ -73,6 +73,8 @@ pub struct Prediction {
     /// The predicted object mask after filtering, `height * width` row-major.
     pub mask: Vec<bool>,
     pub foreground_pixels: usize,
+    /// The foreground's predicted vectors, when there was enough foreground to vote.
+    pub field: Option<VectorField>,
     pub timings: Timings,
 }
 
@@ -184,6 +186,7 @@ impl Predictor {
             estimate: Err(String::new()),
             mask,
             foreground_pixels,
+            field: None,
             timings,
         };
         if foreground_pixels < opts.min_foreground.max(2) {
@@ -198,6 +201,7 @@ impl Predictor {
             .map_err(anyhow::Error::msg)?;
         let voted = vote_keypoints(&field, &opts.vote);
         prediction.timings.voting_ms = ms(t1);
+        prediction.field = Some(field);
         let Some(keypoints) = voted.into_iter().collect::<Option<Vec<VotedKeypoint>>>() else {
             prediction.estimate =
                 Err("object not found: the vectors do not agree on every keypoint".into());

@@ -141,8 +141,13 @@ pub fn run(a: TrainArgs) -> Result<()> {
     let model = train(&set, &object, &a.config, &a.out, &opts, |r, total| {
         pb.set_length(total as u64);
         pb.set_position(r.step as u64 + 1);
+        let weights = if a.config.balance == dpvl_net::train::Balance::GradNorm {
+            format!(" w {:.2}/{:.2}", r.weight_seg, r.weight_vector)
+        } else {
+            String::new()
+        };
         pb.set_message(format!(
-            "seg {:.4} vec {:.4} pv {:.3} ({:.1} px) lr {:.1e} {:.1} img/s",
+            "seg {:.4} vec {:.4} pv {:.3} ({:.1} px){weights} lr {:.1e} {:.1} img/s",
             r.seg, r.vector, r.proxy_voting, r.proxy_distance_px, r.lr, r.images_per_s
         ));
         last = Some(r.clone());
