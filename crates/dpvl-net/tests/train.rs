@@ -97,10 +97,48 @@ fn weights(m: &Model) -> Vec<(String, Vec<f32>)> {
 
 #[test]
 fn a_resumed_run_equals_an_uninterrupted_one() {
-    let dir = tmp("resume");
+    check_resume("resume", small_config());
+}
+
+/// GradNorm's task weights and their optimiser resume exactly too, and are logged.
+#[test]
+fn a_resumed_gradnorm_run_equals_an_uninterrupted_one() {
+    let cfg = TrainConfig {
+        balance: dpvl_net::train::Balance::GradNorm,
+        ..small_config()
+    };
+    let log = check_resume("resume-gradnorm", cfg);
+    let header: Vec<&str> = log.lines().next().unwrap().split(',').collect();
+    let col = |name: &str| header.iter().position(|c| *c == name).unwrap();
+    let (ws, wv) = (col("weight_seg"), col("weight_vector"));
+    let rows: Vec<(f64, f64)> = log
+        .lines()
+        .skip(1)
+        .map(|l| {
+            let f: Vec<&str> = l.split(',').collect();
+            (f[ws].parse().unwrap(), f[wv].parse().unwrap())
+        })
+        .collect();
+    assert_eq!(rows.len(), 4);
+    assert_eq!(rows[0], (1.0, 1.0), "GradNorm starts from equal weights");
+    for (a, b) in &rows {
+        assert!(
+            (a + b - 2.0).abs() < 1e-9,
+            "weights {a} + {b} should sum to 2"
+        );
+    }
+    assert!(
+        rows[1..].iter().all(|r| r.0 != 1.0),
+        "the weights move: {rows:?}"
+    );
+}
+
+/// Runs 4 steps straight and 2 + 2 with a resume in between, and checks that both end with
+/// the same weights and log. Returns the log of the straight run.
+fn check_resume(name: &str, cfg: TrainConfig) -> String {
+    let dir = tmp(name);
     let data = dataset(&dir, 6, Mode::Paste);
     let set = training_set(&data, 1).unwrap();
-    let cfg = small_config();
     let straight = run_steps(&set, &cfg, &dir.join("a"), false, 4).unwrap();
     // The "killed" run stops after 2 steps (its checkpoint is the last thing it wrote) ...
     let _ = run_steps(&set, &cfg, &dir.join("b"), false, 2).unwrap();
@@ -145,9 +183,21 @@ fn a_resumed_run_equals_an_uninterrupted_one() {
     // The logs agree too, row for row.
     let la = std::fs::read_to_string(dir.join("a/log.csv")).unwrap();
     let lb = std::fs::read_to_string(dir.join("b/log.csv")).unwrap();
+    // All but the speed column.
+    let speed = la
+        .lines()
+        .next()
+        .unwrap()
+        .split(',')
+        .position(|c| c == "images_per_s")
+        .unwrap();
     let strip = |s: &str| {
         s.lines()
-            .map(|l| l.rsplit_once(',').unwrap().0.to_string())
+            .map(|l| {
+                let mut f: Vec<&str> = l.split(',').collect();
+                f.remove(speed);
+                f.join(",")
+            })
             .collect::<Vec<_>>()
     };
     assert_eq!(strip(&la), strip(&lb));
@@ -159,6 +209,7 @@ fn a_resumed_run_equals_an_uninterrupted_one() {
         .unwrap();
     assert!(e.to_string().contains("different settings"), "{e}");
     std::fs::remove_dir_all(&dir).unwrap();
+    la
 }
 
 #[test]
@@ -205,5 +256,35 @@ fn bad_training_input_is_a_clear_error() {
     );
     let (meta, _) = dpvl_net::checkpoint::load(&checkpoint_path(&run)).unwrap();
     assert!(msg.contains(&format!("from step {}", meta.step)), "{msg}");
+    // Settings that cannot train.
+    for (cfg, want) in [
+        (
+            TrainConfig {
+                background_crops: 1.5,
+                ..small_config()
+            },
+            "background crops",
+        ),
+        (
+            TrainConfig {
+                lambda: f64::NAN,
+                ..small_config()
+            },
+            "lambda",
+        ),
+        (
+            TrainConfig {
+                lambda: 0.0,
+                vector_loss: false,
+                ..small_config()
+            },
+            "nothing would train the vectors",
+        ),
+    ] {
+        let e = run_steps(&set, &cfg, &dir.join("bad-config"), false, 1)
+            .err()
+            .unwrap();
+        assert!(e.to_string().contains(want), "{e}");
+    }
     std::fs::remove_dir_all(&dir).unwrap();
 }
