@@ -326,6 +326,76 @@ pub struct RunOptions {
     pub deadline: Option<Instant>,
     /// ImageNet weights for the backbone (torchvision's resnet18 names), for a fresh run.
     pub backbone_weights: Option<PathBuf>,
+    /// Held-out data scored at the end of every epoch into `val_log.csv`.
+    pub validation: Option<Validation>,
+}
+
+/// Held-out crops scored after every epoch (the paper's Fig. 4 plots the proxy-voting
+/// distance per epoch on training and held-out data): `crops` unaugmented crops around the
+/// object, the same ones each time, in evaluation mode.
+#[derive(Clone)]
+pub struct Validation {
+    pub set: std::sync::Arc<TrainingSet>,
+    pub crops: usize,
+}
+
+impl std::fmt::Debug for Validation {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "Validation({} crops of {} samples)",
+            self.crops,
+            self.set.samples.len()
+        )
+    }
+}
+
+pub fn val_log_path(run: &Path) -> PathBuf {
+    run.join("val_log.csv")
+}
+
+const VAL_HEADER: &str = "epoch,step,seg,vector,proxy_voting,proxy_distance_px";
+
+/// Mean loss terms (seg, vector, proxy voting, proxy distance) over the validation crops.
+pub fn validation_losses(model: &Model, v: &Validation, size: BatchSize) -> Result<[f64; 4]> {
+    let (h, w) = match size {
+        BatchSize::Fixed(h, w) => (h, w),
+        BatchSize::Random => (256, 256),
+    };
+    let device = model.vs.device();
+    let mut sum = [0f64; 4];
+    let n = v.crops.max(1);
+    for i in 0..n {
+        let b = make_batch(&v.set, 0, i, 1, BatchSize::Fixed(h, w), None)?.to_device(device);
+        let l = tch::no_grad(|| Losses::of(&model.net, &b, false))?;
+        for (s, x) in sum.iter_mut().zip(l.values()) {
+            *s += x;
+        }
+    }
+    Ok(sum.map(|s| s / n as f64))
+}
+
+/// Keeps the header and the rows of `path` whose first column (a step, or with `step_col` 1 an
+/// epoch's last step) is below `start`: the rest belong to steps that will be run again.
+fn truncate_log(path: &Path, header: &str, step_col: usize, start: usize) -> Result<()> {
+    let mut kept = String::from(header);
+    kept.push('\n');
+    if start > 0 {
+        if let Ok(text) = std::fs::read_to_string(path) {
+            for line in text.lines().skip(1) {
+                if line
+                    .split(',')
+                    .nth(step_col)
+                    .and_then(|s| s.parse::<usize>().ok())
+                    .is_some_and(|s| s < start)
+                {
+                    kept += line;
+                    kept.push('\n');
+                }
+            }
+        }
+    }
+    std::fs::write(path, kept).with_context(|| format!("cannot write {}", path.display()))
 }
 
 impl Default for RunOptions {
@@ -336,6 +406,7 @@ impl Default for RunOptions {
             max_steps: None,
             deadline: None,
             backbone_weights: None,
+            validation: None,
         }
     }
 }
@@ -436,25 +507,12 @@ pub fn train(
     let per_epoch = steps_per_epoch(set, cfg.batch);
     let total_steps = (cfg.epochs * per_epoch).min(max_steps.unwrap_or(usize::MAX));
     let log = log_path(run);
-    let mut kept = String::from(LOG_HEADER);
-    kept.push('\n');
-    if start > 0 {
-        // Rows past the checkpoint belong to steps that will be run again.
-        if let Ok(text) = std::fs::read_to_string(&log) {
-            for line in text.lines().skip(1) {
-                if line
-                    .split(',')
-                    .next()
-                    .and_then(|s| s.parse::<usize>().ok())
-                    .is_some_and(|s| s < start)
-                {
-                    kept += line;
-                    kept.push('\n');
-                }
-            }
-        }
+    truncate_log(&log, LOG_HEADER, 0, start)?;
+    let val_log = val_log_path(run);
+    if opts.validation.is_some() {
+        // Its step column is the step after the epoch's last, so rows before `start` stay.
+        truncate_log(&val_log, VAL_HEADER, 1, start + 1)?;
     }
-    std::fs::write(&log, kept).with_context(|| format!("cannot write {}", log.display()))?;
     let mut log_file = std::fs::OpenOptions::new().append(true).open(&log)?;
 
     let aug = cfg.augment.then(|| AugmentConfig {
@@ -568,6 +626,13 @@ pub fn train(
             )?;
             on_step(&rec, total_steps);
             let done = step + 1;
+            if let Some(v) = &opts.validation {
+                if done % per_epoch == 0 || done == total_steps {
+                    let [vs, vv, vp, vd] = validation_losses(&model, v, cfg.size)?;
+                    let mut f = std::fs::OpenOptions::new().append(true).open(&val_log)?;
+                    writeln!(f, "{epoch},{done},{vs},{vv},{vp},{vd}")?;
+                }
+            }
             let out_of_time = deadline.is_some_and(|d| Instant::now() >= d);
             if done % cfg.checkpoint_every == 0 || done == total_steps || out_of_time {
                 save(&model, &adam, &gradnorm, done)?;

@@ -127,7 +127,7 @@ pub fn run(a: &DemoArgs) -> Result<DemoOutcome> {
             device: a.device,
             max_steps: a.max_steps,
             deadline: Some(deadline),
-            backbone_weights: None,
+            ..Default::default()
         },
         |r, total| {
             let left = deadline.saturating_duration_since(Instant::now());

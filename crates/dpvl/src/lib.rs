@@ -11,6 +11,7 @@ pub mod cli;
 pub mod demo;
 pub mod eval;
 pub mod eval_cmd;
+pub mod experiment;
 pub mod overlay;
 pub mod plot;
 pub mod predict;

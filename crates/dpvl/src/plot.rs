@@ -84,6 +84,7 @@ fn panel<DB: DrawingBackend>(
     title: &str,
     series: &[Series],
     log_y: bool,
+    x_desc: &str,
 ) -> Result<()>
 where
     DB::ErrorType: 'static,
@@ -115,7 +116,7 @@ where
             let mut chart = $chart;
             chart
                 .configure_mesh()
-                .x_desc("step")
+                .x_desc(x_desc)
                 .light_line_style(WHITE)
                 .draw()
                 .map_err(|e| anyhow::anyhow!("{e:?}"))?;
@@ -172,14 +173,31 @@ pub fn plot_training_log(log: &Path, png: &Path) -> Result<PathBuf> {
     let root = BitMapBackend::new(png, (width, 420)).into_drawing_area();
     root.fill(&WHITE).map_err(|e| anyhow::anyhow!("{e:?}"))?;
     let (left, right) = root.split_horizontally(560);
-    panel(&left, "losses (smoothed)", losses, true)?;
+    panel(&left, "losses (smoothed)", losses, true, "step")?;
     match &weights {
         Some(w) => {
             let (mid, last) = right.split_horizontally(440);
-            panel(&mid, "proxy-voting distance (px)", dist, false)?;
-            panel(&last, "GradNorm task weights", w, false)?;
+            panel(&mid, "proxy-voting distance (px)", dist, false, "step")?;
+            panel(&last, "GradNorm task weights", w, false, "step")?;
         }
-        None => panel(&right, "proxy-voting distance (px)", dist, false)?,
+        None => panel(&right, "proxy-voting distance (px)", dist, false, "step")?,
+    }
+    root.present()
+        .map_err(|e| anyhow::anyhow!("cannot write {}: {e:?}", png.display()))?;
+    Ok(png.to_path_buf())
+}
+
+/// Side-by-side panels of line series against `x_desc` (linear axes), one per title: the
+/// experiment's figures.
+pub fn plot_panels(png: &Path, panels: &[(String, Vec<Series>)], x_desc: &str) -> Result<PathBuf> {
+    register_font();
+    if panels.is_empty() {
+        bail!("nothing to plot");
+    }
+    let root = BitMapBackend::new(png, (520 * panels.len() as u32, 420)).into_drawing_area();
+    root.fill(&WHITE).map_err(|e| anyhow::anyhow!("{e:?}"))?;
+    for (area, (title, series)) in root.split_evenly((1, panels.len())).iter().zip(panels) {
+        panel(area, title, series, false, x_desc)?;
     }
     root.present()
         .map_err(|e| anyhow::anyhow!("cannot write {}: {e:?}", png.display()))?;

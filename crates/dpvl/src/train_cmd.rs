@@ -111,6 +111,16 @@ pub fn run(a: TrainArgs) -> Result<()> {
     let (mesh, object) = resolve_object(&a.object, &a.data)?;
     let kps = object_keypoints(&mesh.vertices_f64()).map_err(anyhow::Error::msg)?;
     let set = TrainingSet::open(&a.data, object.obj_id, kps)?;
+    let val = if a.val.is_empty() {
+        None
+    } else {
+        let kps = set.keypoints_3d.clone();
+        Some(std::sync::Arc::new(TrainingSet::open(
+            &a.val,
+            object.obj_id,
+            kps,
+        )?))
+    };
     let opts = RunOptions {
         resume: a.resume,
         device,
@@ -119,6 +129,11 @@ pub fn run(a: TrainArgs) -> Result<()> {
             .minutes
             .map(|m| Instant::now() + Duration::from_secs_f64(m * 60.0)),
         backbone_weights: a.backbone_weights.clone(),
+        // The held-out losses after every epoch, into val_log.csv.
+        validation: val.as_ref().map(|v| dpvl_net::train::Validation {
+            set: v.clone(),
+            crops: a.val_count,
+        }),
     };
     eprintln!(
         "training object {} on {} instances ({}x{} images), {} on {:?}",
@@ -153,17 +168,15 @@ pub fn run(a: TrainArgs) -> Result<()> {
         last = Some(r.clone());
     })?;
     pb.finish_and_clear();
-    if !a.val.is_empty() {
-        let kps = set.keypoints_3d.clone();
-        let val = TrainingSet::open(&a.val, object.obj_id, kps)?;
-        let iou = dpvl_net::train::segmentation_iou(&model, &val, a.val_count)?;
+    if let Some(val) = &val {
+        let iou = dpvl_net::train::segmentation_iou(&model, val, a.val_count)?;
         let n = a.val_count.min(val.samples.len());
         // And on crops like the training ones, when training used one fixed size.
         let crops = match a.config.size {
             BatchSize::Fixed(h, w) => Some((
                 h,
                 w,
-                dpvl_net::train::segmentation_iou_crops(&model, &val, a.val_count, h, w)?,
+                dpvl_net::train::segmentation_iou_crops(&model, val, a.val_count, h, w)?,
             )),
             BatchSize::Random => None,
         };

@@ -1,0 +1,683 @@
+//! `dpvl experiment ablation`: the paper's lambda ablation (its Table 4) and convergence
+//! (its Fig. 4), with the runs that test Sec. 3.3 (GradNorm) and Sec. 3.4 (DPVL alone).
+//!
+//! Per object it synthesises one training set and one held-out set (other seed, other
+//! background photos), trains every variant on the same data with the same seed and the same
+//! number of steps, scores each on the held-out set and on a real BOP set when given, and
+//! writes a table, a figure and a JSON summary. Everything is resumable: finished data sets,
+//! runs and evaluations are kept, an interrupted run continues from its checkpoint.
+
+use crate::eval_cmd::{evaluate_checkpoints, EvalArgs, KeypointDiagnostics};
+use crate::plot::{plot_panels, Series};
+use crate::predict::PredictOptions;
+use anyhow::{bail, Context, Result};
+use dpvl_data::bop::read_models_info;
+use dpvl_data::Mesh;
+use dpvl_geometry::object_keypoints;
+use dpvl_net::samples::{BatchSize, TrainingSet};
+use dpvl_net::train::{
+    checkpoint_path, log_path, train, val_log_path, Balance, ObjectSpec, RunOptions, TrainConfig,
+    Validation,
+};
+use dpvl_render::background::Backgrounds;
+use dpvl_render::compose::{SceneObject, SynthConfig};
+use dpvl_render::dataset::{write_synthetic_dataset, SynthJob};
+use indicatif::{ProgressBar, ProgressStyle};
+use serde::{Deserialize, Serialize};
+use std::fmt::Write as _;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+pub struct AblationArgs {
+    pub out: PathBuf,
+    pub objects: Vec<u32>,
+    /// A folder of `obj_NNNNNN.ply` with `models_info.json` (e.g. a BOP `models/`); without
+    /// it only the embedded ape (object 1) is available.
+    pub models: Option<PathBuf>,
+    /// Other objects of `models` pasted as occluders.
+    pub distractors: Vec<u32>,
+    pub lambdas: Vec<f64>,
+    /// The first seed trains every lambda; further seeds repeat lambda 0 and 1e-3.
+    pub seeds: Vec<u64>,
+    /// Also train GradNorm and DPVL-alone variants (at lambda 1e-3, first seed).
+    pub extras: bool,
+    pub steps: usize,
+    pub batch: usize,
+    pub size: BatchSize,
+    pub train_images: usize,
+    pub test_images: usize,
+    /// Background photos; every sixth goes to the held-out set only.
+    pub backgrounds: Option<PathBuf>,
+    /// A real BOP test set to score every run on as well.
+    pub real: Option<PathBuf>,
+    pub max_real_images: Option<usize>,
+    pub val_crops: usize,
+    pub device: tch::Device,
+}
+
+/// One training of the experiment.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Variant {
+    pub name: String,
+    pub lambda: f64,
+    pub seed: u64,
+    pub balance: Balance,
+    pub vector_loss: bool,
+}
+
+/// The paper's lambda.
+const PAPER_LAMBDA: f64 = 1e-3;
+
+fn lambda_name(l: f64) -> String {
+    if l == 0.0 {
+        "0".into()
+    } else {
+        format!("{l:e}")
+    }
+}
+
+/// The experiment's runs: every lambda at the first seed, lambda 0 and 1e-3 again at each
+/// further seed, and with `extras` GradNorm and DPVL alone at lambda 1e-3.
+pub fn variants(lambdas: &[f64], seeds: &[u64], extras: bool) -> Vec<Variant> {
+    let plain = |lambda: f64, seed: u64| Variant {
+        name: format!("lambda{}_seed{seed}", lambda_name(lambda)),
+        lambda,
+        seed,
+        balance: Balance::Fixed,
+        vector_loss: true,
+    };
+    let Some(&first) = seeds.first() else {
+        return vec![];
+    };
+    let mut v: Vec<Variant> = lambdas.iter().map(|&l| plain(l, first)).collect();
+    for &s in &seeds[1..] {
+        v.extend([0.0, PAPER_LAMBDA].map(|l| plain(l, s)));
+    }
+    if extras {
+        v.push(Variant {
+            name: format!("gradnorm_seed{first}"),
+            balance: Balance::GradNorm,
+            ..plain(PAPER_LAMBDA, first)
+        });
+        v.push(Variant {
+            name: format!("dpvl-alone_seed{first}"),
+            vector_loss: false,
+            ..plain(PAPER_LAMBDA, first)
+        });
+    }
+    v
+}
+
+/// Checks that two runs' saved training configurations differ in `field` only (and in
+/// nothing else), and that they ran the same number of steps: what makes a comparison fair.
+pub fn differ_only_in(
+    a: &serde_json::Value,
+    a_steps: usize,
+    b: &serde_json::Value,
+    b_steps: usize,
+    field: &str,
+) -> Result<()> {
+    if a_steps != b_steps {
+        bail!("the runs trained {a_steps} and {b_steps} steps");
+    }
+    let (Some(ao), Some(bo)) = (a.as_object(), b.as_object()) else {
+        bail!("a training configuration is not a JSON object");
+    };
+    if ao.get(field) == bo.get(field) {
+        bail!("the runs do not differ in {field}");
+    }
+    let mut keys: Vec<&String> = ao.keys().chain(bo.keys()).collect();
+    keys.sort();
+    keys.dedup();
+    for k in keys {
+        if k != field && ao.get(k) != bo.get(k) {
+            bail!(
+                "the runs differ in {k} too ({:?} and {:?}), not only in {field}",
+                ao.get(k),
+                bo.get(k)
+            );
+        }
+    }
+    Ok(())
+}
+
+/// What one run scored on one test set.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct Scores {
+    /// Percentages.
+    pub add_s: f64,
+    pub projection_2d: f64,
+    pub images: usize,
+    pub not_found: usize,
+    pub keypoint_error_px: Option<f64>,
+    pub hypothesis_spread_px: Option<f64>,
+    pub vector_consistency: Option<f64>,
+}
+
+/// One run's outcome.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct RunSummary {
+    pub obj_id: u32,
+    pub variant: Variant,
+    pub steps: usize,
+    pub config: serde_json::Value,
+    pub heldout: Scores,
+    pub real: Option<Scores>,
+    /// Mean proxy-voting distance (px) per epoch: on the training batches, and on the
+    /// held-out crops.
+    pub train_distance: Vec<(usize, f64)>,
+    pub heldout_distance: Vec<(usize, f64)>,
+}
+
+struct Object {
+    id: u32,
+    mesh: Mesh,
+    spec: ObjectSpec,
+}
+
+fn load_object(models: Option<&Path>, id: u32) -> Result<Object> {
+    let (mesh, diameter, symmetric) = match models {
+        Some(dir) => {
+            let mesh = Mesh::read_ply(&dir.join(format!("obj_{id:06}.ply")))?;
+            let info = read_models_info(&dir.join("models_info.json"))?;
+            let i = info.get(&id).with_context(|| {
+                format!("{}: object {id} is not in models_info.json", dir.display())
+            })?;
+            (mesh, i.diameter, i.is_symmetric())
+        }
+        None if id == crate::assets::APE_ID => {
+            let i = crate::assets::ape_info();
+            (crate::assets::ape_mesh(), i.diameter, i.is_symmetric())
+        }
+        None => bail!("object {id}: only the embedded ape (1) is available without --models"),
+    };
+    let spec = ObjectSpec {
+        obj_id: id,
+        diameter,
+        symmetric,
+        model_box: crate::train_cmd::mesh_box(&mesh),
+    };
+    Ok(Object { id, mesh, spec })
+}
+
+fn bar(len: usize, what: &str) -> ProgressBar {
+    let pb = ProgressBar::new(len as u64);
+    pb.set_style(
+        ProgressStyle::with_template(&format!(
+            "{what} {{bar:30}} {{pos}}/{{len}} {{msg}} [{{elapsed_precise}} < {{eta_precise}}]"
+        ))
+        .expect("valid template"),
+    );
+    pb
+}
+
+/// Writes a synthetic set unless `dir` already holds a finished one made with the same
+/// settings (a marker written last records them).
+fn synth_once(dir: &Path, job: &SynthJob, what: &str) -> Result<()> {
+    let marker = dir.join(".dpvl-experiment-data");
+    let stamp = format!("count {} seed {}\n", job.count, job.seed);
+    if std::fs::read_to_string(&marker).is_ok_and(|s| s == stamp) {
+        return Ok(());
+    }
+    if dir.exists() {
+        std::fs::remove_dir_all(dir).with_context(|| format!("cannot clear {}", dir.display()))?;
+    }
+    let pb = bar(job.count, what);
+    write_synthetic_dataset(dir, job, |d| pb.set_position(d as u64))
+        .with_context(|| format!("writing {}", dir.display()))?;
+    pb.finish_and_clear();
+    std::fs::write(&marker, stamp)?;
+    Ok(())
+}
+
+/// The background photos split 5:1 into training and held-out ones.
+fn split_backgrounds(dir: Option<&Path>) -> Result<(Backgrounds, Backgrounds)> {
+    let Some(dir) = dir else {
+        return Ok((Backgrounds::Procedural, Backgrounds::Procedural));
+    };
+    let Backgrounds::Photos(files) = Backgrounds::from_folder(dir).map_err(anyhow::Error::msg)?
+    else {
+        unreachable!("a folder gives photos");
+    };
+    if files.len() < 6 {
+        bail!(
+            "{}: at least 6 photos are needed to hold some out",
+            dir.display()
+        );
+    }
+    let (mut train, mut held) = (vec![], vec![]);
+    for (i, f) in files.into_iter().enumerate() {
+        if i % 6 == 5 { &mut held } else { &mut train }.push(f);
+    }
+    Ok((Backgrounds::Photos(train), Backgrounds::Photos(held)))
+}
+
+/// Per-epoch means of the `proxy_distance_px` column of a training log.
+fn per_epoch_train_distance(log: &Path) -> Result<Vec<(usize, f64)>> {
+    let text =
+        std::fs::read_to_string(log).with_context(|| format!("cannot read {}", log.display()))?;
+    let mut lines = text.lines();
+    let header: Vec<&str> = lines.next().context("empty log")?.split(',').collect();
+    let col = |n: &str| {
+        header
+            .iter()
+            .position(|h| *h == n)
+            .with_context(|| format!("{}: no {n}", log.display()))
+    };
+    let (e, d) = (col("epoch")?, col("proxy_distance_px")?);
+    let mut sums: std::collections::BTreeMap<usize, (f64, usize)> = Default::default();
+    for l in lines {
+        let f: Vec<&str> = l.split(',').collect();
+        if let (Some(Ok(epoch)), Some(Ok(dist))) = (
+            f.get(e).map(|s| s.parse::<usize>()),
+            f.get(d).map(|s| s.parse::<f64>()),
+        ) {
+            let s = sums.entry(epoch).or_default();
+            s.0 += dist;
+            s.1 += 1;
+        }
+    }
+    Ok(sums
+        .into_iter()
+        .map(|(k, (s, n))| (k, s / n as f64))
+        .collect())
+}
+
+fn heldout_distance(val_log: &Path) -> Vec<(usize, f64)> {
+    let Ok(text) = std::fs::read_to_string(val_log) else {
+        return vec![];
+    };
+    text.lines()
+        .skip(1)
+        .filter_map(|l| {
+            let f: Vec<&str> = l.split(',').collect();
+            Some((f.first()?.parse().ok()?, f.get(5)?.parse().ok()?))
+        })
+        .collect()
+}
+
+fn scores(e: &crate::eval_cmd::CheckpointEval) -> Scores {
+    let KeypointDiagnostics {
+        keypoint_error_px,
+        hypothesis_spread_px,
+        vector_consistency,
+    } = e.diagnostics.clone();
+    Scores {
+        add_s: e.report.mean_add_s * 100.0,
+        projection_2d: e.report.mean_projection_2d * 100.0,
+        images: e.images,
+        not_found: e.not_found,
+        keypoint_error_px,
+        hypothesis_spread_px,
+        vector_consistency,
+    }
+}
+
+/// Runs (or continues) the whole experiment and writes `ablation.md`, `ablation.json` and
+/// `fig4_proxy_distance.png` into `out`.
+pub fn ablation(a: &AblationArgs) -> Result<Vec<RunSummary>> {
+    if a.steps == 0 || a.batch == 0 || a.train_images == 0 || a.test_images == 0 {
+        bail!("--steps, --batch, --train-images and --test-images must be at least 1");
+    }
+    let runs = variants(&a.lambdas, &a.seeds, a.extras);
+    if runs.is_empty() {
+        bail!("no runs: give at least one lambda and one seed");
+    }
+    std::fs::create_dir_all(&a.out)
+        .with_context(|| format!("cannot create {}", a.out.display()))?;
+    let (train_bg, held_bg) = split_backgrounds(a.backgrounds.as_deref())?;
+    let mut distractors = vec![];
+    for &d in &a.distractors {
+        let o = load_object(a.models.as_deref(), d)?;
+        distractors.push((d, SceneObject::new(d, o.mesh).map_err(anyhow::Error::msg)?));
+    }
+    let mut summaries = vec![];
+    for &id in &a.objects {
+        let obj = load_object(a.models.as_deref(), id)?;
+        let target = SceneObject::new(id, obj.mesh.clone()).map_err(anyhow::Error::msg)?;
+        let others: Vec<SceneObject> = distractors
+            .iter()
+            .filter(|(d, _)| *d != id)
+            .map(|(_, o)| o.clone())
+            .collect();
+        let data = a.out.join(format!("data/obj{id:06}"));
+        let (train_dir, held_dir) = (data.join("train"), data.join("heldout"));
+        let job = |count, seed, backgrounds| SynthJob {
+            cfg: SynthConfig::default(),
+            count,
+            seed,
+            target: &target,
+            distractors: &others,
+            backgrounds,
+        };
+        synth_once(
+            &train_dir,
+            &job(a.train_images, 11, &train_bg),
+            "synth train  ",
+        )?;
+        synth_once(
+            &held_dir,
+            &job(a.test_images, 7777, &held_bg),
+            "synth held-out",
+        )?;
+        let kps = object_keypoints(&obj.mesh.vertices_f64()).map_err(anyhow::Error::msg)?;
+        let set = TrainingSet::open(std::slice::from_ref(&train_dir), id, kps.clone())?;
+        let held = Arc::new(TrainingSet::open(std::slice::from_ref(&held_dir), id, kps)?);
+        for v in &runs {
+            summaries.push(run_variant(a, &obj, v, &set, &held, &held_dir)?);
+        }
+        check_fair(&summaries, id)?;
+    }
+    write_outputs(a, &summaries)?;
+    Ok(summaries)
+}
+
+fn run_variant(
+    a: &AblationArgs,
+    obj: &Object,
+    v: &Variant,
+    set: &TrainingSet,
+    held: &Arc<TrainingSet>,
+    held_dir: &Path,
+) -> Result<RunSummary> {
+    let dir = a.out.join(format!("runs/obj{:06}/{}", obj.id, v.name));
+    let summary_path = dir.join("summary.json");
+    let cfg = TrainConfig {
+        lambda: v.lambda,
+        seed: v.seed,
+        balance: v.balance,
+        vector_loss: v.vector_loss,
+        batch: a.batch,
+        size: a.size,
+        // The step budget ends the runs; epochs only drive the learning-rate schedule.
+        epochs: 100_000,
+        ..Default::default()
+    };
+    let ckpt = checkpoint_path(&dir);
+    let done_steps = || -> Result<usize> { Ok(dpvl_net::checkpoint::load(&ckpt)?.0.step) };
+    if ckpt.is_file() && done_steps()? >= a.steps {
+        let saved = std::fs::read_to_string(&summary_path)
+            .ok()
+            .and_then(|t| serde_json::from_str::<RunSummary>(&t).ok());
+        if let Some(s) = saved {
+            if s.steps == a.steps && s.variant == *v {
+                eprintln!("{} object {}: done", v.name, obj.id);
+                return Ok(s);
+            }
+        }
+    } else {
+        let pb = bar(a.steps, &format!("obj {} {:<22}", obj.id, v.name));
+        train(
+            set,
+            &obj.spec,
+            &cfg,
+            &dir,
+            &RunOptions {
+                resume: ckpt.is_file(),
+                device: a.device,
+                max_steps: Some(a.steps),
+                validation: Some(Validation {
+                    set: held.clone(),
+                    crops: a.val_crops,
+                }),
+                ..Default::default()
+            },
+            |r, _| {
+                pb.set_position(r.step as u64 + 1);
+                pb.set_message(format!(
+                    "seg {:.3} vec {:.3} {:.1} px",
+                    r.seg, r.vector, r.proxy_distance_px
+                ));
+            },
+        )?;
+        pb.finish_and_clear();
+        let _ = crate::plot::plot_training_log(&log_path(&dir), &dir.join("curves.png"));
+    }
+    let (meta, _) = dpvl_net::checkpoint::load(&ckpt)?;
+    let options = PredictOptions::default();
+    let eval_on = |dataset: &Path, out: &str, max_images| {
+        evaluate_checkpoints(&EvalArgs {
+            checkpoints: std::slice::from_ref(&ckpt),
+            dataset,
+            objects: Some(&[obj.id]),
+            out: &dir.join(out),
+            device: a.device,
+            options: options.clone(),
+            overlays: 4,
+            max_images,
+            progress: true,
+        })
+    };
+    let heldout = scores(&eval_on(held_dir, "eval_heldout", None)?);
+    let real = match &a.real {
+        Some(r) => Some(scores(&eval_on(r, "eval_real", a.max_real_images)?)),
+        None => None,
+    };
+    let s = RunSummary {
+        obj_id: obj.id,
+        variant: v.clone(),
+        steps: meta.step,
+        config: meta.config,
+        heldout,
+        real,
+        train_distance: per_epoch_train_distance(&log_path(&dir))?,
+        heldout_distance: heldout_distance(&val_log_path(&dir)),
+    };
+    dpvl_data::bop::write_json(&summary_path, &s)?;
+    Ok(s)
+}
+
+/// The comparisons the experiment makes must be fair: lambda 0 against 1e-3 at each seed,
+/// and the extras against the lambda 1e-3 run of the first seed.
+fn check_fair(summaries: &[RunSummary], obj_id: u32) -> Result<()> {
+    let of = |pred: &dyn Fn(&Variant) -> bool| {
+        summaries
+            .iter()
+            .filter(|s| s.obj_id == obj_id && pred(&s.variant))
+            .collect::<Vec<_>>()
+    };
+    let plain = |s: &RunSummary| s.variant.balance == Balance::Fixed && s.variant.vector_loss;
+    for base in of(&|v| v.lambda == PAPER_LAMBDA && v.balance == Balance::Fixed && v.vector_loss) {
+        let pairs: Vec<(&RunSummary, &str)> = summaries
+            .iter()
+            .filter(|s| s.obj_id == obj_id && s.variant.seed == base.variant.seed)
+            .filter_map(|s| {
+                if plain(s) && s.variant.lambda == 0.0 {
+                    Some((s, "lambda"))
+                } else if s.variant.balance == Balance::GradNorm {
+                    Some((s, "balance"))
+                } else if !s.variant.vector_loss {
+                    Some((s, "vector_loss"))
+                } else {
+                    None
+                }
+            })
+            .collect();
+        for (other, field) in pairs {
+            differ_only_in(&base.config, base.steps, &other.config, other.steps, field)
+                .with_context(|| {
+                    format!(
+                        "object {obj_id}: {} against {} is not a fair comparison",
+                        other.variant.name, base.variant.name
+                    )
+                })?;
+        }
+    }
+    Ok(())
+}
+
+fn fmt_opt(v: Option<f64>, digits: usize) -> String {
+    v.map_or("-".into(), |v| format!("{v:.digits$}"))
+}
+
+fn write_outputs(a: &AblationArgs, summaries: &[RunSummary]) -> Result<()> {
+    dpvl_data::bop::write_json(&a.out.join("ablation.json"), &summaries)?;
+    let mut md = String::new();
+    let _ = writeln!(
+        md,
+        "# Ablation: {} steps of batch {} per run, {} training and {} held-out images per object\n",
+        a.steps, a.batch, a.train_images, a.test_images
+    );
+    let sets: Vec<(&str, fn(&RunSummary) -> Option<&Scores>)> = vec![
+        ("held-out synthetic", |s| Some(&s.heldout)),
+        ("real", |s| s.real.as_ref()),
+    ];
+    for (name, get) in sets {
+        if summaries.iter().all(|s| get(s).is_none()) {
+            continue;
+        }
+        let _ = writeln!(md, "## {name}\n");
+        let _ = writeln!(
+            md,
+            "| object | run | ADD(-S) % | 2D proj. % | keypoint error px | hypothesis spread px | vectors pointing right | not found |"
+        );
+        let _ = writeln!(md, "| --- | --- | --- | --- | --- | --- | --- | --- |");
+        for s in summaries {
+            if let Some(x) = get(s) {
+                let _ = writeln!(
+                    md,
+                    "| {} | {} | {:.1} | {:.1} | {} | {} | {} | {}/{} |",
+                    s.obj_id,
+                    s.variant.name,
+                    x.add_s,
+                    x.projection_2d,
+                    fmt_opt(x.keypoint_error_px, 2),
+                    fmt_opt(x.hypothesis_spread_px, 2),
+                    fmt_opt(x.vector_consistency, 3),
+                    x.not_found,
+                    x.images
+                );
+            }
+        }
+        // Means over objects per run, as the paper's Table 4.
+        let _ = writeln!(md, "\nMean over objects:\n");
+        let _ = writeln!(md, "| run | ADD(-S) % | 2D proj. % |");
+        let _ = writeln!(md, "| --- | --- | --- |");
+        let mut names: Vec<&str> = summaries.iter().map(|s| s.variant.name.as_str()).collect();
+        names.dedup();
+        let mut seen = std::collections::HashSet::new();
+        for n in names {
+            if !seen.insert(n) {
+                continue;
+            }
+            let xs: Vec<&Scores> = summaries
+                .iter()
+                .filter(|s| s.variant.name == n)
+                .filter_map(get)
+                .collect();
+            let m = |f: fn(&Scores) -> f64| xs.iter().map(|x| f(x)).sum::<f64>() / xs.len() as f64;
+            let _ = writeln!(
+                md,
+                "| {n} | {:.1} | {:.1} |",
+                m(|x| x.add_s),
+                m(|x| x.projection_2d)
+            );
+        }
+        let _ = writeln!(md);
+    }
+    // Fig. 4: lambda 0 against 1e-3, first seed, per object.
+    let first_seed = a.seeds.first().copied().unwrap_or(0);
+    let mut panels = vec![];
+    for &id in &a.objects {
+        let mut series = vec![];
+        for s in summaries.iter().filter(|s| {
+            s.obj_id == id
+                && s.variant.seed == first_seed
+                && s.variant.balance == Balance::Fixed
+                && s.variant.vector_loss
+                && (s.variant.lambda == 0.0 || s.variant.lambda == PAPER_LAMBDA)
+        }) {
+            let l = lambda_name(s.variant.lambda);
+            let pts = |v: &[(usize, f64)]| v.iter().map(|&(e, d)| (e as f64 + 1.0, d)).collect();
+            series.push(Series {
+                name: format!("train, lambda {l}"),
+                points: pts(&s.train_distance),
+            });
+            series.push(Series {
+                name: format!("held-out, lambda {l}"),
+                points: pts(&s.heldout_distance),
+            });
+        }
+        if series.iter().any(|s| !s.points.is_empty()) {
+            panels.push((format!("object {id}: proxy-voting distance (px)"), series));
+        }
+    }
+    if !panels.is_empty() {
+        plot_panels(&a.out.join("fig4_proxy_distance.png"), &panels, "epoch")?;
+        let _ = writeln!(
+            md,
+            "![proxy-voting distance per epoch](fig4_proxy_distance.png)\n"
+        );
+    }
+    std::fs::write(a.out.join("ablation.md"), md)
+        .with_context(|| format!("cannot write {}", a.out.display()))?;
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_runs_are_every_lambda_then_the_key_pair_per_extra_seed() {
+        let v = variants(&[0.0, 1e-4, 1e-3, 1e-2], &[0, 1], true);
+        let names: Vec<&str> = v.iter().map(|v| v.name.as_str()).collect();
+        assert_eq!(
+            names,
+            [
+                "lambda0_seed0",
+                "lambda1e-4_seed0",
+                "lambda1e-3_seed0",
+                "lambda1e-2_seed0",
+                "lambda0_seed1",
+                "lambda1e-3_seed1",
+                "gradnorm_seed0",
+                "dpvl-alone_seed0"
+            ]
+        );
+        assert_eq!(v[6].balance, Balance::GradNorm);
+        assert!(!v[7].vector_loss && v[7].lambda == 1e-3);
+        assert!(variants(&[1e-3], &[], false).is_empty());
+    }
+
+    #[test]
+    fn a_fair_comparison_differs_in_one_setting_and_not_in_steps() {
+        let cfg = |lambda: f64, seed: u64| {
+            serde_json::to_value(TrainConfig {
+                lambda,
+                seed,
+                ..Default::default()
+            })
+            .unwrap()
+        };
+        assert!(differ_only_in(&cfg(1e-3, 0), 500, &cfg(0.0, 0), 500, "lambda").is_ok());
+        let e = differ_only_in(&cfg(1e-3, 0), 500, &cfg(0.0, 1), 500, "lambda").unwrap_err();
+        assert!(e.to_string().contains("seed"), "{e}");
+        let e = differ_only_in(&cfg(1e-3, 0), 500, &cfg(0.0, 0), 400, "lambda").unwrap_err();
+        assert!(e.to_string().contains("steps"), "{e}");
+        let e = differ_only_in(&cfg(1e-3, 0), 500, &cfg(1e-3, 0), 500, "lambda").unwrap_err();
+        assert!(e.to_string().contains("do not differ"), "{e}");
+        // A setting one of them lacks counts as a difference.
+        let mut partial = cfg(0.0, 0);
+        partial.as_object_mut().unwrap().remove("batch");
+        assert!(differ_only_in(&cfg(1e-3, 0), 500, &partial, 500, "lambda").is_err());
+    }
+
+    #[test]
+    fn per_epoch_distances_average_the_log_rows_of_each_epoch() {
+        let dir = std::env::temp_dir().join(format!("dpvl-exp-log-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let log = dir.join("log.csv");
+        std::fs::write(
+            &log,
+            "step,epoch,proxy_distance_px\n0,0,10\n1,0,20\n2,1,5\nbroken\n3,1,7\n",
+        )
+        .unwrap();
+        assert_eq!(
+            per_epoch_train_distance(&log).unwrap(),
+            vec![(0, 15.0), (1, 6.0)]
+        );
+        assert!(per_epoch_train_distance(&dir.join("missing.csv")).is_err());
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+}
