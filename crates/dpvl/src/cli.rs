@@ -68,6 +68,10 @@ pub enum Command {
         /// BOP-challenge results (scene_id,im_id,obj_id,score,R,t,time).
         #[arg(long, conflicts_with = "checkpoint")]
         results: Option<PathBuf>,
+        /// The ceiling instead of a model: GT keypoints with this much Gaussian noise (px),
+        /// through the same PnP.
+        #[arg(long, conflicts_with_all = ["checkpoint", "results"])]
+        oracle_noise: Option<f64>,
         /// Checkpoints to run (one per object).
         #[arg(long, num_args = 1..)]
         checkpoint: Vec<PathBuf>,
@@ -396,6 +400,7 @@ pub fn run(cli: Cli) -> Result<()> {
         }),
         Command::Eval {
             results,
+            oracle_noise,
             checkpoint,
             dataset,
             objects,
@@ -406,6 +411,22 @@ pub fn run(cli: Cli) -> Result<()> {
             json,
         } => match results {
             Some(results) => eval_results(&results, &dataset, objects.as_deref(), json),
+            None if oracle_noise.is_some() => {
+                let sigma = oracle_noise.unwrap_or(0.0);
+                let ds = BopDataset::open(&dataset)?;
+                let res = crate::eval_cmd::oracle_results(&ds, objects.as_deref(), sigma, 0)?;
+                let report = eval::evaluate(&ds, &res, objects.as_deref(), &Thresholds::default())?;
+                if json {
+                    println!("{}", serde_json::to_string_pretty(&report)?);
+                } else {
+                    print!("{}", eval::format_table(&report));
+                    println!(
+                        "oracle: GT keypoints with {sigma} px Gaussian noise, {} instances",
+                        report.instances.len()
+                    );
+                }
+                Ok(())
+            }
             None if checkpoint.is_empty() => bail!("give --results R.csv or --checkpoint C"),
             None => {
                 let e = crate::eval_cmd::evaluate_checkpoints(&crate::eval_cmd::EvalArgs {

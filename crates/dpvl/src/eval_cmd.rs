@@ -254,3 +254,67 @@ fn restrict(ds: &BopDataset, kept: &std::collections::HashSet<(u32, u32, u32)>) 
     }
     d
 }
+
+/// The oracle: every GT instance's 9 keypoints projected with the GT pose, moved by Gaussian
+/// noise of `sigma` px, and turned into a pose by the same PnP as `predict`. Its scores are
+/// the ceiling for a keypoint detector with that error on this dataset (a small object far
+/// away has its depth fixed by a few pixels, so even 1 px of error costs ADD).
+pub fn oracle_results(
+    ds: &BopDataset,
+    objects: Option<&[u32]>,
+    sigma: f64,
+    seed: u64,
+) -> Result<Vec<BopResult>> {
+    use rand::{Rng, SeedableRng};
+    if !(sigma.is_finite() && sigma >= 0.0) {
+        bail!("--oracle-noise must be a non-negative number of pixels, got {sigma}");
+    }
+    // Box-Muller: one standard normal draw.
+    let normal = |rng: &mut rand_chacha::ChaCha8Rng| {
+        let u: f64 = rng.gen_range(f64::EPSILON..1.0);
+        let v: f64 = rng.gen();
+        (-2.0 * u.ln()).sqrt() * (std::f64::consts::TAU * v).cos()
+    };
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+    let mut keypoints: std::collections::HashMap<u32, Vec<nalgebra::Vector3<f64>>> =
+        Default::default();
+    let mut out = vec![];
+    for scene in &ds.scenes {
+        for im in scene.images.values() {
+            let camera = ds.camera(im)?;
+            for g in &im.instances {
+                if objects.is_some_and(|o| !o.contains(&g.obj_id)) {
+                    continue;
+                }
+                if !keypoints.contains_key(&g.obj_id) {
+                    let mesh = dpvl_data::Mesh::read_ply(&ds.model_path(g.obj_id, false)?)?;
+                    let k = dpvl_geometry::object_keypoints(&mesh.vertices_f64())
+                        .map_err(anyhow::Error::msg)?;
+                    keypoints.insert(g.obj_id, k.to_vec());
+                }
+                let kps = &keypoints[&g.obj_id];
+                let uv: Option<Vec<nalgebra::Point2<f64>>> = kps
+                    .iter()
+                    .map(|k| {
+                        camera.project(&g.pose.transform(k)).map(|p| {
+                            let (dx, dy) = (sigma * normal(&mut rng), sigma * normal(&mut rng));
+                            nalgebra::Point2::new(p.x + dx, p.y + dy)
+                        })
+                    })
+                    .collect();
+                let Some(uv) = uv else { continue };
+                if let Ok(pose) = dpvl_geometry::pnp::solve_pnp(kps, &uv, &camera, None) {
+                    out.push(BopResult {
+                        scene_id: scene.id,
+                        im_id: im.im_id,
+                        obj_id: g.obj_id,
+                        score: 1.0,
+                        pose,
+                        time: -1.0,
+                    });
+                }
+            }
+        }
+    }
+    Ok(out)
+}

@@ -303,8 +303,8 @@ fn scores(e: &crate::eval_cmd::CheckpointEval) -> Scores {
         vector_consistency,
     } = e.diagnostics.clone();
     Scores {
-        add_s: e.report.mean_add_s * 100.0,
-        projection_2d: e.report.mean_projection_2d * 100.0,
+        add_s: e.report.mean_add_s,
+        projection_2d: e.report.mean_projection_2d,
         images: e.images,
         not_found: e.not_found,
         keypoint_error_px,

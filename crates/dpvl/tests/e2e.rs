@@ -311,3 +311,75 @@ fn the_demo_runs_end_to_end_and_writes_its_report() {
     );
     assert!(foreign.join("keep.txt").is_file());
 }
+
+/// The ablation on a tiny budget: every run trains and is scored, the fairness check passes
+/// on the saved configs, the figure and tables are written, and a rerun does no work again
+/// except for a run whose results were lost.
+#[test]
+fn the_ablation_runs_resumes_and_compares_fairly() {
+    let dir = tmp("ablation");
+    let out = dir.join("abl");
+    let args = [
+        "experiment",
+        "ablation",
+        "--out",
+        s(&out),
+        "--steps",
+        "2",
+        "--batch",
+        "2",
+        "--size",
+        "64x64",
+        "--train-images",
+        "4",
+        "--test-images",
+        "2",
+        "--lambdas",
+        "0,1e-3",
+        "--seeds",
+        "0",
+        "--extras",
+        "--val-crops",
+        "2",
+    ];
+    let stdout = ok(&dpvl(&args));
+    assert!(stdout.contains("4 runs"), "{stdout}");
+    let runs: Vec<Value> =
+        serde_json::from_str(&std::fs::read_to_string(out.join("ablation.json")).unwrap()).unwrap();
+    let names: Vec<&str> = runs
+        .iter()
+        .map(|r| r["variant"]["name"].as_str().unwrap())
+        .collect();
+    assert_eq!(
+        names,
+        [
+            "lambda0_seed0",
+            "lambda1e-3_seed0",
+            "gradnorm_seed0",
+            "dpvl-alone_seed0"
+        ]
+    );
+    for r in &runs {
+        assert_eq!(r["steps"], 2);
+        assert_eq!(r["heldout"]["images"], 2);
+        assert!(!r["heldout_distance"].as_array().unwrap().is_empty());
+    }
+    // The saved configs differ in lambda only, so the comparison is fair.
+    let (a, b) = (&runs[0]["config"], &runs[1]["config"]);
+    let mut a2 = a.clone();
+    a2["lambda"] = b["lambda"].clone();
+    assert_eq!(&a2, b);
+    assert!(out.join("fig4_proxy_distance.png").is_file());
+    let md = std::fs::read_to_string(out.join("ablation.md")).unwrap();
+    assert!(md.contains("| 1 | gradnorm_seed0 |"), "{md}");
+
+    // Rerun: nothing to do; lose one run's results: only that one is scored again.
+    let lost = out.join("runs/obj000001/lambda0_seed0/summary.json");
+    std::fs::remove_file(&lost).unwrap();
+    let o = dpvl(&args);
+    ok(&o);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(err.matches(": done").count(), 3, "{err}");
+    assert!(lost.is_file());
+    std::fs::remove_dir_all(&dir).unwrap();
+}
