@@ -47,7 +47,7 @@ pub fn run(a: &DemoArgs) -> Result<DemoOutcome> {
     if a.train_images == 0 || a.test_images == 0 {
         bail!("--train-images and --test-images must be at least 1");
     }
-    if !(a.minutes > 0.0) {
+    if a.minutes.is_nan() || a.minutes <= 0.0 {
         bail!("--minutes must be positive");
     }
     prepare_folder(&a.out)?;

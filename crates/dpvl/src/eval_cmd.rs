@@ -286,13 +286,15 @@ pub fn oracle_results(
                 if objects.is_some_and(|o| !o.contains(&g.obj_id)) {
                     continue;
                 }
-                if !keypoints.contains_key(&g.obj_id) {
-                    let mesh = dpvl_data::Mesh::read_ply(&ds.model_path(g.obj_id, false)?)?;
-                    let k = dpvl_geometry::object_keypoints(&mesh.vertices_f64())
-                        .map_err(anyhow::Error::msg)?;
-                    keypoints.insert(g.obj_id, k.to_vec());
-                }
-                let kps = &keypoints[&g.obj_id];
+                let kps = match keypoints.entry(g.obj_id) {
+                    std::collections::hash_map::Entry::Occupied(e) => e.into_mut(),
+                    std::collections::hash_map::Entry::Vacant(e) => {
+                        let mesh = dpvl_data::Mesh::read_ply(&ds.model_path(g.obj_id, false)?)?;
+                        let k = dpvl_geometry::object_keypoints(&mesh.vertices_f64())
+                            .map_err(anyhow::Error::msg)?;
+                        e.insert(k.to_vec())
+                    }
+                };
                 let uv: Option<Vec<nalgebra::Point2<f64>>> = kps
                     .iter()
                     .map(|k| {

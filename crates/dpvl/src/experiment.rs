@@ -518,7 +518,8 @@ fn write_outputs(a: &AblationArgs, summaries: &[RunSummary]) -> Result<()> {
         "# Ablation: {} steps of batch {} per run, {} training and {} held-out images per object\n",
         a.steps, a.batch, a.train_images, a.test_images
     );
-    let sets: Vec<(&str, fn(&RunSummary) -> Option<&Scores>)> = vec![
+    type Pick = fn(&RunSummary) -> Option<&Scores>;
+    let sets: Vec<(&str, Pick)> = vec![
         ("held-out synthetic", |s| Some(&s.heldout)),
         ("real", |s| s.real.as_ref()),
     ];

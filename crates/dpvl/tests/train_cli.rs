@@ -54,6 +54,7 @@ fn a_short_run_checkpoints_logs_plots_and_resumes() {
         "log.csv",
         "curves.png",
         "val.json",
+        "val_log.csv",
     ] {
         assert!(run.join(f).is_file(), "missing {f}");
     }
