@@ -203,6 +203,10 @@ pub enum Command {
         /// GradNorm's asymmetry alpha.
         #[arg(long, default_value_t = 1.5)]
         gradnorm_alpha: f64,
+        /// Epochs between learning-rate decays (x0.85, PVNet's schedule). On a small training
+        /// set an epoch is a few steps, so raise this there.
+        #[arg(long, default_value_t = 5)]
+        lr_every_epochs: usize,
         /// Train segmentation + lambda * DPVL only, without the smooth-L1 vector loss (the
         /// paper's Sec. 3.4 claim that this does not converge); pass a larger --lambda with it.
         #[arg(long)]
@@ -653,6 +657,7 @@ pub fn run(cli: Cli) -> Result<()> {
             background_crops,
             balance,
             gradnorm_alpha,
+            lr_every_epochs,
             no_vector_loss,
             val,
             val_count,
@@ -669,6 +674,7 @@ pub fn run(cli: Cli) -> Result<()> {
                 background_crops,
                 balance,
                 gradnorm_alpha,
+                lr_every_epochs,
                 vector_loss: !no_vector_loss,
                 ..Default::default()
             };
