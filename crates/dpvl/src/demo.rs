@@ -186,11 +186,13 @@ pub fn run(a: &DemoArgs) -> Result<DemoOutcome> {
     })
 }
 
-fn bar(len: usize, what: &str) -> ProgressBar {
+/// A progress bar for a stage of a long job (the demo, the experiments): position, message,
+/// elapsed time and ETA.
+pub(crate) fn bar(len: usize, what: &str) -> ProgressBar {
     let pb = ProgressBar::new(len as u64);
     pb.set_style(
         ProgressStyle::with_template(&format!(
-            "{what} {{bar:30}} {{pos}}/{{len}} {{msg}} [{{elapsed_precise}}]"
+            "{what} {{bar:30}} {{pos}}/{{len}} {{msg}} [{{elapsed_precise}} < {{eta_precise}}]"
         ))
         .expect("valid template"),
     );

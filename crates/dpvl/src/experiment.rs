@@ -7,6 +7,7 @@
 //! writes a table, a figure and a JSON summary. Everything is resumable: finished data sets,
 //! runs and evaluations are kept, an interrupted run continues from its checkpoint.
 
+use crate::demo::bar;
 use crate::eval_cmd::{evaluate_checkpoints, EvalArgs, KeypointDiagnostics};
 use crate::plot::{plot_panels, Series};
 use crate::predict::PredictOptions;
@@ -22,7 +23,6 @@ use dpvl_net::train::{
 use dpvl_render::background::Backgrounds;
 use dpvl_render::compose::{SceneObject, SynthConfig};
 use dpvl_render::dataset::{write_synthetic_dataset, SynthJob};
-use indicatif::{ProgressBar, ProgressStyle};
 use serde::{Deserialize, Serialize};
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
@@ -198,17 +198,6 @@ fn load_object(models: Option<&Path>, id: u32) -> Result<Object> {
         model_box: crate::train_cmd::mesh_box(&mesh),
     };
     Ok(Object { id, mesh, spec })
-}
-
-fn bar(len: usize, what: &str) -> ProgressBar {
-    let pb = ProgressBar::new(len as u64);
-    pb.set_style(
-        ProgressStyle::with_template(&format!(
-            "{what} {{bar:30}} {{pos}}/{{len}} {{msg}} [{{elapsed_precise}} < {{eta_precise}}]"
-        ))
-        .expect("valid template"),
-    );
-    pb
 }
 
 /// Writes a synthetic set unless `dir` already holds a finished one made with the same
