@@ -276,51 +276,8 @@ impl PredictFlags {
 pub enum ExperimentCommand {
     /// The lambda ablation (paper Table 4) and the proxy-voting distance per epoch (Fig. 4):
     /// every lambda on the same data, seed and steps; lambda 0 and 1e-3 again per extra seed;
-    /// with --extras also GradNorm and DPVL alone. Resumable: rerun the same command.
-    Ablation {
-        #[arg(long, default_value = "dpvl-ablation")]
-        out: PathBuf,
-        #[arg(long, value_delimiter = ',', default_value = "1")]
-        objects: Vec<u32>,
-        /// A folder of obj_NNNNNN.ply and models_info.json (a BOP models/ folder); without
-        /// it only the embedded ape (1).
-        #[arg(long)]
-        models: Option<PathBuf>,
-        /// Objects of --models pasted as occluders.
-        #[arg(long, value_delimiter = ',')]
-        distractors: Vec<u32>,
-        #[arg(long, value_delimiter = ',', default_value = "0,1e-4,1e-3,1e-2")]
-        lambdas: Vec<f64>,
-        #[arg(long, value_delimiter = ',', default_value = "0,1")]
-        seeds: Vec<u64>,
-        /// Also GradNorm and DPVL-alone runs at lambda 1e-3.
-        #[arg(long)]
-        extras: bool,
-        /// Training steps per run (the same for every run).
-        #[arg(long, default_value_t = 1000)]
-        steps: usize,
-        #[arg(long, default_value_t = 8)]
-        batch: usize,
-        #[arg(long, default_value = "128x128")]
-        size: String,
-        #[arg(long, default_value_t = 1000)]
-        train_images: usize,
-        #[arg(long, default_value_t = 100)]
-        test_images: usize,
-        /// Background photos (every sixth is held out); default procedural backgrounds.
-        #[arg(long)]
-        backgrounds: Option<PathBuf>,
-        /// A real BOP test set to score every run on too.
-        #[arg(long)]
-        real: Option<PathBuf>,
-        #[arg(long)]
-        max_real_images: Option<usize>,
-        /// Held-out crops scored after every epoch.
-        #[arg(long, default_value_t = 32)]
-        val_crops: usize,
-        #[arg(long, default_value = "cpu")]
-        device: String,
-    },
+    /// with --extras OBJ also GradNorm and DPVL alone for those objects. Resumable: rerun the same command.
+    Ablation(crate::experiment::AblationArgs),
 }
 
 #[derive(Clone, Copy, clap::ValueEnum)]
@@ -474,53 +431,16 @@ pub fn run(cli: Cli) -> Result<()> {
             }
         },
         Command::Experiment { which } => match which {
-            ExperimentCommand::Ablation {
-                out,
-                objects,
-                models,
-                distractors,
-                lambdas,
-                seeds,
-                extras,
-                steps,
-                batch,
-                size,
-                train_images,
-                test_images,
-                backgrounds,
-                real,
-                max_real_images,
-                val_crops,
-                device,
-            } => {
-                let args = crate::experiment::AblationArgs {
-                    out: out.clone(),
-                    objects,
-                    models,
-                    distractors,
-                    lambdas,
-                    seeds,
-                    extras,
-                    steps,
-                    batch,
-                    size: crate::train_cmd::parse_size(&size)?,
-                    train_images,
-                    test_images,
-                    backgrounds,
-                    real,
-                    max_real_images,
-                    val_crops,
-                    device: crate::train_cmd::parse_device(&device)?,
-                };
+            ExperimentCommand::Ablation(args) => {
                 let runs = crate::experiment::ablation(&args)?;
                 print!(
                     "{}",
-                    std::fs::read_to_string(out.join("ablation.md")).unwrap_or_default()
+                    std::fs::read_to_string(args.out.join("ablation.md")).unwrap_or_default()
                 );
                 println!(
                     "{} runs; tables and figure in {}",
                     runs.len(),
-                    out.display()
+                    args.out.display()
                 );
                 Ok(())
             }

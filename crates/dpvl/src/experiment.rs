@@ -28,30 +28,54 @@ use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
+/// The experiment's settings; also its command line (`dpvl experiment ablation`).
+#[derive(clap::Args, Clone, Debug)]
 pub struct AblationArgs {
+    #[arg(long, default_value = "dpvl-ablation")]
     pub out: PathBuf,
+    #[arg(long, value_delimiter = ',', default_value = "1")]
     pub objects: Vec<u32>,
-    /// A folder of `obj_NNNNNN.ply` with `models_info.json` (e.g. a BOP `models/`); without
-    /// it only the embedded ape (object 1) is available.
+    /// A folder of obj_NNNNNN.ply and models_info.json (a BOP models/ folder); without it only
+    /// the embedded ape (1).
+    #[arg(long)]
     pub models: Option<PathBuf>,
-    /// Other objects of `models` pasted as occluders.
+    /// Objects of --models pasted as occluders.
+    #[arg(long, value_delimiter = ',')]
     pub distractors: Vec<u32>,
+    #[arg(long, value_delimiter = ',', default_value = "0,1e-4,1e-3,1e-2")]
     pub lambdas: Vec<f64>,
     /// The first seed trains every lambda; further seeds repeat lambda 0 and 1e-3.
+    #[arg(long, value_delimiter = ',', default_value = "0,1")]
     pub seeds: Vec<u64>,
-    /// Also train GradNorm and DPVL-alone variants (at lambda 1e-3, first seed).
-    pub extras: bool,
+    /// Objects (of --objects) that also get GradNorm and DPVL-alone runs at lambda 1e-3 and
+    /// the first seed. A list rather than a switch: the two runs are a large part of a CPU
+    /// budget, and one object is enough to test the claims.
+    #[arg(long, value_delimiter = ',')]
+    pub extras: Vec<u32>,
+    /// Training steps per run (the same for every run).
+    #[arg(long, default_value_t = 1000)]
     pub steps: usize,
+    #[arg(long, default_value_t = 8)]
     pub batch: usize,
+    #[arg(long, default_value = "128x128", value_parser = crate::train_cmd::parse_size)]
     pub size: BatchSize,
+    #[arg(long, default_value_t = 1000)]
     pub train_images: usize,
+    #[arg(long, default_value_t = 100)]
     pub test_images: usize,
-    /// Background photos; every sixth goes to the held-out set only.
+    /// Background photos (every sixth goes to the held-out set only); default procedural
+    /// backgrounds.
+    #[arg(long)]
     pub backgrounds: Option<PathBuf>,
     /// A real BOP test set to score every run on as well.
+    #[arg(long)]
     pub real: Option<PathBuf>,
+    #[arg(long)]
     pub max_real_images: Option<usize>,
+    /// Held-out crops scored after every epoch.
+    #[arg(long, default_value_t = 32)]
     pub val_crops: usize,
+    #[arg(long, default_value = "cpu", value_parser = crate::train_cmd::parse_device)]
     pub device: tch::Device,
 }
 
@@ -308,9 +332,11 @@ pub fn ablation(a: &AblationArgs) -> Result<Vec<RunSummary>> {
     if a.steps == 0 || a.batch == 0 || a.train_images == 0 || a.test_images == 0 {
         bail!("--steps, --batch, --train-images and --test-images must be at least 1");
     }
-    let runs = variants(&a.lambdas, &a.seeds, a.extras);
-    if runs.is_empty() {
+    if variants(&a.lambdas, &a.seeds, false).is_empty() {
         bail!("no runs: give at least one lambda and one seed");
+    }
+    if let Some(e) = a.extras.iter().find(|e| !a.objects.contains(e)) {
+        bail!("--extras {e}: object {e} is not among --objects");
     }
     std::fs::create_dir_all(&a.out)
         .with_context(|| format!("cannot create {}", a.out.display()))?;
@@ -352,7 +378,7 @@ pub fn ablation(a: &AblationArgs) -> Result<Vec<RunSummary>> {
         let kps = object_keypoints(&obj.mesh.vertices_f64()).map_err(anyhow::Error::msg)?;
         let set = TrainingSet::open(std::slice::from_ref(&train_dir), id, kps.clone())?;
         let held = Arc::new(TrainingSet::open(std::slice::from_ref(&held_dir), id, kps)?);
-        for v in &runs {
+        for v in &variants(&a.lambdas, &a.seeds, a.extras.contains(&id)) {
             summaries.push(run_variant(a, &obj, v, &set, &held, &held_dir)?);
         }
         check_fair(&summaries, id)?;

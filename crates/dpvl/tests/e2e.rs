@@ -339,9 +339,15 @@ fn the_ablation_runs_resumes_and_compares_fairly() {
         "--seeds",
         "0",
         "--extras",
+        "1",
         "--val-crops",
         "2",
     ];
+    // The extra runs can only be asked for an object the experiment trains.
+    fails_cleanly(
+        &dpvl(&["experiment", "ablation", "--out", s(&out), "--extras", "8"]),
+        "object 8 is not among --objects",
+    );
     let stdout = ok(&dpvl(&args));
     assert!(stdout.contains("4 runs"), "{stdout}");
     let runs: Vec<Value> =
