@@ -176,6 +176,13 @@ pub struct Scores {
     pub keypoint_error_px: Option<f64>,
     pub hypothesis_spread_px: Option<f64>,
     pub vector_consistency: Option<f64>,
+    /// Medians over the instances, a not-found one counting as infinitely wrong (None when
+    /// half or more are not found). Below the thresholds' 0% they still show which run is
+    /// closer, where the means are swamped by a few poses hundreds of metres off.
+    #[serde(default)]
+    pub median_add_s_mm: Option<f64>,
+    #[serde(default)]
+    pub median_projection_px: Option<f64>,
 }
 
 /// One run's outcome.
@@ -309,7 +316,44 @@ fn heldout_distance(val_log: &Path) -> Vec<(usize, f64)> {
         .collect()
 }
 
+/// The median of per-instance errors where None (not found) is worse than any error.
+pub fn median_error(errors: impl Iterator<Item = Option<f64>>) -> Option<f64> {
+    let mut v: Vec<f64> = errors.map(|e| e.unwrap_or(f64::INFINITY)).collect();
+    if v.is_empty() {
+        return None;
+    }
+    v.sort_by(f64::total_cmp);
+    let n = v.len();
+    let m = if n % 2 == 1 {
+        v[n / 2]
+    } else {
+        (v[n / 2 - 1] + v[n / 2]) / 2.0
+    };
+    m.is_finite().then_some(m)
+}
+
+/// Fills in the medians of a summary written before they existed, from the evaluation's
+/// `report.json`, so that an old experiment need not be evaluated again.
+fn add_medians(s: &mut Scores, report: &Path) {
+    if s.median_add_s_mm.is_some() || s.median_projection_px.is_some() {
+        return;
+    }
+    let Some(r) = std::fs::read_to_string(report)
+        .ok()
+        .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
+    else {
+        return;
+    };
+    let Some(inst) = r["report"]["instances"].as_array() else {
+        return;
+    };
+    let col = |k: &str| median_error(inst.iter().map(|i| i[k].as_f64()));
+    s.median_add_s_mm = col("add_s_mm");
+    s.median_projection_px = col("projection_px");
+}
+
 fn scores(e: &crate::eval_cmd::CheckpointEval) -> Scores {
+    let inst = &e.report.instances;
     let KeypointDiagnostics {
         keypoint_error_px,
         hypothesis_spread_px,
@@ -323,6 +367,8 @@ fn scores(e: &crate::eval_cmd::CheckpointEval) -> Scores {
         keypoint_error_px,
         hypothesis_spread_px,
         vector_consistency,
+        median_add_s_mm: median_error(inst.iter().map(|i| i.add_s_mm)),
+        median_projection_px: median_error(inst.iter().map(|i| i.projection_px)),
     }
 }
 
@@ -414,9 +460,13 @@ fn run_variant(
         let saved = std::fs::read_to_string(&summary_path)
             .ok()
             .and_then(|t| serde_json::from_str::<RunSummary>(&t).ok());
-        if let Some(s) = saved {
+        if let Some(mut s) = saved {
             if s.steps == a.steps && s.variant == *v {
                 eprintln!("{} object {}: done", v.name, obj.id);
+                add_medians(&mut s.heldout, &dir.join("eval_heldout/report.json"));
+                if let Some(r) = &mut s.real {
+                    add_medians(r, &dir.join("eval_real/report.json"));
+                }
                 return Ok(s);
             }
         }
@@ -545,18 +595,23 @@ fn write_outputs(a: &AblationArgs, summaries: &[RunSummary]) -> Result<()> {
         let _ = writeln!(md, "## {name}\n");
         let _ = writeln!(
             md,
-            "| object | run | ADD(-S) % | 2D proj. % | keypoint error px | hypothesis spread px | vectors pointing right | not found |"
+            "| object | run | ADD(-S) % | 2D proj. % | median ADD(-S) mm | median 2D proj. px | keypoint error px | hypothesis spread px | vectors pointing right | not found |"
         );
-        let _ = writeln!(md, "| --- | --- | --- | --- | --- | --- | --- | --- |");
+        let _ = writeln!(
+            md,
+            "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"
+        );
         for s in summaries {
             if let Some(x) = get(s) {
                 let _ = writeln!(
                     md,
-                    "| {} | {} | {:.1} | {:.1} | {} | {} | {} | {}/{} |",
+                    "| {} | {} | {:.1} | {:.1} | {} | {} | {} | {} | {} | {}/{} |",
                     s.obj_id,
                     s.variant.name,
                     x.add_s,
                     x.projection_2d,
+                    fmt_opt(x.median_add_s_mm, 1),
+                    fmt_opt(x.median_projection_px, 1),
                     fmt_opt(x.keypoint_error_px, 2),
                     fmt_opt(x.hypothesis_spread_px, 2),
                     fmt_opt(x.vector_consistency, 3),
@@ -591,6 +646,28 @@ fn write_outputs(a: &AblationArgs, summaries: &[RunSummary]) -> Result<()> {
         }
         let _ = writeln!(md);
     }
+    // Fig. 4's numbers, for every run: where the proxy distance started and ended.
+    let _ = writeln!(md, "## Proxy-voting distance (px), mean per epoch\n");
+    let _ = writeln!(
+        md,
+        "| object | run | training, first epoch | training, last epoch | held-out, last epoch |"
+    );
+    let _ = writeln!(md, "| --- | --- | --- | --- | --- |");
+    for s in summaries {
+        let d = |v: &[(usize, f64)], first: bool| {
+            fmt_opt(if first { v.first() } else { v.last() }.map(|p| p.1), 2)
+        };
+        let _ = writeln!(
+            md,
+            "| {} | {} | {} | {} | {} |",
+            s.obj_id,
+            s.variant.name,
+            d(&s.train_distance, true),
+            d(&s.train_distance, false),
+            d(&s.heldout_distance, false)
+        );
+    }
+    let _ = writeln!(md);
     // Fig. 4: lambda 0 against 1e-3, first seed, per object.
     let first_seed = a.seeds.first().copied().unwrap_or(0);
     let mut panels = vec![];
@@ -633,6 +710,46 @@ fn write_outputs(a: &AblationArgs, summaries: &[RunSummary]) -> Result<()> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_not_found_instance_counts_as_worse_than_any_error_in_the_median() {
+        assert_eq!(
+            median_error([Some(3.0), Some(1.0), None].into_iter()),
+            Some(3.0)
+        );
+        assert_eq!(median_error([Some(3.0), Some(1.0)].into_iter()), Some(2.0));
+        // Half not found: the median is not a number.
+        assert_eq!(median_error([Some(1.0), None].into_iter()), None);
+        assert_eq!(median_error(std::iter::empty()), None);
+    }
+
+    #[test]
+    fn old_summaries_get_their_medians_from_the_saved_report() {
+        let dir = std::env::temp_dir().join(format!("dpvl-exp-med-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let report = dir.join("report.json");
+        std::fs::write(
+            &report,
+            r#"{"report": {"instances": [
+                {"add_s_mm": 10.0, "projection_px": 4.0},
+                {"add_s_mm": null, "projection_px": null},
+                {"add_s_mm": 30.0, "projection_px": 2.0}]}}"#,
+        )
+        .unwrap();
+        let old = r#"{"add_s": 0.0, "projection_2d": 0.0, "images": 3, "not_found": 1,
+            "keypoint_error_px": null, "hypothesis_spread_px": null, "vector_consistency": null}"#;
+        let mut s: Scores = serde_json::from_str(old).unwrap();
+        assert_eq!(s.median_add_s_mm, None);
+        add_medians(&mut s, &report);
+        assert_eq!(s.median_add_s_mm, Some(30.0));
+        assert_eq!(s.median_projection_px, Some(4.0));
+        // A broken report leaves them unknown rather than failing the experiment.
+        let mut t: Scores = serde_json::from_str(old).unwrap();
+        std::fs::write(&report, "{").unwrap();
+        add_medians(&mut t, &report);
+        assert_eq!(t.median_projection_px, None);
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
 
     #[test]
     fn the_runs_are_every_lambda_then_the_key_pair_per_extra_seed() {
