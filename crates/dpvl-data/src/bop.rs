@@ -440,6 +440,14 @@ impl BopDataset {
             .iter()
             .map(|d| Scene::open(d))
             .collect::<Result<Vec<_>>>()?;
+        // Scenes `1/` and `000001/` would share image keys and mix their ground truth.
+        let mut ids = std::collections::BTreeSet::new();
+        if let Some(dup) = scenes.iter().find(|s| !ids.insert(s.id)) {
+            return Err(DataError::new(
+                &dup.dir,
+                format!("two scene folders have the id {}", dup.id),
+            ));
+        }
         let cam_path = root.join("camera.json");
         let image_size = if cam_path.is_file() {
             #[derive(Deserialize)]
@@ -448,6 +456,16 @@ impl BopDataset {
                 height: u32,
             }
             let s: Size = read_json(&cam_path)?;
+            // Sides past 2^14 overflow the u32 pixel counts of masks and renders.
+            if !(1..=16_384).contains(&s.width) || !(1..=16_384).contains(&s.height) {
+                return Err(DataError::new(
+                    &cam_path,
+                    format!(
+                        "image size {}x{} is not between 1 and 16384 per side",
+                        s.width, s.height
+                    ),
+                ));
+            }
             Some((s.width, s.height))
         } else {
             None

@@ -7,7 +7,7 @@ use crate::error::{DataError, Result};
 use nalgebra::Vector3;
 use ply_rs_bw::parser::Parser;
 use ply_rs_bw::ply::{Property, PropertyAccess};
-use std::io::{BufReader, Write};
+use std::io::Write;
 use std::path::Path;
 
 /// A triangle mesh in model coordinates (mm for BOP models).
@@ -88,14 +88,15 @@ impl Mesh {
 
     /// Reads a PLY file.
     pub fn read_ply(path: &Path) -> Result<Mesh> {
-        let file = std::fs::File::open(path)
-            .map_err(|e| DataError::new(path, format!("cannot open: {e}")))?;
-        read_ply_from(&mut BufReader::new(file)).map_err(|m| DataError::new(path, m))
+        let bytes =
+            std::fs::read(path).map_err(|e| DataError::new(path, format!("cannot open: {e}")))?;
+        read_ply_from(&mut std::io::Cursor::new(bytes)).map_err(|m| DataError::new(path, m))
     }
 
     /// Parses PLY bytes held in memory (an embedded model); `name` only labels errors.
     pub fn parse_ply(bytes: &[u8], name: &str) -> Result<Mesh> {
-        read_ply_from(&mut std::io::Cursor::new(bytes)).map_err(|m| DataError::new(name, m))
+        read_ply_from(&mut std::io::Cursor::new(bytes.to_vec()))
+            .map_err(|m| DataError::new(name, m))
     }
 
     /// Writes a binary little-endian PLY with whatever normals and colours the mesh has.
@@ -207,7 +208,31 @@ impl PropertyAccess for Element {
     }
 }
 
-fn read_ply_from<R: std::io::BufRead>(reader: &mut R) -> std::result::Result<Mesh, String> {
+/// The element counts of the header must be numbers that fit a u64: ply-rs panics on a
+/// longer run of digits, so they are checked before it reads the header.
+fn check_element_counts(bytes: &[u8]) -> std::result::Result<(), String> {
+    let end = bytes
+        .windows(10)
+        .position(|w| w == b"end_header")
+        .unwrap_or(bytes.len());
+    let header = String::from_utf8_lossy(&bytes[..end]);
+    for line in header.lines() {
+        let mut words = line.split_whitespace();
+        if words.next() != Some("element") {
+            continue;
+        }
+        let count = words.nth(1).unwrap_or("");
+        if count.parse::<u64>().is_err() {
+            return Err(format!(
+                "not a valid PLY header: element count '{count}' in '{line}'"
+            ));
+        }
+    }
+    Ok(())
+}
+
+fn read_ply_from(reader: &mut std::io::Cursor<Vec<u8>>) -> std::result::Result<Mesh, String> {
+    check_element_counts(reader.get_ref())?;
     let parser = Parser::<Element>::new();
     let header = parser
         .read_header(reader)
@@ -303,7 +328,7 @@ mod tests {
     const ASCII: &str = "ply\nformat ascii 1.0\nelement vertex 4\nproperty float x\nproperty float y\nproperty float z\nproperty uchar red\nproperty uchar green\nproperty uchar blue\nelement face 1\nproperty list uchar int vertex_indices\nend_header\n0 0 0 255 0 0\n1 0 0 0 255 0\n1 1 0 0 0 255\n0 1 0 9 9 9\n4 0 1 2 3\n";
 
     fn parse(bytes: &[u8]) -> std::result::Result<Mesh, String> {
-        read_ply_from(&mut std::io::Cursor::new(bytes))
+        read_ply_from(&mut std::io::Cursor::new(bytes.to_vec()))
     }
 
     #[test]
@@ -405,6 +430,11 @@ mod tests {
         assert!(parse(no_xyz.as_bytes()).is_err());
         assert!(parse(b"not a ply at all").is_err());
         assert!(parse(b"").is_err());
+        // A count past u64::MAX made ply-rs panic while parsing the header.
+        let huge = ASCII.replace("element vertex 4", "element vertex 99999999999999999999");
+        assert!(parse(huge.as_bytes())
+            .unwrap_err()
+            .contains("element count"));
         let two_gons = ASCII.replace("4 0 1 2 3", "2 0 1");
         assert!(parse(two_gons.as_bytes()).is_err());
         // Bytes flipped in a binary payload: either an error or a valid mesh, never a panic.

@@ -85,6 +85,11 @@ fn copy_dir(src: &Path, dst: &Path) {
     }
 }
 
+fn check_root(root: &Path, needle: &str) {
+    let e = BopDataset::open(root).unwrap_err().to_string();
+    assert!(e.contains(needle), "expected '{needle}' in: {e}");
+}
+
 #[test]
 fn broken_dataset_files_give_errors_that_name_them() {
     let Some(lmo) = lmo_dir() else { return };
@@ -127,6 +132,21 @@ fn broken_dataset_files_give_errors_that_name_them() {
         .to_string()
         .contains("scene_camera.json"));
     std::fs::write(scene.join("scene_camera.json"), &cams).unwrap();
+    // An image size whose pixel count would overflow.
+    std::fs::write(
+        tmp.join("camera.json"),
+        r#"{"width": 65536, "height": 65536}"#,
+    )
+    .unwrap();
+    check_root(&tmp, "camera.json");
+    std::fs::remove_file(tmp.join("camera.json")).unwrap();
+    // The same scene id twice (`2/` beside `000002/`) would mix two scenes' ground truth.
+    std::fs::create_dir_all(tmp.join("test/2")).unwrap();
+    for f in ["scene_gt.json", "scene_camera.json"] {
+        std::fs::copy(scene.join(f), tmp.join("test/2").join(f)).unwrap();
+    }
+    check_root(&tmp, "two scene folders have the id 2");
+    std::fs::remove_dir_all(tmp.join("test/2")).unwrap();
     std::fs::write(
         tmp.join("models/models_info.json"),
         "{\"1\": {\"diameter\": -3}}",

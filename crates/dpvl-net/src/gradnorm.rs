@@ -41,6 +41,32 @@ pub struct GradNormStep {
 }
 
 impl GradNorm {
+    /// Checks a state read back from a checkpoint: one weight and one pair of moments per
+    /// task, all finite, weights positive.
+    pub fn validate(&self, tasks: usize) -> Result<(), String> {
+        let lens = [self.weights.len(), self.m.len(), self.v.len()];
+        if lens.iter().any(|&l| l != tasks) {
+            return Err(format!(
+                "GradNorm state has {lens:?} weights and moments, expected {tasks} of each"
+            ));
+        }
+        if let Some(l) = &self.initial_losses {
+            if l.len() != tasks || l.iter().any(|x| !x.is_finite()) {
+                return Err(format!(
+                    "GradNorm's first losses {l:?} are not {tasks} numbers"
+                ));
+            }
+        }
+        let numbers = self.weights.iter().chain(&self.m).chain(&self.v);
+        if numbers.copied().any(|x| !x.is_finite()) || self.weights.iter().any(|&w| w <= 0.0) {
+            return Err(format!(
+                "GradNorm weights {:?} must be positive and finite",
+                self.weights
+            ));
+        }
+        Ok(())
+    }
+
     /// `tasks` weights of 1 (they sum to the number of tasks).
     pub fn new(tasks: usize, alpha: f64, lr: f64) -> GradNorm {
         GradNorm {
@@ -192,6 +218,23 @@ mod tests {
     /// of the two norms against the log of the ratio of the two targets.
     fn log_gap(s: &GradNormStep) -> f64 {
         ((s.grad_norms[0] / s.grad_norms[1]).ln() - (s.targets[0] / s.targets[1]).ln()).abs()
+    }
+
+    #[test]
+    fn a_corrupt_saved_state_is_refused() {
+        let good = GradNorm::new(2, 1.5, 0.01);
+        assert!(good.validate(2).is_ok());
+        assert!(good.validate(3).is_err());
+        let json = serde_json::to_value(&good).unwrap();
+        let broken = |key: &str, v: serde_json::Value| {
+            let mut j = json.clone();
+            j[key] = v;
+            serde_json::from_value::<GradNorm>(j).unwrap().validate(2)
+        };
+        assert!(broken("m", serde_json::json!([])).is_err());
+        assert!(broken("weights", serde_json::json!([])).is_err());
+        assert!(broken("weights", serde_json::json!([2.5, -0.5])).is_err());
+        assert!(broken("initial_losses", serde_json::json!([1.0])).is_err());
     }
 
     /// With the network held still, the training rates are equal, so both targets are the mean

@@ -481,6 +481,14 @@ pub fn train(
                 let v = tensors
                     .get(&format!("adam.v.{n}"))
                     .with_context(|| format!("{}: no optimiser state for {n}", ckpt.display()))?;
+                if m.size() != adam.m[i].size() || v.size() != adam.v[i].size() {
+                    bail!(
+                        "{}: the optimiser state for {n} has shape {:?}, the network {:?}",
+                        ckpt.display(),
+                        m.size(),
+                        adam.m[i].size()
+                    );
+                }
                 adam.m[i].copy_(&m.to_device(device));
                 adam.v[i].copy_(&v.to_device(device));
             }
@@ -489,12 +497,15 @@ pub fn train(
         adam.t = meta.adam_t;
         start = meta.step;
         if gradnorm.is_some() {
-            gradnorm = Some(meta.gradnorm.clone().with_context(|| {
+            let g = meta.gradnorm.clone().with_context(|| {
                 format!(
                     "{}: a GradNorm run without its task weights",
                     ckpt.display()
                 )
-            })?);
+            })?;
+            g.validate(2)
+                .map_err(|e| anyhow::anyhow!("{}: {e}", ckpt.display()))?;
+            gradnorm = Some(g);
         }
     } else if !resume && ckpt.is_file() {
         bail!(

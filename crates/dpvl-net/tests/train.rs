@@ -133,6 +133,56 @@ fn a_resumed_gradnorm_run_equals_an_uninterrupted_one() {
     );
 }
 
+/// A checkpoint whose optimiser state or GradNorm weights were damaged is refused on resume
+/// with an error naming it, instead of a panic inside libtorch or an index out of bounds.
+#[test]
+fn a_damaged_optimiser_state_is_refused_on_resume() {
+    let dir = tmp("damaged-state");
+    let data = dataset(&dir, 4, Mode::Paste);
+    let set = training_set(&data, 1).unwrap();
+    let cfg = TrainConfig {
+        balance: dpvl_net::train::Balance::GradNorm,
+        ..small_config()
+    };
+    let run = dir.join("run");
+    run_steps(&set, &cfg, &run, false, 1).unwrap();
+    let ckpt = checkpoint_path(&run);
+    let (meta, tensors) = dpvl_net::checkpoint::load(&ckpt).unwrap();
+    let named = |replace: Option<&str>| -> Vec<(String, tch::Tensor)> {
+        tensors
+            .iter()
+            .map(|(n, t)| match replace {
+                Some(r) if n == r => (n.clone(), tch::Tensor::zeros([3], tch::kind::FLOAT_CPU)),
+                _ => (n.clone(), t.shallow_clone()),
+            })
+            .collect()
+    };
+    let adam = tensors
+        .keys()
+        .find(|n| n.starts_with("adam.m."))
+        .unwrap()
+        .clone();
+    dpvl_net::checkpoint::save(&ckpt, &meta, &named(Some(&adam))).unwrap();
+    let e = run_steps(&set, &cfg, &run, true, 2)
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(e.contains("optimiser state"), "{e}");
+
+    let mut bad = meta.clone();
+    bad.gradnorm.as_mut().unwrap().weights = vec![];
+    dpvl_net::checkpoint::save(&ckpt, &bad, &named(None)).unwrap();
+    let e = run_steps(&set, &cfg, &run, true, 2)
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(e.contains("GradNorm"), "{e}");
+    // The intact state still resumes.
+    dpvl_net::checkpoint::save(&ckpt, &meta, &named(None)).unwrap();
+    run_steps(&set, &cfg, &run, true, 2).unwrap();
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
 /// Runs 4 steps straight and 2 + 2 with a resume in between, and checks that both end with
 /// the same weights and log. Returns the log of the straight run.
 fn check_resume(name: &str, cfg: TrainConfig) -> String {

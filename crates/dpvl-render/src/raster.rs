@@ -432,7 +432,15 @@ pub fn silhouette(cam: &Camera, mesh: &Mesh, pose: &Pose) -> Silhouette {
 pub fn draw_outline(img: &mut image::RgbImage, mask: &[bool], color: [u8; 3]) {
     let (w, h) = img.dimensions();
     let at = |x: i64, y: i64| {
-        x >= 0 && y >= 0 && x < w as i64 && y < h as i64 && mask[(y as u32 * w + x as u32) as usize]
+        // A mask of another size draws nothing where it has no pixel, rather than panicking.
+        x >= 0
+            && y >= 0
+            && x < w as i64
+            && y < h as i64
+            && mask
+                .get(y as usize * w as usize + x as usize)
+                .copied()
+                .unwrap_or(false)
     };
     for y in 0..h as i64 {
         for x in 0..w as i64 {
@@ -446,6 +454,24 @@ pub fn draw_outline(img: &mut image::RgbImage, mask: &[bool], color: [u8; 3]) {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn an_outline_traces_the_mask_border_and_a_mask_of_another_size_cannot_panic() {
+        let mut img = image::RgbImage::new(8, 8);
+        let mut mask = vec![false; 64];
+        for y in 2..6 {
+            for x in 2..6 {
+                mask[y * 8 + x] = true;
+            }
+        }
+        draw_outline(&mut img, &mask, [0, 255, 0]);
+        let green = |x, y| img.get_pixel(x, y).0 == [0, 255, 0];
+        assert!(green(2, 2) && green(5, 3) && !green(3, 3) && !green(0, 0));
+        // A 4x4 mask on the 8x8 image: drawn where it has pixels, nothing past its end.
+        let mut other = image::RgbImage::new(8, 8);
+        draw_outline(&mut other, &[true; 16], [255, 0, 0]);
+        assert!(other.get_pixel(7, 7).0 == [0, 0, 0]);
+    }
 
     fn ape() -> Mesh {
         Mesh::parse_ply(

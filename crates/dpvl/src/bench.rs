@@ -180,7 +180,7 @@ pub fn benchmark_field(n: usize, keypoints: usize, seed: u64) -> VectorField {
 }
 
 fn median_ms(runs: usize, f: impl Fn()) -> f64 {
-    let mut t: Vec<f64> = (0..runs)
+    let mut t: Vec<f64> = (0..runs.max(1))
         .map(|_| {
             let s = Instant::now();
             f();

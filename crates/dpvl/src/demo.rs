@@ -47,8 +47,8 @@ pub fn run(a: &DemoArgs) -> Result<DemoOutcome> {
     if a.train_images == 0 || a.test_images == 0 {
         bail!("--train-images and --test-images must be at least 1");
     }
-    if a.minutes.is_nan() || a.minutes <= 0.0 {
-        bail!("--minutes must be positive");
+    if !(a.minutes.is_finite() && a.minutes > 0.0) {
+        bail!("--minutes must be a positive number");
     }
     prepare_folder(&a.out)?;
     let (train_dir, test_dir, run_dir) = (
@@ -103,7 +103,8 @@ pub fn run(a: &DemoArgs) -> Result<DemoOutcome> {
     // Leave time for the evaluation: one forward pass per held-out image, measured now.
     let per_image = time_one_forward(&test_dir, a.device)?;
     let reserve = Duration::from_secs_f64(per_image * 1.3 * a.test_images as f64 + 5.0);
-    let budget = Duration::from_secs_f64(a.minutes * 60.0);
+    // Capped at a year, so that an absurd --minutes cannot overflow the clock.
+    let budget = Duration::from_secs_f64((a.minutes * 60.0).min(3.15e7));
     let deadline = (start + budget)
         .checked_sub(reserve)
         .filter(|d| *d > Instant::now() + Duration::from_secs(5))

@@ -159,8 +159,18 @@ fn write_overlays(ds: &BopDataset, masks_root: &Path, dir: &Path) -> Result<()> 
         for im in scene.images.values() {
             let mut img = dpvl_data::bop::read_rgb(&scene.rgb_path(im.im_id)?)?;
             for k in 0..im.instances.len() {
-                let (full, _, _) = masks.read_mask("mask", im.im_id, k)?;
+                let (full, w, h) = masks.read_mask("mask", im.im_id, k)?;
                 let (visib, _, _) = masks.read_mask("mask_visib", im.im_id, k)?;
+                if (w, h) != img.dimensions() {
+                    bail!(
+                        "scene {} image {}: the masks were rendered at {w}x{h} but the photo is {}x{} \
+                         (does the dataset root have a camera.json with the photos' size?)",
+                        scene.id,
+                        im.im_id,
+                        img.width(),
+                        img.height()
+                    );
+                }
                 dpvl_render::raster::draw_outline(&mut img, &full, [0, 255, 0]);
                 dpvl_render::raster::draw_outline(&mut img, &visib, [255, 255, 0]);
             }

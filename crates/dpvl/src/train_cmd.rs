@@ -108,6 +108,9 @@ pub struct TrainArgs {
 
 pub fn run(a: TrainArgs) -> Result<()> {
     let device = parse_device(&a.device)?;
+    if a.minutes.is_some_and(|m| !(m.is_finite() && m > 0.0)) {
+        bail!("--minutes must be a positive number");
+    }
     let (mesh, object) = resolve_object(&a.object, &a.data)?;
     let kps = object_keypoints(&mesh.vertices_f64()).map_err(anyhow::Error::msg)?;
     let set = TrainingSet::open(&a.data, object.obj_id, kps)?;
@@ -125,9 +128,12 @@ pub fn run(a: TrainArgs) -> Result<()> {
         resume: a.resume,
         device,
         max_steps: a.max_steps,
-        deadline: a
-            .minutes
-            .map(|m| Instant::now() + Duration::from_secs_f64(m * 60.0)),
+        // A budget too long to represent is no deadline at all.
+        deadline: a.minutes.and_then(|m| {
+            Duration::try_from_secs_f64(m * 60.0)
+                .ok()
+                .and_then(|d| Instant::now().checked_add(d))
+        }),
         backbone_weights: a.backbone_weights.clone(),
         // The held-out losses after every epoch, into val_log.csv.
         validation: val.as_ref().map(|v| dpvl_net::train::Validation {

@@ -83,6 +83,14 @@ fn bad_train_settings_are_errors() {
         fails_cleanly(&dpvl(&base(&["--device", "cuda"])), "no CUDA device");
     }
     fails_cleanly(&dpvl(&base(&["--device", "tpu"])), "expected cpu or cuda");
+    for m in [
+        "--minutes=-1",
+        "--minutes=nan",
+        "--minutes=inf",
+        "--minutes=0",
+    ] {
+        fails_cleanly(&dpvl(&base(&[m])), "--minutes must be");
+    }
     // A folder that is not a BOP dataset.
     fails_cleanly(&dpvl(&base(&[])), "no BOP scene");
     std::fs::remove_dir_all(&dir).unwrap();
