@@ -75,6 +75,13 @@ pub struct AblationArgs {
     /// Held-out crops scored after every epoch.
     #[arg(long, default_value_t = 32)]
     pub val_crops: usize,
+    /// Train without augmentation, e.g. to compare how fast each loss fits a small set.
+    #[arg(long)]
+    pub no_augment: bool,
+    /// Epochs between learning-rate decays (PVNet: 5). On a small set an epoch is a few steps,
+    /// and the default schedule would stop training early.
+    #[arg(long, default_value_t = 5)]
+    pub lr_every_epochs: usize,
     #[arg(long, default_value = "cpu", value_parser = crate::train_cmd::parse_device)]
     pub device: tch::Device,
 }
@@ -375,8 +382,16 @@ fn scores(e: &crate::eval_cmd::CheckpointEval) -> Scores {
 /// Runs (or continues) the whole experiment and writes `ablation.md`, `ablation.json` and
 /// `fig4_proxy_distance.png` into `out`.
 pub fn ablation(a: &AblationArgs) -> Result<Vec<RunSummary>> {
-    if a.steps == 0 || a.batch == 0 || a.train_images == 0 || a.test_images == 0 {
-        bail!("--steps, --batch, --train-images and --test-images must be at least 1");
+    if [
+        a.steps,
+        a.batch,
+        a.train_images,
+        a.test_images,
+        a.lr_every_epochs,
+    ]
+    .contains(&0)
+    {
+        bail!("--steps, --batch, --train-images, --test-images and --lr-every-epochs must be at least 1");
     }
     if variants(&a.lambdas, &a.seeds, false).is_empty() {
         bail!("no runs: give at least one lambda and one seed");
@@ -450,6 +465,8 @@ fn run_variant(
         vector_loss: v.vector_loss,
         batch: a.batch,
         size: a.size,
+        augment: !a.no_augment,
+        lr_every_epochs: a.lr_every_epochs,
         // The step budget ends the runs; epochs only drive the learning-rate schedule.
         epochs: 100_000,
         ..Default::default()
@@ -582,6 +599,12 @@ fn write_outputs(a: &AblationArgs, summaries: &[RunSummary]) -> Result<()> {
         md,
         "# Ablation: {} steps of batch {} per run, {} training and {} held-out images per object\n",
         a.steps, a.batch, a.train_images, a.test_images
+    );
+    let _ = writeln!(
+        md,
+        "Augmentation {}; learning rate x0.85 every {} epochs.\n",
+        if a.no_augment { "off" } else { "on" },
+        a.lr_every_epochs
     );
     type Pick = fn(&RunSummary) -> Option<&Scores>;
     let sets: Vec<(&str, Pick)> = vec![
