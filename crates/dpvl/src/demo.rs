@@ -47,9 +47,7 @@ pub fn run(a: &DemoArgs) -> Result<DemoOutcome> {
     if a.train_images == 0 || a.test_images == 0 {
         bail!("--train-images and --test-images must be at least 1");
     }
-    if !(a.minutes.is_finite() && a.minutes > 0.0) {
-        bail!("--minutes must be a positive number");
-    }
+    let budget = crate::train_cmd::minutes_budget(a.minutes)?;
     prepare_folder(&a.out)?;
     let (train_dir, test_dir, run_dir) = (
         a.out.join("data/train"),
@@ -103,8 +101,6 @@ pub fn run(a: &DemoArgs) -> Result<DemoOutcome> {
     // Leave time for the evaluation: one forward pass per held-out image, measured now.
     let per_image = time_one_forward(&test_dir, a.device)?;
     let reserve = Duration::from_secs_f64(per_image * 1.3 * a.test_images as f64 + 5.0);
-    // Capped at a year, so that an absurd --minutes cannot overflow the clock.
-    let budget = Duration::from_secs_f64((a.minutes * 60.0).min(3.15e7));
     let deadline = (start + budget)
         .checked_sub(reserve)
         .filter(|d| *d > Instant::now() + Duration::from_secs(5))

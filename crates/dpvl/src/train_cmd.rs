@@ -31,6 +31,15 @@ pub fn parse_size(s: &str) -> Result<BatchSize> {
     Ok(BatchSize::Fixed(h, w))
 }
 
+/// `--minutes` as a time budget: a positive, finite number, capped at a year so that adding
+/// it to a clock reading cannot overflow.
+pub fn minutes_budget(minutes: f64) -> Result<Duration> {
+    if !(minutes.is_finite() && minutes > 0.0) {
+        bail!("--minutes must be a positive number");
+    }
+    Ok(Duration::from_secs_f64((minutes * 60.0).min(3.15e7)))
+}
+
 pub fn parse_device(s: &str) -> Result<Device> {
     match s {
         "cpu" => Ok(Device::Cpu),
@@ -108,9 +117,7 @@ pub struct TrainArgs {
 
 pub fn run(a: TrainArgs) -> Result<()> {
     let device = parse_device(&a.device)?;
-    if a.minutes.is_some_and(|m| !(m.is_finite() && m > 0.0)) {
-        bail!("--minutes must be a positive number");
-    }
+    let budget = a.minutes.map(minutes_budget).transpose()?;
     let (mesh, object) = resolve_object(&a.object, &a.data)?;
     let kps = object_keypoints(&mesh.vertices_f64()).map_err(anyhow::Error::msg)?;
     let set = TrainingSet::open(&a.data, object.obj_id, kps)?;
@@ -128,12 +135,7 @@ pub fn run(a: TrainArgs) -> Result<()> {
         resume: a.resume,
         device,
         max_steps: a.max_steps,
-        // A budget too long to represent is no deadline at all.
-        deadline: a.minutes.and_then(|m| {
-            Duration::try_from_secs_f64(m * 60.0)
-                .ok()
-                .and_then(|d| Instant::now().checked_add(d))
-        }),
+        deadline: budget.map(|b| Instant::now() + b),
         backbone_weights: a.backbone_weights.clone(),
         // The held-out losses after every epoch, into val_log.csv.
         validation: val.as_ref().map(|v| dpvl_net::train::Validation {
@@ -224,4 +226,25 @@ pub fn run(a: TrainArgs) -> Result<()> {
         None => println!("nothing to do: {} is already trained to its last step", a.out.display()),
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// `train` and `demo` both take their budget from here.
+    #[test]
+    fn a_minutes_budget_is_positive_finite_and_bounded() {
+        assert_eq!(minutes_budget(1.5).unwrap(), Duration::from_secs(90));
+        for bad in [0.0, -1.0, f64::NAN, f64::INFINITY] {
+            let e = minutes_budget(bad).unwrap_err().to_string();
+            assert!(
+                e.contains("--minutes must be a positive number"),
+                "{bad}: {e}"
+            );
+        }
+        // An absurd budget still leaves a clock reading it can be added to.
+        let b = minutes_budget(1e300).unwrap();
+        assert!(Instant::now().checked_add(b).is_some());
+    }
 }
