@@ -1,9 +1,9 @@
 #!/usr/bin/env python3
 """PyTorch reference for `dpvl bench train`: the same PVNet network (ResNet18 at output
 stride 8 with the skip decoder, REFERENCE.md), the same losses (seg cross-entropy, smooth-L1
-on vectors, lambda * DPVL) and Adam, timed per training step on the CPU. With --compare it
-also runs `BINARY bench train` for the same settings in this one run and prints the ratio and
-both processes' peak memory.
+on vectors, lambda * DPVL) and Adam, timed per training step on the CPU, in fp32 and in bf16
+autocast with channels_last (--modes). With --compare it also runs `BINARY bench train` for the
+same settings and mode in this one run and prints the ratios and both processes' peak memory.
 
 Needs torch (.venv after scripts/setup.sh).
 """
@@ -101,17 +101,23 @@ def batch(b, h, w):
     return images, mask, vectors, kps
 
 
-def time_torch(b, h, w, steps, warmup):
+def time_torch(b, h, w, steps, warmup, precision="fp32", channels_last=False):
+    """Median ms per training step. bf16 is autocast around the forward pass, and the losses
+    in fp32 on its outputs (the policy dpvl follows)."""
     torch.manual_seed(0)
     net = PVNet()
-    opt = torch.optim.Adam(net.parameters(), lr=1e-3)
     images, mask, vectors, kps = batch(b, h, w)
+    if channels_last:
+        net = net.to(memory_format=torch.channels_last)
+        images = images.contiguous(memory_format=torch.channels_last)
+    opt = torch.optim.Adam(net.parameters(), lr=1e-3)
     times = []
     for i in range(warmup + steps):
         t0 = time.perf_counter()
         opt.zero_grad()
-        seg, ver = net(images)
-        loss = losses(seg, ver, mask, vectors, kps, 1e-3)
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=precision == "bf16"):
+            seg, ver = net(images)
+        loss = losses(seg.float(), ver.float(), mask, vectors, kps, 1e-3)
         loss.backward()
         opt.step()
         if i >= warmup:
@@ -120,38 +126,64 @@ def time_torch(b, h, w, steps, warmup):
     return times[len(times) // 2] * 1e3, sum(p.numel() for p in net.parameters())
 
 
-def time_forward(h, w, runs, warmup):
+def time_forward(h, w, runs, warmup, precision="fp32", channels_last=False):
     torch.manual_seed(0)
     net = PVNet().eval()
     x = torch.rand(1, 3, h, w)
+    if channels_last:
+        net = net.to(memory_format=torch.channels_last)
+        x = x.contiguous(memory_format=torch.channels_last)
     times = []
     with torch.no_grad():
         for i in range(warmup + runs):
             t0 = time.perf_counter()
-            seg, ver = net(x)
-            seg.argmax(1)
+            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=precision == "bf16"):
+                seg, ver = net(x)
+            seg.float().argmax(1)
             if i >= warmup:
                 times.append(time.perf_counter() - t0)
     times.sort()
     return times[len(times) // 2] * 1e3
 
 
+def parse_modes(text):
+    """'fp32,bf16-cl' -> [('fp32', False), ('bf16', True)]: precision, channels-last."""
+    modes = []
+    for m in text.split(","):
+        p, _, cl = m.partition("-")
+        if p not in ("fp32", "bf16") or cl not in ("", "cl"):
+            raise SystemExit(f"--modes: '{m}' is not fp32, fp32-cl, bf16 or bf16-cl")
+        modes.append((p, cl == "cl"))
+    return modes
+
+
+def mode_name(p, cl):
+    return p + (" + channels_last" if cl else ", NCHW")
+
+
+def dpvl_flags(p, cl):
+    return ["--precision", p] + ([] if cl else ["--nchw"])
+
+
 def forward_main(args):
-    """Inference latency at 640x480: PyTorch's forward of the same network, and dpvl's three
-    stages (`BINARY bench predict`) in the same run."""
+    """Inference latency: PyTorch's forward of the same network in each mode, and dpvl's three
+    stages (`BINARY bench predict`) in the same mode, in the same run."""
     h, w = map(int, args.forward.split("x"))
-    torch_ms = time_forward(h, w, args.steps, args.warmup)
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, {args.forward}, median of {args.steps} after {args.warmup}")
-    print(f"PyTorch forward (eval, no_grad, + argmax): {torch_ms:.1f} ms")
+    for p, cl in parse_modes(args.modes):
+        torch_ms = time_forward(h, w, args.steps, args.warmup, p, cl)
+        line = f"{mode_name(p, cl)}: PyTorch forward (eval, no_grad, + argmax) {torch_ms:.1f} ms"
+        if args.compare:
+            cmd = [args.compare, "bench", "predict", "--runs", str(args.steps), "--warmup", str(args.warmup), "--json"] + dpvl_flags(p, cl)
+            if args.checkpoint:
+                cmd += ["--checkpoint", args.checkpoint, "--image", args.image]
+            ours = json.loads(subprocess.run(cmd, check=True, capture_output=True, text=True).stdout)
+            line += (f"; dpvl ({'trained checkpoint' if ours['trained'] else 'random weights'}, {ours['width']}x{ours['height']}, "
+                     f"{ours['foreground_pixels']} object pixels): network {ours['network_ms']:.1f} ms (ratio to PyTorch "
+                     f"{ours['network_ms'] / torch_ms:.3f}), voting {ours['voting_ms']:.2f} ms, PnP {ours['pnp_ms']:.3f} ms, "
+                     f"total {ours['total_ms']:.1f} ms")
+        print(line, flush=True)
     if args.compare:
-        cmd = [args.compare, "bench", "predict", "--runs", str(args.steps), "--warmup", str(args.warmup), "--json"]
-        if args.checkpoint:
-            cmd += ["--checkpoint", args.checkpoint, "--image", args.image]
-        ours = json.loads(subprocess.run(cmd, check=True, capture_output=True, text=True).stdout)
-        print(f"dpvl ({'trained checkpoint' if ours['trained'] else 'random weights'}, {ours['width']}x{ours['height']}, "
-              f"{ours['foreground_pixels']} object pixels): network {ours['network_ms']:.1f} ms (ratio to PyTorch "
-              f"{ours['network_ms'] / torch_ms:.3f}), voting {ours['voting_ms']:.2f} ms, PnP {ours['pnp_ms']:.3f} ms, "
-              f"total {ours['total_ms']:.1f} ms")
         print("PVNet's reported: network 27 ms + voting 14 ms + PnP 1.6 ms = 42.6 ms (GTX 1080 Ti, CUDA voting)")
     return 0
 
@@ -162,6 +194,8 @@ def main():
     ap.add_argument("--sizes", default="128x128,256x256")
     ap.add_argument("--steps", type=int, default=10)
     ap.add_argument("--warmup", type=int, default=3)
+    ap.add_argument("--modes", default="fp32,bf16-cl",
+                    help="comma-separated: fp32, fp32-cl, bf16, bf16-cl (bf16 is autocast; -cl is channels_last)")
     ap.add_argument("--compare", metavar="BINARY")
     ap.add_argument("--forward", metavar="HxW", help="time inference at this size instead of training")
     ap.add_argument("--checkpoint", help="with --forward --compare: a dpvl checkpoint ...")
@@ -172,18 +206,25 @@ def main():
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, batch {args.batch}, median of {args.steps} steps after {args.warmup}")
     for size in args.sizes.split(","):
         h, w = map(int, size.split("x"))
-        ms, params = time_torch(args.batch, h, w, args.steps, args.warmup)
-        line = f"{size}: PyTorch {ms:.0f} ms/step ({params} parameters)"
-        if args.compare:
-            before = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
-            out = subprocess.run([args.compare, "bench", "train", "--batch", str(args.batch), "--size", size,
-                                  "--steps", str(args.steps), "--warmup", str(args.warmup), "--json"],
-                                 check=True, capture_output=True, text=True)
-            ours = json.loads(out.stdout)
-            peak = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
-            line += (f"; dpvl (tch) {ours['ms_per_step']:.0f} ms/step ({ours['parameters']} parameters), "
-                     f"ratio {ours['ms_per_step'] / ms:.3f}; peak RSS: dpvl {max(peak, before) / 1024:.0f} MB")
-        print(line, flush=True)
+        ours_by_mode = {}
+        for p, cl in parse_modes(args.modes):
+            ms, params = time_torch(args.batch, h, w, args.steps, args.warmup, p, cl)
+            line = f"{size}, {mode_name(p, cl)}: PyTorch {ms:.0f} ms/step ({args.batch * 1e3 / ms:.1f} samples/s, {params} parameters)"
+            if args.compare:
+                before = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
+                out = subprocess.run([args.compare, "bench", "train", "--batch", str(args.batch), "--size", size,
+                                      "--steps", str(args.steps), "--warmup", str(args.warmup), "--json"] + dpvl_flags(p, cl),
+                                     check=True, capture_output=True, text=True)
+                ours = json.loads(out.stdout)
+                ours_by_mode[(p, cl)] = ours["ms_per_step"]
+                peak = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
+                line += (f"; dpvl (tch) {ours['ms_per_step']:.0f} ms/step ({ours['samples_per_s']:.1f} samples/s), "
+                         f"ratio {ours['ms_per_step'] / ms:.3f}; peak RSS: dpvl {max(peak, before) / 1024:.0f} MB")
+            print(line, flush=True)
+        fp32 = [v for (p, _), v in ours_by_mode.items() if p == "fp32"]
+        bf16 = [v for (p, _), v in ours_by_mode.items() if p == "bf16"]
+        if fp32 and bf16:
+            print(f"{size}: dpvl's fastest bf16 step / its fastest fp32 step = {min(bf16) / min(fp32):.3f}", flush=True)
     print(f"peak RSS of this PyTorch process: {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MB")
     return 0
 

@@ -27,26 +27,65 @@ impl Adam {
         }
     }
 
-    /// One update of every parameter that has a gradient.
+    /// One update of every parameter that has a gradient, with libtorch's fused Adam kernel
+    /// (`torch.optim.Adam(fused=True)`): one pass over each parameter. The dozen separate tensor
+    /// operations it replaces took about 250 ms per step on ResNet18's 13M parameters on a
+    /// 2-core CPU, as long as the forward pass.
     pub fn step(&mut self, params: &[Tensor], lr: f64) {
         self.t += 1;
-        let (b1, b2) = (self.beta1, self.beta2);
-        let c1 = 1.0 - b1.powi(self.t as i32);
-        let c2 = 1.0 - b2.powi(self.t as i32);
-        tch::no_grad(|| {
-            for ((p, m), v) in params.iter().zip(&mut self.m).zip(&mut self.v) {
-                let g = p.grad();
-                if !g.defined() {
-                    continue;
-                }
-                let _ = m.g_mul_scalar_(b1).g_add_(&(&g * (1.0 - b1)));
-                let _ = v.g_mul_scalar_(b2).g_add_(&(g.square() * (1.0 - b2)));
-                let update = (&*m / c1) / ((&*v / c2).sqrt() + self.eps) * lr;
-                let mut p = p.shallow_clone();
-                let _ = p.g_sub_(&update);
+        let grads: Vec<Tensor> = params.iter().map(|p| p.grad()).collect();
+        let mut ptrs: [Vec<*mut std::ffi::c_void>; 4] = Default::default();
+        for (i, g) in grads.iter().enumerate() {
+            if !g.defined() {
+                continue;
             }
-        });
+            for (list, t) in ptrs.iter_mut().zip([&params[i], g, &self.m[i], &self.v[i]]) {
+                list.push(t.as_ptr() as *mut std::ffi::c_void);
+            }
+        }
+        let mut error = [0u8; 512];
+        // SAFETY: the four lists hold live tensors of equal length; the kernel updates the
+        // parameters and moments in place, as the loop it replaces did.
+        let status = unsafe {
+            dpvl_fused_adam(
+                ptrs[0].as_mut_ptr(),
+                ptrs[1].as_mut_ptr(),
+                ptrs[2].as_mut_ptr(),
+                ptrs[3].as_mut_ptr(),
+                ptrs[0].len() as i32,
+                self.t as f64,
+                lr,
+                self.beta1,
+                self.beta2,
+                self.eps,
+                error.as_mut_ptr() as *mut std::ffi::c_char,
+                error.len() as i32,
+            )
+        };
+        if status != 0 {
+            // Only a programming error gets here (mismatched shapes or dtypes between a
+            // parameter and its moments): say what libtorch said.
+            let msg = String::from_utf8_lossy(&error);
+            panic!("Adam's fused kernel failed: {}", msg.trim_end_matches('\0'));
+        }
     }
+}
+
+extern "C" {
+    fn dpvl_fused_adam(
+        params: *mut *mut std::ffi::c_void,
+        grads: *mut *mut std::ffi::c_void,
+        exp_avgs: *mut *mut std::ffi::c_void,
+        exp_avg_sqs: *mut *mut std::ffi::c_void,
+        n: i32,
+        step: f64,
+        lr: f64,
+        beta1: f64,
+        beta2: f64,
+        eps: f64,
+        error: *mut std::ffi::c_char,
+        error_len: i32,
+    ) -> i32;
 }
 
 /// PVNet's schedule as the paper uses it: `lr0 * decay^(epoch / every)`, at least `min`.
@@ -77,6 +116,40 @@ mod tests {
             "{v:?}"
         );
         let _ = Device::Cpu;
+    }
+
+    /// The fused kernel computes Adam as written in the paper (Kingma and Ba, Algorithm 1),
+    /// step by step, on parameters of both memory layouts.
+    #[test]
+    fn the_fused_step_is_adam() {
+        let opts = (Kind::Float, Device::Cpu);
+        let p = Tensor::randn([4, 3, 2, 2], opts);
+        let cl = p.permute([0, 2, 3, 1]).contiguous().permute([0, 3, 1, 2]);
+        let params = [p.copy().set_requires_grad(true), cl.set_requires_grad(true)];
+        let mut opt = Adam::new(&params);
+        let (mut m, mut v) = (p.zeros_like(), p.zeros_like());
+        let mut want = p.copy();
+        for t in 1..=5 {
+            let g = Tensor::randn([4, 3, 2, 2], opts);
+            for q in &params {
+                let mut grad = q.grad();
+                if grad.defined() {
+                    let _ = grad.zero_();
+                }
+                (q * &g).sum(Kind::Float).backward();
+            }
+            opt.step(&params, 0.01);
+            m = &m * 0.9 + &g * 0.1;
+            v = &v * 0.999 + g.square() * 0.001;
+            let m_hat = &m / (1.0 - 0.9f64.powi(t));
+            let v_hat = &v / (1.0 - 0.999f64.powi(t));
+            want -= m_hat / (v_hat.sqrt() + 1e-8) * 0.01;
+            for q in &params {
+                let err = (q.detach() - &want).abs().max().double_value(&[]);
+                assert!(err < 1e-6, "step {t}: {err}");
+            }
+        }
+        assert_eq!(opt.t, 5);
     }
 
     #[test]

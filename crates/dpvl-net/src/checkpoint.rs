@@ -36,6 +36,10 @@ pub struct Meta {
     /// GradNorm's task weights and state, for runs that balance with it.
     #[serde(default)]
     pub gradnorm: Option<crate::gradnorm::GradNorm>,
+    /// The precision the run trained in (the weights are fp32 either way, and load under
+    /// either precision). Checkpoints from before it was stored were trained in fp32.
+    #[serde(default)]
+    pub precision: crate::precision::Precision,
 }
 
 /// Writes `path` atomically: `named` tensors plus the meta.
@@ -44,7 +48,8 @@ pub fn save(path: &Path, meta: &Meta, named: &[(String, Tensor)]) -> Result<()> 
     let meta_t = Tensor::from_slice(&json);
     let mut all: Vec<(String, Tensor)> = named
         .iter()
-        .map(|(n, t)| (n.clone(), t.to_device(tch::Device::Cpu)))
+        // safetensors stores dense row-major data: channels-last weights are copied out.
+        .map(|(n, t)| (n.clone(), t.to_device(tch::Device::Cpu).contiguous()))
         .collect();
     all.push((META.to_string(), meta_t));
     let tmp = path.with_extension("safetensors.tmp");

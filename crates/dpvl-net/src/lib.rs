@@ -7,6 +7,7 @@ pub mod checkpoint;
 pub mod gradnorm;
 pub mod loss;
 pub mod network;
+pub mod precision;
 pub mod samples;
 pub mod train;
 pub mod weights;

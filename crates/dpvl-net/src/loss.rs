@@ -60,9 +60,10 @@ pub fn proxy_voting_loss(pred: &Tensor, keypoints: &Tensor, mask: &Tensor) -> (T
     let d = proxy_distances(pred, keypoints);
     let w = mask.unsqueeze(1).to_kind(pred.kind());
     let fg = foreground_count(mask).to_kind(pred.kind());
-    let loss = (&d * &w).smooth_l1_loss(&d.zeros_like(), Reduction::Sum, 1.0)
-        / (&fg * pred.size()[1] as f64);
-    let mean = ((&d * &w).sum(pred.kind()) / (&fg * d.size()[1] as f64)).detach();
+    let dw = &d * &w;
+    let loss =
+        dw.smooth_l1_loss(&d.zeros_like(), Reduction::Sum, 1.0) / (&fg * pred.size()[1] as f64);
+    let mean = (dw.detach().sum(pred.kind()) / (&fg * d.size()[1] as f64)).detach();
     (loss, mean)
 }
 

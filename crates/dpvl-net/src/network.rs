@@ -4,9 +4,10 @@
 //! 2 x 9 vector-field channels. Variable names follow PVNet's (`resnet18_8s.*` is torchvision's
 //! `resnet18` layout, `conv8s.*` and so on the decoder), so torchvision weights load by name.
 
+use crate::precision::{Autocast, Precision};
 use anyhow::{bail, Result};
 use tch::nn::{self, ConvConfig, ModuleT};
-use tch::Tensor;
+use tch::{Kind, Tensor};
 
 /// Segmentation channels (background, object) and keypoints.
 pub const SEG_CHANNELS: i64 = 2;
@@ -95,9 +96,38 @@ impl Stage {
     }
 
     fn forward_t(&self, x: &Tensor, train: bool) -> Tensor {
-        let y = x.apply(&self.conv).apply_t(&self.bn, train);
-        y.maximum(&(&y * 0.1))
+        leaky_relu(&x.apply(&self.conv).apply_t(&self.bn, train), 0.1)
     }
+}
+
+extern "C" {
+    fn dpvl_leaky_relu(
+        x: *const std::ffi::c_void,
+        slope: f64,
+        error: *mut std::ffi::c_char,
+        error_len: i32,
+    ) -> *mut std::ffi::c_void;
+}
+
+/// PyTorch's `leaky_relu(x, slope)`, differentiable (tch binds only slope 0.01).
+pub fn leaky_relu(x: &Tensor, slope: f64) -> Tensor {
+    let mut error = [0u8; 512];
+    // SAFETY: `x` is a live tensor; a non-null result is a new tensor that we own.
+    let ptr = unsafe {
+        dpvl_leaky_relu(
+            x.as_ptr() as *const std::ffi::c_void,
+            slope,
+            error.as_mut_ptr() as *mut std::ffi::c_char,
+            error.len() as i32,
+        )
+    };
+    if ptr.is_null() {
+        // leaky_relu fails only where any elementwise op would (e.g. an integer tensor).
+        let msg = String::from_utf8_lossy(&error);
+        panic!("leaky_relu: {}", msg.trim_end_matches('\0'));
+    }
+    // SAFETY: the shim returns a heap-allocated at::Tensor, which tch's Tensor frees on drop.
+    unsafe { Tensor::from_ptr(ptr as *mut _) }
 }
 
 /// The network's two outputs, at the input's resolution.
@@ -121,6 +151,30 @@ pub struct PvNet {
     head: nn::Conv2D,
     mean: Tensor,
     std: Tensor,
+    /// What the convolutions compute in; the outputs are fp32 either way.
+    pub precision: Precision,
+    /// Whether images enter in channels-last (NHWC) memory layout, which oneDNN runs faster on
+    /// the CPU; the weights are converted by [`crate::train::Model::set_layout`].
+    pub channels_last: bool,
+}
+
+/// The same `[N, C, H, W]` tensor stored channels-last (NHWC strides), as PyTorch's
+/// `contiguous(memory_format=torch.channels_last)`. Other ranks are returned as they are.
+pub fn to_channels_last(t: &Tensor) -> Tensor {
+    if t.dim() != 4 {
+        return t.shallow_clone();
+    }
+    t.permute([0, 2, 3, 1]).contiguous().permute([0, 3, 1, 2])
+}
+
+/// Whether a 4-D tensor is stored channels-last (its channel stride is 1, and it is dense).
+pub fn is_channels_last(t: &Tensor) -> bool {
+    let (size, stride) = (t.size(), t.stride());
+    size.len() == 4
+        && stride[1] == 1
+        && stride[3] == size[1]
+        && stride[2] == size[1] * size[3]
+        && stride[0] == size[1] * size[2] * size[3]
 }
 
 impl PvNet {
@@ -162,6 +216,8 @@ impl PvNet {
             std: Tensor::from_slice(&[0.229f32, 0.224, 0.225])
                 .view([1, 3, 1, 1])
                 .to_device(root.device()),
+            precision: Precision::Fp32,
+            channels_last: false,
         }
     }
 
@@ -186,6 +242,15 @@ impl PvNet {
                 "the network takes [B, 3, H, W] images with H and W multiples of 8, got {size:?}"
             );
         }
+        // PyTorch's autocast policy: convolutions in bf16, everything that is not a
+        // convolution or a matrix product as its inputs are; the outputs go back to fp32
+        // below, so that the losses, softmax and argmax are computed in fp32.
+        let autocast = (self.precision == Precision::Bf16).then(|| Autocast::bf16(image.device()));
+        let image = if self.channels_last {
+            to_channels_last(image)
+        } else {
+            image.shallow_clone()
+        };
         let x = (image.to_kind(self.mean.kind()) - &self.mean) / &self.std;
         let x2s = x.apply(&self.conv1).apply_t(&self.bn1, train).relu();
         let mut f = x2s.max_pool2d([3, 3], [2, 2], [1, 1], [1, 1], false);
@@ -209,9 +274,12 @@ impl PvNet {
             .convraw
             .forward_t(&Tensor::cat(&[&fm, &x], 1), train)
             .apply(&self.head);
+        drop(autocast);
         Ok(Output {
-            segmentation: out.narrow(1, 0, SEG_CHANNELS),
-            vectors: out.narrow(1, SEG_CHANNELS, 2 * KEYPOINTS),
+            segmentation: out.narrow(1, 0, SEG_CHANNELS).to_kind(Kind::Float),
+            vectors: out
+                .narrow(1, SEG_CHANNELS, 2 * KEYPOINTS)
+                .to_kind(Kind::Float),
         })
     }
 }
@@ -301,6 +369,36 @@ mod tests {
                 false
             )
             .is_err());
+    }
+
+    #[test]
+    fn leaky_relu_has_the_slope_and_gradient_asked_for() {
+        let x = Tensor::from_slice(&[-2.0f32, -0.5, 0.0, 1.5]).set_requires_grad(true);
+        let y = leaky_relu(&x, 0.1);
+        let got = Vec::<f32>::try_from(&y).unwrap();
+        assert_eq!(got, vec![-0.2, -0.05, 0.0, 1.5]);
+        y.sum(Kind::Float).backward();
+        let g = Vec::<f32>::try_from(x.grad()).unwrap();
+        assert_eq!(g, vec![0.1, 0.1, 0.1, 1.0]);
+    }
+
+    /// Channels-last is a memory layout only: the same weights give the same outputs.
+    #[test]
+    fn channels_last_computes_the_same_outputs() {
+        let mut model = crate::train::Model::new(Device::Cpu, 3);
+        let x = Tensor::rand([2, 3, 32, 48], (Kind::Float, Device::Cpu));
+        let a = tch::no_grad(|| model.net.forward_t(&x, false)).unwrap();
+        model.set_precision(Precision::Fp32, true);
+        let w = &model.vs.variables()["resnet18_8s.layer1.0.conv1.weight"];
+        assert!(is_channels_last(w), "the weights are stored channels-last");
+        let b = tch::no_grad(|| model.net.forward_t(&x, false)).unwrap();
+        let diff = (&a.vectors - &b.vectors).abs().max().double_value(&[]);
+        let scale = a.vectors.abs().max().double_value(&[]);
+        assert!(diff <= 1e-4 * scale.max(1.0), "{diff} of {scale}");
+        model.set_precision(Precision::Fp32, false);
+        assert!(!is_channels_last(
+            &model.vs.variables()["resnet18_8s.layer1.0.conv1.weight"]
+        ));
     }
 
     #[test]

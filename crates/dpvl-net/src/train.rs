@@ -7,7 +7,8 @@ use crate::adam::{learning_rate, Adam};
 use crate::checkpoint::{self, Meta};
 use crate::gradnorm::GradNorm;
 use crate::loss::{proxy_voting_loss, segmentation_loss, vector_loss};
-use crate::network::PvNet;
+use crate::network::{to_channels_last, PvNet};
+use crate::precision::Precision;
 use crate::samples::{make_batch, Batch, BatchSize, TrainingSet};
 use anyhow::{bail, Context, Result};
 use dpvl_data::augment::AugmentConfig;
@@ -199,6 +200,29 @@ impl Model {
         });
     }
 
+    /// Sets what the network computes in: `precision`, and channels-last memory layout for the
+    /// images and the 4-D weights (PyTorch's `model.to(memory_format=torch.channels_last)`).
+    /// Call it before the optimiser is made, so that its moments take the same layout.
+    pub fn set_precision(&mut self, precision: Precision, channels_last: bool) {
+        self.net.precision = precision;
+        if self.net.channels_last == channels_last {
+            return;
+        }
+        self.net.channels_last = channels_last;
+        tch::no_grad(|| {
+            for (_, mut var) in self.variables() {
+                if var.dim() == 4 {
+                    let data = if channels_last {
+                        to_channels_last(&var)
+                    } else {
+                        var.contiguous()
+                    };
+                    var.set_data(&data);
+                }
+            }
+        });
+    }
+
     /// Trainable parameters, sorted by name.
     pub fn parameters(&self) -> Vec<(String, Tensor)> {
         let trainable: Vec<Tensor> = self.vs.trainable_variables();
@@ -328,6 +352,10 @@ pub struct RunOptions {
     pub backbone_weights: Option<PathBuf>,
     /// Held-out data scored at the end of every epoch into `val_log.csv`.
     pub validation: Option<Validation>,
+    /// What the network computes in (the default: `auto`'s choice for the CPU).
+    pub precision: Precision,
+    /// Channels-last memory layout for images and weights.
+    pub channels_last: bool,
 }
 
 /// Held-out crops scored after every epoch (the paper's Fig. 4 plots the proxy-voting
@@ -407,6 +435,13 @@ impl Default for RunOptions {
             deadline: None,
             backbone_weights: None,
             validation: None,
+            precision: crate::precision::resolve(
+                crate::precision::PrecisionChoice::Auto,
+                Device::Cpu,
+                crate::precision::cpu_has_bf16(),
+            )
+            .0,
+            channels_last: true,
         }
     }
 }
@@ -455,6 +490,7 @@ pub fn train(
     }
     std::fs::create_dir_all(run).with_context(|| format!("cannot create {}", run.display()))?;
     let mut model = Model::new(device, cfg.seed);
+    model.set_precision(opts.precision, opts.channels_last);
     let (names, params): (Vec<String>, Vec<Tensor>) = model.parameters().into_iter().unzip();
     let mut adam = Adam::new(&params);
     let ckpt = checkpoint_path(run);
@@ -555,6 +591,7 @@ pub fn train(
                 step: next_step,
                 adam_t: adam.t,
                 gradnorm: gradnorm.clone(),
+                precision: opts.precision,
             };
             checkpoint::save(&ckpt, &meta, &named)
         };

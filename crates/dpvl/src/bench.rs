@@ -8,6 +8,7 @@
 use anyhow::{Context, Result};
 use dpvl_geometry::voting::{vote_keypoints, VectorField, VoteConfig};
 use dpvl_geometry::{epnp, solve_pnp, Camera, Pose};
+use dpvl_net::precision::Precision;
 use nalgebra::{Point2, Vector3};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -221,7 +222,10 @@ pub struct TrainBench {
     pub width: i64,
     pub parameters: i64,
     pub ms_per_step: f64,
+    pub samples_per_s: f64,
     pub threads: i32,
+    pub precision: Precision,
+    pub channels_last: bool,
 }
 
 /// Median time of a full training step (forward, the three losses, backward, Adam) on
@@ -232,12 +236,15 @@ pub fn bench_train(
     w: i64,
     steps: usize,
     warmup: usize,
+    precision: Precision,
+    channels_last: bool,
 ) -> Result<TrainBench> {
     use dpvl_net::adam::Adam;
     use dpvl_net::samples::Batch;
     use dpvl_net::train::{losses, Model};
     use tch::{Device, Kind, Tensor};
-    let model = Model::new(Device::Cpu, 0);
+    let mut model = Model::new(Device::Cpu, 0);
+    model.set_precision(precision, channels_last);
     let params: Vec<Tensor> = model.parameters().into_iter().map(|(_, t)| t).collect();
     let mut adam = Adam::new(&params);
     let b = batch as i64;
@@ -274,13 +281,17 @@ pub fn bench_train(
         }
     }
     times.sort_by(f64::total_cmp);
+    let ms_per_step = times[times.len() / 2];
     Ok(TrainBench {
         batch,
         height: h,
         width: w,
         parameters: dpvl_net::network::parameter_count(&model.vs),
-        ms_per_step: times[times.len() / 2],
+        ms_per_step,
+        samples_per_s: batch as f64 / ms_per_step * 1e3,
         threads: tch::get_num_threads(),
+        precision,
+        channels_last,
     })
 }
 
@@ -299,6 +310,8 @@ pub struct PredictBench {
     pub voting_ms: f64,
     pub pnp_ms: f64,
     pub total_ms: f64,
+    pub precision: Precision,
+    pub channels_last: bool,
 }
 
 fn median(mut v: Vec<f64>) -> f64 {
@@ -314,6 +327,8 @@ pub fn bench_predict(
     image: Option<&Path>,
     runs: usize,
     warmup: usize,
+    precision: Precision,
+    channels_last: bool,
 ) -> Result<PredictBench> {
     use crate::predict::{PredictOptions, Predictor};
     let runs = runs.max(1);
@@ -321,7 +336,8 @@ pub fn bench_predict(
     let (w, h, fg, trained);
     match (checkpoint, image) {
         (Some(c), Some(i)) => {
-            let p = Predictor::load(c, tch::Device::Cpu)?;
+            let mut p = Predictor::load(c, tch::Device::Cpu, precision)?;
+            p.set_channels_last(channels_last);
             let img = dpvl_data::bop::read_rgb(i)?;
             let cam = p.training_camera()?;
             let cam = Camera {
@@ -344,7 +360,8 @@ pub fn bench_predict(
         }
         (None, None) => {
             use tch::{Device, Kind, Tensor};
-            let model = dpvl_net::train::Model::new(Device::Cpu, 0);
+            let mut model = dpvl_net::train::Model::new(Device::Cpu, 0);
+            model.set_precision(precision, channels_last);
             let x = Tensor::rand([1, 3, 480, 640], (Kind::Float, Device::Cpu));
             let field = benchmark_field(3000, 9, 7);
             let cfg = VoteConfig::default();
@@ -392,5 +409,7 @@ pub fn bench_predict(
         voting_ms: v,
         pnp_ms: p,
         total_ms: n + v + p,
+        precision,
+        channels_last,
     })
 }

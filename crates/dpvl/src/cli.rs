@@ -180,6 +180,10 @@ pub enum Command {
         /// cpu or cuda.
         #[arg(long, default_value = "cpu")]
         device: String,
+        /// fp32, bf16 (autocast: convolutions in bfloat16, fp32 weights and losses), or auto:
+        /// bf16 on CUDA and on CPUs with AMX-BF16 or AVX512-BF16, fp32 elsewhere.
+        #[arg(long, default_value = "auto")]
+        precision: dpvl_net::precision::PrecisionChoice,
         /// Stop (with a checkpoint) after this many minutes.
         #[arg(long)]
         minutes: Option<f64>,
@@ -241,6 +245,10 @@ pub enum Command {
         /// cpu or cuda.
         #[arg(long, default_value = "cpu")]
         device: String,
+        /// fp32, bf16 (autocast: convolutions in bfloat16, fp32 weights and losses), or auto:
+        /// bf16 on CUDA and on CPUs with AMX-BF16 or AVX512-BF16, fp32 elsewhere.
+        #[arg(long, default_value = "auto")]
+        precision: dpvl_net::precision::PrecisionChoice,
     },
 }
 
@@ -259,6 +267,10 @@ pub struct PredictFlags {
     /// cpu or cuda.
     #[arg(long, default_value = "cpu")]
     pub device: String,
+    /// fp32, bf16 (autocast: convolutions in bfloat16, fp32 weights and losses), or auto:
+    /// bf16 on CUDA and on CPUs with AMX-BF16 or AVX512-BF16, fp32 elsewhere.
+    #[arg(long, default_value = "auto")]
+    pub precision: dpvl_net::precision::PrecisionChoice,
 }
 
 impl PredictFlags {
@@ -311,6 +323,13 @@ pub enum BenchCommand {
         steps: usize,
         #[arg(long, default_value_t = 3)]
         warmup: usize,
+        /// fp32, bf16 (autocast: convolutions in bfloat16, fp32 weights and losses), or auto:
+        /// bf16 on CUDA and on CPUs with AMX-BF16 or AVX512-BF16, fp32 elsewhere.
+        #[arg(long, default_value = "auto")]
+        precision: dpvl_net::precision::PrecisionChoice,
+        /// Keep the NCHW memory layout instead of channels-last.
+        #[arg(long)]
+        nchw: bool,
         #[arg(long)]
         json: bool,
     },
@@ -325,6 +344,13 @@ pub enum BenchCommand {
         runs: usize,
         #[arg(long, default_value_t = 2)]
         warmup: usize,
+        /// fp32, bf16 (autocast: convolutions in bfloat16, fp32 weights and losses), or auto:
+        /// bf16 on CUDA and on CPUs with AMX-BF16 or AVX512-BF16, fp32 elsewhere.
+        #[arg(long, default_value = "auto")]
+        precision: dpvl_net::precision::PrecisionChoice,
+        /// Keep the NCHW memory layout instead of channels-last.
+        #[arg(long)]
+        nchw: bool,
         #[arg(long)]
         json: bool,
     },
@@ -357,6 +383,7 @@ pub fn run(cli: Cli) -> Result<()> {
             gt,
             out,
             device: flags.device.clone(),
+            precision: flags.precision,
             options: flags.options(),
         }),
         Command::Eval {
@@ -390,12 +417,14 @@ pub fn run(cli: Cli) -> Result<()> {
             }
             None if checkpoint.is_empty() => bail!("give --results R.csv or --checkpoint C"),
             None => {
+                let device = crate::train_cmd::parse_device(&flags.device)?;
                 let e = crate::eval_cmd::evaluate_checkpoints(&crate::eval_cmd::EvalArgs {
                     checkpoints: &checkpoint,
                     dataset: &dataset,
                     objects: objects.as_deref(),
                     out: &out,
-                    device: crate::train_cmd::parse_device(&flags.device)?,
+                    device,
+                    precision: crate::train_cmd::resolve_precision(flags.precision, device),
                     options: flags.options(),
                     overlays,
                     max_images,
@@ -468,6 +497,8 @@ pub fn run(cli: Cli) -> Result<()> {
                 size,
                 steps,
                 warmup,
+                precision,
+                nchw,
                 json,
             } => {
                 let dpvl_net::samples::BatchSize::Fixed(h, w) =
@@ -475,7 +506,16 @@ pub fn run(cli: Cli) -> Result<()> {
                 else {
                     bail!("--size must be HxW here");
                 };
-                let b = bench::bench_train(batch, h as i64, w as i64, steps.max(1), warmup)?;
+                let precision = crate::train_cmd::resolve_precision(precision, tch::Device::Cpu);
+                let b = bench::bench_train(
+                    batch,
+                    h as i64,
+                    w as i64,
+                    steps.max(1),
+                    warmup,
+                    precision,
+                    !nchw,
+                )?;
                 if json {
                     println!("{}", serde_json::to_string_pretty(&b)?);
                 } else {
@@ -488,10 +528,19 @@ pub fn run(cli: Cli) -> Result<()> {
                 image,
                 runs,
                 warmup,
+                precision,
+                nchw,
                 json,
             } => {
-                let b =
-                    bench::bench_predict(checkpoint.as_deref(), image.as_deref(), runs, warmup)?;
+                let precision = crate::train_cmd::resolve_precision(precision, tch::Device::Cpu);
+                let b = bench::bench_predict(
+                    checkpoint.as_deref(),
+                    image.as_deref(),
+                    runs,
+                    warmup,
+                    precision,
+                    !nchw,
+                )?;
                 if json {
                     println!("{}", serde_json::to_string_pretty(&b)?);
                 } else {
@@ -533,14 +582,18 @@ pub fn run(cli: Cli) -> Result<()> {
             max_steps,
             pnp,
             device,
+            precision,
         } => {
+            let device = crate::train_cmd::parse_device(&device)?;
+            let precision = crate::train_cmd::resolve_precision(precision, device);
             let o = crate::demo::run(&crate::demo::DemoArgs {
                 out,
                 minutes,
                 train_images,
                 test_images,
                 seed,
-                device: crate::train_cmd::parse_device(&device)?,
+                device,
+                precision,
                 pnp,
                 max_steps,
             })?;
@@ -570,6 +623,7 @@ pub fn run(cli: Cli) -> Result<()> {
             checkpoint_every,
             resume,
             device,
+            precision,
             minutes,
             max_steps,
             backbone_weights,
@@ -604,6 +658,7 @@ pub fn run(cli: Cli) -> Result<()> {
                 out,
                 config,
                 device,
+                precision,
                 resume,
                 minutes,
                 max_steps,

@@ -29,6 +29,7 @@ pub struct DemoArgs {
     pub test_images: usize,
     pub seed: u64,
     pub device: tch::Device,
+    pub precision: dpvl_net::precision::Precision,
     pub pnp: PnpMode,
     /// Stop training after this many steps (for quick checks).
     pub max_steps: Option<usize>,
@@ -99,7 +100,7 @@ pub fn run(a: &DemoArgs) -> Result<DemoOutcome> {
         ..Default::default()
     };
     // Leave time for the evaluation: one forward pass per held-out image, measured now.
-    let per_image = time_one_forward(&test_dir, a.device)?;
+    let per_image = time_one_forward(&test_dir, a.device, a.precision)?;
     let reserve = Duration::from_secs_f64(per_image * 1.3 * a.test_images as f64 + 5.0);
     let deadline = (start + budget)
         .checked_sub(reserve)
@@ -124,6 +125,7 @@ pub fn run(a: &DemoArgs) -> Result<DemoOutcome> {
             device: a.device,
             max_steps: a.max_steps,
             deadline: Some(deadline),
+            precision: a.precision,
             ..Default::default()
         },
         |r, total| {
@@ -155,6 +157,7 @@ pub fn run(a: &DemoArgs) -> Result<DemoOutcome> {
         objects: None,
         out: &a.out.join("eval"),
         device: a.device,
+        precision: a.precision,
         options: PredictOptions {
             pnp: a.pnp,
             ..Default::default()
@@ -227,7 +230,11 @@ fn prepare_folder(out: &Path) -> Result<()> {
 }
 
 /// Seconds for one pass of a fresh network over the first held-out image.
-fn time_one_forward(test_dir: &Path, device: tch::Device) -> Result<f64> {
+fn time_one_forward(
+    test_dir: &Path,
+    device: tch::Device,
+    precision: dpvl_net::precision::Precision,
+) -> Result<f64> {
     let ds = dpvl_data::BopDataset::open(test_dir)?;
     let scene = ds.scenes.first().context("the held-out set has no scene")?;
     let im = scene
@@ -236,7 +243,8 @@ fn time_one_forward(test_dir: &Path, device: tch::Device) -> Result<f64> {
         .next()
         .context("the held-out set has no image")?;
     let img = read_rgb(&scene.rgb_path(*im)?)?;
-    let model = dpvl_net::train::Model::new(device, 0);
+    let mut model = dpvl_net::train::Model::new(device, 0);
+    model.set_precision(precision, true);
     let (w, h) = img.dimensions();
     let x = tch::Tensor::zeros([1, 3, h as i64, w as i64], (tch::Kind::Float, device));
     let t = Instant::now();

@@ -93,6 +93,7 @@ pub struct EvalArgs<'a> {
     pub objects: Option<&'a [u32]>,
     pub out: &'a Path,
     pub device: tch::Device,
+    pub precision: dpvl_net::precision::Precision,
     pub options: PredictOptions,
     /// How many overlay images to write (spread over the images).
     pub overlays: usize,
@@ -105,7 +106,7 @@ pub fn evaluate_checkpoints(a: &EvalArgs) -> Result<CheckpointEval> {
     let ds = BopDataset::open(a.dataset)?;
     let mut predictors = vec![];
     for c in a.checkpoints {
-        let p = Predictor::load(c, a.device)?;
+        let p = Predictor::load(c, a.device, a.precision)?;
         if a.objects.is_none_or(|o| o.contains(&p.meta.obj_id)) {
             predictors.push(p);
         }

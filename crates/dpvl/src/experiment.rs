@@ -84,6 +84,9 @@ pub struct AblationArgs {
     pub lr_every_epochs: usize,
     #[arg(long, default_value = "cpu", value_parser = crate::train_cmd::parse_device)]
     pub device: tch::Device,
+    /// fp32, bf16 or auto (bf16 where the CPU has AMX-BF16 or AVX512-BF16, or on CUDA).
+    #[arg(long, default_value = "auto")]
+    pub precision: dpvl_net::precision::PrecisionChoice,
 }
 
 /// One training of the experiment.
@@ -393,6 +396,7 @@ pub fn ablation(a: &AblationArgs) -> Result<Vec<RunSummary>> {
     {
         bail!("--steps, --batch, --train-images, --test-images and --lr-every-epochs must be at least 1");
     }
+    let precision = crate::train_cmd::resolve_precision(a.precision, a.device);
     if variants(&a.lambdas, &a.seeds, false).is_empty() {
         bail!("no runs: give at least one lambda and one seed");
     }
@@ -440,7 +444,7 @@ pub fn ablation(a: &AblationArgs) -> Result<Vec<RunSummary>> {
         let set = TrainingSet::open(std::slice::from_ref(&train_dir), id, kps.clone())?;
         let held = Arc::new(TrainingSet::open(std::slice::from_ref(&held_dir), id, kps)?);
         for v in &variants(&a.lambdas, &a.seeds, a.extras.contains(&id)) {
-            summaries.push(run_variant(a, &obj, v, &set, &held, &held_dir)?);
+            summaries.push(run_variant(a, &obj, v, &set, &held, &held_dir, precision)?);
         }
         check_fair(&summaries, id)?;
     }
@@ -455,6 +459,7 @@ fn run_variant(
     set: &TrainingSet,
     held: &Arc<TrainingSet>,
     held_dir: &Path,
+    precision: dpvl_net::precision::Precision,
 ) -> Result<RunSummary> {
     let dir = a.out.join(format!("runs/obj{:06}/{}", obj.id, v.name));
     let summary_path = dir.join("summary.json");
@@ -497,6 +502,7 @@ fn run_variant(
             &RunOptions {
                 resume: ckpt.is_file(),
                 device: a.device,
+                precision,
                 max_steps: Some(a.steps),
                 validation: Some(Validation {
                     set: held.clone(),
@@ -524,6 +530,7 @@ fn run_variant(
             objects: Some(&[obj.id]),
             out: &dir.join(out),
             device: a.device,
+            precision,
             options: options.clone(),
             overlays: 4,
             max_images,

@@ -8,6 +8,7 @@ use dpvl_geometry::pnp::solve_pnp;
 use dpvl_geometry::voting::{vote_keypoints, VectorField, VoteConfig, VotedKeypoint};
 use dpvl_geometry::{Camera, Pose};
 use dpvl_net::checkpoint::{self, Meta};
+use dpvl_net::precision::Precision;
 use dpvl_net::train::Model;
 use image::RgbImage;
 use nalgebra::{Matrix2, Point2, Vector3};
@@ -86,7 +87,9 @@ pub struct Predictor {
 }
 
 impl Predictor {
-    pub fn load(path: &Path, device: Device) -> Result<Predictor> {
+    /// Loads a checkpoint to run in `precision` (whatever precision it was trained in: the
+    /// weights are stored in fp32).
+    pub fn load(path: &Path, device: Device, precision: Precision) -> Result<Predictor> {
         let (meta, tensors) = checkpoint::load(path)?;
         if meta.keypoints_3d.len() != 9 {
             bail!(
@@ -96,6 +99,7 @@ impl Predictor {
             );
         }
         let mut model = Model::new(device, 0);
+        model.set_precision(precision, true);
         model.load_weights(&tensors, path)?;
         let keypoints_3d = meta
             .keypoints_3d
@@ -107,6 +111,12 @@ impl Predictor {
             meta,
             keypoints_3d,
         })
+    }
+
+    /// Runs the network channels-last (the default) or NCHW, for benchmarks.
+    pub fn set_channels_last(&mut self, channels_last: bool) {
+        let p = self.model.net.precision;
+        self.model.set_precision(p, channels_last);
     }
 
     /// The camera the network was trained with.

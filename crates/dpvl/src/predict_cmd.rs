@@ -170,14 +170,16 @@ pub struct PredictArgs {
     pub gt: Option<PathBuf>,
     pub out: Option<PathBuf>,
     pub device: String,
+    pub precision: dpvl_net::precision::PrecisionChoice,
     pub options: PredictOptions,
 }
 
 pub fn run(a: PredictArgs) -> Result<()> {
     let device = crate::train_cmd::parse_device(&a.device)?;
+    let precision = crate::train_cmd::resolve_precision(a.precision, device);
     match (&a.image, &a.images) {
         (Some(image), None) => {
-            let predictor = Predictor::load(&a.checkpoint, device)?;
+            let predictor = Predictor::load(&a.checkpoint, device, precision)?;
             let gt = a.gt.as_deref().map(read_pose).transpose()?;
             let img = read_rgb(image)?;
             let camera = camera_for(&predictor, a.camera.as_deref(), img.dimensions())?;
@@ -196,7 +198,7 @@ pub fn run(a: PredictArgs) -> Result<()> {
             if a.gt.is_some() {
                 bail!("--gt is for one --image");
             }
-            predict_folder(&a, dir, device)
+            predict_folder(&a, dir, device, precision)
         }
         _ => bail!("give either --image I.png or --images DIR"),
     }
@@ -211,7 +213,12 @@ struct FolderSummary {
     mean_timings_ms: crate::predict::Timings,
 }
 
-fn predict_folder(a: &PredictArgs, dir: &Path, device: tch::Device) -> Result<()> {
+fn predict_folder(
+    a: &PredictArgs,
+    dir: &Path,
+    device: tch::Device,
+    precision: dpvl_net::precision::Precision,
+) -> Result<()> {
     let mut files: Vec<PathBuf> = std::fs::read_dir(dir)
         .with_context(|| format!("cannot read the folder {}", dir.display()))?
         .filter_map(|e| e.ok().map(|e| e.path()))
@@ -230,7 +237,7 @@ fn predict_folder(a: &PredictArgs, dir: &Path, device: tch::Device) -> Result<()
         .clone()
         .unwrap_or_else(|| dir.join("dpvl_predictions"));
     std::fs::create_dir_all(&out).with_context(|| format!("cannot create {}", out.display()))?;
-    let predictor = Predictor::load(&a.checkpoint, device)?;
+    let predictor = Predictor::load(&a.checkpoint, device, precision)?;
     let pb = ProgressBar::new(files.len() as u64);
     pb.set_style(
         ProgressStyle::with_template(

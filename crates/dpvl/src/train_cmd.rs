@@ -6,6 +6,7 @@ use anyhow::{bail, Context, Result};
 use dpvl_data::bop::read_models_info;
 use dpvl_data::{BopDataset, Mesh};
 use dpvl_geometry::object_keypoints;
+use dpvl_net::precision::{self, Precision, PrecisionChoice};
 use dpvl_net::samples::{BatchSize, TrainingSet};
 use dpvl_net::train::{train, ObjectSpec, RunOptions, TrainConfig};
 use indicatif::{ProgressBar, ProgressStyle};
@@ -38,6 +39,13 @@ pub fn minutes_budget(minutes: f64) -> Result<Duration> {
         bail!("--minutes must be a positive number");
     }
     Ok(Duration::from_secs_f64((minutes * 60.0).min(3.15e7)))
+}
+
+/// The precision `choice` comes to on `device`, said on stderr with the reason.
+pub fn resolve_precision(choice: PrecisionChoice, device: Device) -> Precision {
+    let (p, why) = precision::resolve(choice, device, precision::cpu_has_bf16());
+    eprintln!("dpvl: precision {p} ({why})");
+    p
 }
 
 pub fn parse_device(s: &str) -> Result<Device> {
@@ -106,6 +114,7 @@ pub struct TrainArgs {
     pub out: PathBuf,
     pub config: TrainConfig,
     pub device: String,
+    pub precision: PrecisionChoice,
     pub resume: bool,
     pub minutes: Option<f64>,
     pub max_steps: Option<usize>,
@@ -117,6 +126,7 @@ pub struct TrainArgs {
 
 pub fn run(a: TrainArgs) -> Result<()> {
     let device = parse_device(&a.device)?;
+    let precision = resolve_precision(a.precision, device);
     let budget = a.minutes.map(minutes_budget).transpose()?;
     let (mesh, object) = resolve_object(&a.object, &a.data)?;
     let kps = object_keypoints(&mesh.vertices_f64()).map_err(anyhow::Error::msg)?;
@@ -142,6 +152,8 @@ pub fn run(a: TrainArgs) -> Result<()> {
             set: v.clone(),
             crops: a.val_count,
         }),
+        precision,
+        channels_last: true,
     };
     eprintln!(
         "training object {} on {} instances ({}x{} images), {} on {:?}",
