@@ -140,6 +140,7 @@ def time_forward(h, w, runs, warmup, precision="fp32", channels_last=False):
             with torch.autocast("cpu", dtype=torch.bfloat16, enabled=precision == "bf16"):
                 seg, ver = net(x)
             seg.float().argmax(1)
+            ver.float()  # the vectors too, in fp32: voting needs them
             if i >= warmup:
                 times.append(time.perf_counter() - t0)
     times.sort()
@@ -172,7 +173,7 @@ def forward_main(args):
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, {args.forward}, median of {args.steps} after {args.warmup}")
     for p, cl in parse_modes(args.modes):
         torch_ms = time_forward(h, w, args.steps, args.warmup, p, cl)
-        line = f"{mode_name(p, cl)}: PyTorch forward (eval, no_grad, + argmax) {torch_ms:.1f} ms"
+        line = f"{mode_name(p, cl)}: PyTorch forward (eval, no_grad, + argmax, outputs in fp32) {torch_ms:.1f} ms"
         if args.compare:
             cmd = [args.compare, "bench", "predict", "--runs", str(args.steps), "--warmup", str(args.warmup), "--json"] + dpvl_flags(p, cl)
             if args.checkpoint:

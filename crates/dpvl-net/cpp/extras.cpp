@@ -58,6 +58,20 @@ at::Tensor* dpvl_leaky_relu(const at::Tensor* x, double slope, char* error, int 
   }
 }
 
+// leaky_relu_(x, slope) in place; returns 0, or 1 with the exception's message in `error`.
+int dpvl_leaky_relu_(at::Tensor* x, double slope, char* error, int error_len) {
+  try {
+    at::leaky_relu_(*x, slope);
+    return 0;
+  } catch (const std::exception& e) {
+    if (error_len > 0) {
+      std::strncpy(error, e.what(), error_len - 1);
+      error[error_len - 1] = 0;
+    }
+    return 1;
+  }
+}
+
 // One Adam step (PyTorch's ORIGINAL mode, no weight decay, no amsgrad) over `n` parameters
 // with their gradients and moments, all of one dtype and layout per parameter. `step` is the
 // update's 1-based number, for the bias corrections. Returns 0, or 1 with the exception's

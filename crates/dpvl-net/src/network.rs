@@ -63,13 +63,14 @@ impl BasicBlock {
     }
 
     fn forward_t(&self, x: &Tensor, train: bool) -> Tensor {
-        let out = x.apply(&self.conv1).apply_t(&self.bn1, train).relu();
+        // ReLUs in place, as torchvision's ResNet (ReLU(inplace=True)).
+        let out = x.apply(&self.conv1).apply_t(&self.bn1, train).relu_();
         let out = out.apply(&self.conv2).apply_t(&self.bn2, train);
         let identity = match &self.downsample {
             Some((c, b)) => x.apply(c).apply_t(b, train),
             None => x.shallow_clone(),
         };
-        (out + identity).relu()
+        (out + identity).relu_()
     }
 }
 
@@ -96,7 +97,11 @@ impl Stage {
     }
 
     fn forward_t(&self, x: &Tensor, train: bool) -> Tensor {
-        leaky_relu(&x.apply(&self.conv).apply_t(&self.bn, train), 0.1)
+        // In place, as PVNet's nn.LeakyReLU(0.1, inplace=True): at 640x480 a fresh output is
+        // tens of MB of new pages per stage (batch norm's backward needs its input, not this).
+        let mut y = x.apply(&self.conv).apply_t(&self.bn, train);
+        leaky_relu_(&mut y, 0.1);
+        y
     }
 }
 
@@ -128,6 +133,33 @@ pub fn leaky_relu(x: &Tensor, slope: f64) -> Tensor {
     }
     // SAFETY: the shim returns a heap-allocated at::Tensor, which tch's Tensor frees on drop.
     unsafe { Tensor::from_ptr(ptr as *mut _) }
+}
+
+extern "C" {
+    fn dpvl_leaky_relu_(
+        x: *mut std::ffi::c_void,
+        slope: f64,
+        error: *mut std::ffi::c_char,
+        error_len: i32,
+    ) -> i32;
+}
+
+/// PyTorch's `leaky_relu_(x, slope)`: in place, differentiable.
+pub fn leaky_relu_(x: &mut Tensor, slope: f64) {
+    let mut error = [0u8; 512];
+    // SAFETY: `x` is a live tensor that we hold mutably.
+    let status = unsafe {
+        dpvl_leaky_relu_(
+            x.as_mut_ptr() as *mut std::ffi::c_void,
+            slope,
+            error.as_mut_ptr() as *mut std::ffi::c_char,
+            error.len() as i32,
+        )
+    };
+    if status != 0 {
+        let msg = String::from_utf8_lossy(&error);
+        panic!("leaky_relu_: {}", msg.trim_end_matches('\0'));
+    }
 }
 
 /// The network's two outputs, at the input's resolution.
@@ -252,7 +284,7 @@ impl PvNet {
             image.shallow_clone()
         };
         let x = (image.to_kind(self.mean.kind()) - &self.mean) / &self.std;
-        let x2s = x.apply(&self.conv1).apply_t(&self.bn1, train).relu();
+        let x2s = x.apply(&self.conv1).apply_t(&self.bn1, train).relu_();
         let mut f = x2s.max_pool2d([3, 3], [2, 2], [1, 1], [1, 1], false);
         let mut skips = Vec::with_capacity(4);
         for l in &self.layers {
@@ -262,7 +294,7 @@ impl PvNet {
             skips.push(f.shallow_clone());
         }
         let (x4s, x8s) = (&skips[0], &skips[1]);
-        let fc = f.apply(&self.fc.conv).apply_t(&self.fc.bn, train).relu();
+        let fc = f.apply(&self.fc.conv).apply_t(&self.fc.bn, train).relu_();
         let up = |t: &Tensor| {
             let s = t.size();
             t.upsample_bilinear2d([s[2] * 2, s[3] * 2], true, None, None)
