@@ -4,6 +4,7 @@
 //! colour jitter. One affine warp moves the image (bilinear), the mask (nearest) and the 2D
 //! keypoints together, so that the vector-field targets computed afterwards stay exact.
 
+use dpvl_geometry::crop::{mask_box, Crop, CropRule};
 use image::RgbImage;
 use nalgebra::{Matrix3, Point2, Vector3};
 use rand::Rng;
@@ -165,9 +166,25 @@ pub fn augment<R: Rng>(
         )
     };
     let shift = Matrix3::new(1.0, 0.0, -ox, 0.0, 1.0, -oy, 0.0, 0.0, 1.0);
-    let forward = shift * a;
-    let inverse = forward.try_inverse().unwrap_or(Matrix3::identity());
+    let mut out = warp(input, &(shift * a), width, height);
+    photometric(rng, &mut out.image, cfg);
+    out
+}
 
+/// The image (bilinear), mask (nearest) and keypoints of `input` through `forward`, which maps
+/// input image-plane points to those of the `width x height` output.
+pub fn warp(
+    input: &LabelledImage,
+    forward: &Matrix3<f64>,
+    width: u32,
+    height: u32,
+) -> LabelledImage {
+    let (iw, ih) = input.image.dimensions();
+    let inverse = forward.try_inverse().unwrap_or(Matrix3::identity());
+    let apply = |m: &Matrix3<f64>, x: f64, y: f64| {
+        let v = m * Vector3::new(x, y, 1.0);
+        (v.x, v.y)
+    };
     let mut image = RgbImage::new(width, height);
     let mut mask = vec![false; (width * height) as usize];
     for j in 0..height {
@@ -181,16 +198,11 @@ pub fn augment<R: Rng>(
             image.put_pixel(i, j, bilinear(&input.image, x - 0.5, y - 0.5));
         }
     }
-    if rng.gen_bool(cfg.blur_probability) {
-        let sigma = [0.8f32, 1.1, 1.4, 1.7][rng.gen_range(0..4)];
-        image = image::imageops::blur(&image, sigma);
-    }
-    color_jitter(rng, &mut image, cfg);
     let keypoints = input
         .keypoints
         .iter()
         .map(|k| {
-            let (u, v) = apply(&forward, k.x, k.y);
+            let (u, v) = apply(forward, k.x, k.y);
             Point2::new(u, v)
         })
         .collect();
@@ -199,6 +211,77 @@ pub fn augment<R: Rng>(
         mask,
         keypoints,
     }
+}
+
+/// Blur half of the time (per `cfg`), then colour jitter.
+fn photometric<R: Rng>(rng: &mut R, image: &mut RgbImage, cfg: &AugmentConfig) {
+    if rng.gen_bool(cfg.blur_probability) {
+        let sigma = [0.8f32, 1.1, 1.4, 1.7][rng.gen_range(0..4)];
+        *image = image::imageops::blur(image, sigma);
+    }
+    color_jitter(rng, image, cfg);
+}
+
+/// A zoom-in training sample (CDPN's dynamic zoom-in): a square window on the visible box,
+/// drawn by `rule` with its jitter (scale, shift, rotation), resized to `rule.input`, then
+/// blurred and colour-jittered by `cfg`. With probability `negatives` (or when nothing of the
+/// object is visible) the window is a box of the same kind placed anywhere in the image, most
+/// often on background or other objects; its labels are whatever the mask says there. Without
+/// `cfg` the window is the rule's inference window, with no jitter of any kind.
+pub fn augment_zoom<R: Rng>(
+    rng: &mut R,
+    input: &LabelledImage,
+    rule: &CropRule,
+    cfg: Option<&AugmentConfig>,
+    negatives: f64,
+) -> LabelledImage {
+    let (iw, ih) = input.image.dimensions();
+    let visible = mask_box(&input.mask, iw as usize);
+    let n = rule.input;
+    let Some(cfg) = cfg else {
+        let crop = visible
+            .and_then(|b| rule.at_inference(&b))
+            .or_else(|| {
+                Crop::centred(
+                    (iw as f64 / 2.0, ih as f64 / 2.0),
+                    iw.min(ih) as f64,
+                    0.0,
+                    n,
+                )
+            })
+            .expect("a non-empty image");
+        return warp(input, &crop.forward, n, n);
+    };
+    let angle = rng
+        .gen_range(-rule.rotation_deg..=rule.rotation_deg)
+        .to_radians();
+    let scale = rng.gen_range(rule.scale.0..=rule.scale.1);
+    let negative = negatives > 0.0 && rng.gen_bool(negatives.min(1.0));
+    let crop = match visible {
+        Some(b) if !negative => {
+            let m = rule.max_shift;
+            let shift = (rng.gen_range(-m..=m), rng.gen_range(-m..=m));
+            Crop::around(&b, scale, shift, angle, n)
+        }
+        _ => {
+            // An object-sized window anywhere: the object's own size when it shows, else a
+            // tenth to a half of the image's short side.
+            let short = iw.min(ih) as f64;
+            let side = visible
+                .map(|b| (b[2] - b[0]).max(b[3] - b[1]) * scale)
+                .unwrap_or_else(|| rng.gen_range(0.1..=0.5) * short)
+                .min(short);
+            let centre = (
+                rng.gen_range(0.0..=iw as f64),
+                rng.gen_range(0.0..=ih as f64),
+            );
+            Crop::centred(centre, side, angle, n)
+        }
+    }
+    .expect("a non-empty window");
+    let mut out = warp(input, &crop.forward, n, n);
+    photometric(rng, &mut out.image, cfg);
+    out
 }
 
 /// Bilinear sample at pixel-index coordinates (pixel centres at integers); black outside.
@@ -313,6 +396,72 @@ mod tests {
             mask,
             keypoints,
         }
+    }
+
+    /// A square object at a known box: the inference window puts it where the rule says, and
+    /// the keypoints move with the pixels under them.
+    #[test]
+    fn a_zoom_crop_puts_a_known_box_at_a_known_place() {
+        let (w, h) = (320u32, 240u32);
+        let bx = [100.0, 60.0, 140.0, 100.0];
+        let mask: Vec<bool> = (0..w * h)
+            .map(|i| {
+                let (x, y) = ((i % w) as f64, (i / w) as f64);
+                x >= bx[0] && x < bx[2] && y >= bx[1] && y < bx[3]
+            })
+            .collect();
+        let image = RgbImage::from_fn(w, h, |x, y| image::Rgb([x as u8, y as u8, 7]));
+        let input = LabelledImage {
+            image,
+            mask,
+            keypoints: vec![Point2::new(120.5, 80.5), Point2::new(101.5, 99.5)],
+        };
+        let rule = CropRule {
+            scale: (1.4, 1.4),
+            input: 96,
+            ..Default::default()
+        };
+        let out = augment_zoom(&mut ChaCha8Rng::seed_from_u64(0), &input, &rule, None, 0.0);
+        assert_eq!(out.image.dimensions(), (96, 96));
+        // A 40-px box in a 56-px window at 96 px: 68.57 px wide, centred.
+        let got = mask_box(&out.mask, 96).unwrap();
+        let side = 40.0 / 56.0 * 96.0;
+        for (g, want) in got.iter().zip([
+            48.0 - side / 2.0,
+            48.0 - side / 2.0,
+            48.0 + side / 2.0,
+            48.0 + side / 2.0,
+        ]) {
+            assert!((g - want).abs() <= 1.0, "{got:?}");
+        }
+        assert!((out.keypoints[0] - Point2::new(48.0, 48.0)).norm() < 1e-9);
+        // The pixel under a keypoint shows the input colour under it (x, y encoded in R, G).
+        let k = out.keypoints[1];
+        let p = out.image.get_pixel(k.x as u32, k.y as u32);
+        assert!(
+            (p[0] as f64 - 101.0).abs() <= 1.0 && (p[1] as f64 - 99.0).abs() <= 1.0,
+            "{p:?}"
+        );
+        // Jittered windows keep most of the object; negatives mostly miss it.
+        let cfg = AugmentConfig::default();
+        let mut rng = ChaCha8Rng::seed_from_u64(1);
+        let rule = CropRule::default();
+        let full = side * side;
+        let mut kept = vec![];
+        let mut negatives_on_object = 0;
+        for _ in 0..40 {
+            let o = augment_zoom(&mut rng, &input, &rule, Some(&cfg), 0.0);
+            let px = o.mask.iter().filter(|&&m| m).count() as f64;
+            // The object's area in crop pixels: (40 * 96 / side)^2 for the window's own side.
+            kept.push(px);
+            let n = augment_zoom(&mut rng, &input, &rule, Some(&cfg), 1.0);
+            negatives_on_object += n.mask.iter().any(|&m| m) as usize;
+        }
+        assert!(kept.iter().all(|&k| k > 0.25 * full), "{kept:?}");
+        assert!(
+            negatives_on_object < 10,
+            "{negatives_on_object} of 40 negatives show the object"
+        );
     }
 
     #[test]

@@ -5,6 +5,7 @@
 //! tested and benchmarked without a dataset or a network.
 
 pub mod camera;
+pub mod crop;
 pub mod keypoints;
 pub mod metrics;
 pub mod pnp;
@@ -12,6 +13,7 @@ pub mod pose;
 pub mod voting;
 
 pub use camera::Camera;
+pub use crop::{Crop, CropRule};
 pub use keypoints::{farthest_point_sampling, object_keypoints, Keypoints2d, Keypoints3d};
 pub use metrics::{add, add_s, cm_degree, projection_2d, ModelPoints};
 pub use pnp::{epnp, refine_pose, solve_pnp, PnpError};

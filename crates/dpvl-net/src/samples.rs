@@ -6,10 +6,11 @@
 
 use anyhow::{bail, Context, Result};
 use dpvl_data::augment::{
-    augment, random_batch_size, vector_targets, AugmentConfig, LabelledImage,
+    augment, augment_zoom, random_batch_size, vector_targets, AugmentConfig, LabelledImage,
 };
 use dpvl_data::bop::read_rgb;
 use dpvl_data::BopDataset;
+use dpvl_geometry::CropRule;
 use dpvl_geometry::{Camera, Keypoints3d, Pose};
 use nalgebra::Point2;
 use rand::{Rng, SeedableRng};
@@ -35,13 +36,26 @@ pub struct TrainingSet {
     pub image_size: (u32, u32),
 }
 
-/// The output size of the augmented batches.
+/// The windows a batch is cut from the images, and their output size.
 #[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 pub enum BatchSize {
-    /// Height and width, multiples of 8.
+    /// Windows at the image's own scale (x0.8-1.2): height and width, multiples of 8.
     Fixed(u32, u32),
     /// clean-pvnet's: H in [256, 480], W in [256, 640], multiples of 8, per batch.
     Random,
+    /// Zoom-in: a square window on the visible box by this rule, resized to its input side.
+    Zoom(CropRule),
+}
+
+impl BatchSize {
+    /// The output height and width, for the fixed kinds.
+    pub fn fixed(&self) -> Option<(u32, u32)> {
+        match self {
+            BatchSize::Fixed(h, w) => Some((*h, *w)),
+            BatchSize::Zoom(r) => Some((r.input, r.input)),
+            BatchSize::Random => None,
+        }
+    }
 }
 
 impl TrainingSet {
@@ -181,6 +195,7 @@ pub fn make_batch(
     let mut rng = sample_rng(seed, step, 0xFFFF);
     let (h, w) = match size {
         BatchSize::Fixed(h, w) => (h, w),
+        BatchSize::Zoom(r) => (r.input, r.input),
         BatchSize::Random => {
             let (w, h) = random_batch_size(&mut rng);
             (h, w)
@@ -207,7 +222,17 @@ pub fn make_batch(
         .map(|(slot, &i)| -> Result<LabelledImage> {
             let input = set.load(i)?;
             let mut rng = sample_rng(seed, step, slot);
-            Ok(augment(&mut rng, &input, w, h, &cfg))
+            Ok(match size {
+                // The share of background crops is the share of negative windows here.
+                BatchSize::Zoom(rule) => augment_zoom(
+                    &mut rng,
+                    &input,
+                    &rule,
+                    aug,
+                    aug.map_or(0.0, |a| a.background_crops),
+                ),
+                _ => augment(&mut rng, &input, w, h, &cfg),
+            })
         })
         .collect::<Result<_>>()?;
     let hw = (h * w) as usize;

@@ -386,15 +386,15 @@ const VAL_HEADER: &str = "epoch,step,seg,vector,proxy_voting,proxy_distance_px";
 
 /// Mean loss terms (seg, vector, proxy voting, proxy distance) over the validation crops.
 pub fn validation_losses(model: &Model, v: &Validation, size: BatchSize) -> Result<[f64; 4]> {
-    let (h, w) = match size {
-        BatchSize::Fixed(h, w) => (h, w),
-        BatchSize::Random => (256, 256),
+    let size = match size {
+        BatchSize::Random => BatchSize::Fixed(256, 256),
+        fixed => fixed,
     };
     let device = model.vs.device();
     let mut sum = [0f64; 4];
     let n = v.crops.max(1);
     for i in 0..n {
-        let b = make_batch(&v.set, 0, i, 1, BatchSize::Fixed(h, w), None)?.to_device(device);
+        let b = make_batch(&v.set, 0, i, 1, size, None)?.to_device(device);
         let l = tch::no_grad(|| Losses::of(&model.net, &b, false))?;
         for (s, x) in sum.iter_mut().zip(l.values()) {
             *s += x;
@@ -487,6 +487,9 @@ pub fn train(
         if h % 8 != 0 || w % 8 != 0 || h == 0 || w == 0 {
             bail!("--size {h}x{w}: both sides must be positive multiples of 8");
         }
+    }
+    if let BatchSize::Zoom(rule) = &cfg.size {
+        rule.validate().map_err(anyhow::Error::msg)?;
     }
     std::fs::create_dir_all(run).with_context(|| format!("cannot create {}", run.display()))?;
     let mut model = Model::new(device, cfg.seed);
@@ -738,19 +741,18 @@ impl Iou {
     }
 }
 
-/// Segmentation IoU (object class, argmax) on crops of `h x w` around the object, made as
+/// Segmentation IoU (object class, argmax) on crops of `size` around the object, made as
 /// training batches are but without augmentation (`count` of them, samples drawn with a fixed
 /// seed): the network's accuracy in the regime it was trained in.
 pub fn segmentation_iou_crops(
     model: &Model,
     set: &TrainingSet,
     count: usize,
-    h: u32,
-    w: u32,
+    size: BatchSize,
 ) -> Result<f64> {
     let mut iou = Iou::default();
     for i in 0..count {
-        let b = make_batch(set, 0, i, 1, BatchSize::Fixed(h, w), None)?;
+        let b = make_batch(set, 0, i, 1, size, None)?;
         let mask = Vec::<f32>::try_from(b.masks.flatten(0, -1))?;
         iou.add(model, &b.images, mask.iter().map(|&m| m > 0.5))?;
     }

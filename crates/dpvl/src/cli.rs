@@ -164,7 +164,9 @@ pub enum Command {
         epochs: usize,
         #[arg(long, default_value_t = 16)]
         batch: usize,
-        /// Training crop size HxW (multiples of 8), or "random" (clean-pvnet's per-batch sizes).
+        /// Training crops: HxW at the image's scale (multiples of 8), "random" (clean-pvnet's
+        /// per-batch sizes), or zoomN: zoom-in windows on the visible box (side 1.2-1.6x the
+        /// box, shifted up to 10%, rotated up to 30 degrees), resized to N x N.
         #[arg(long, default_value = "random")]
         size: String,
         #[arg(long, default_value_t = 0)]
@@ -197,8 +199,8 @@ pub enum Command {
         #[arg(long)]
         no_augment: bool,
         /// The share of crops placed anywhere in the image instead of around the object, so
-        /// that the network learns to reject background on whole images.
-        #[arg(long, default_value_t = 0.25)]
+        /// that the network learns to reject background (with zoomN: the negative windows).
+        #[arg(long, alias = "negatives", default_value_t = 0.25)]
         background_crops: f64,
         /// Task balancing between segmentation and the vector field (with DPVL): fixed
         /// weights of 1, or GradNorm's learnable weights (paper Sec. 3.3).

@@ -14,10 +14,22 @@ use std::path::PathBuf;
 use std::time::{Duration, Instant};
 use tch::Device;
 
-/// `HxW` or `random`.
+/// `HxW`, `random`, or `zoomN`: zoom-in windows (the default crop rule) at N x N.
 pub fn parse_size(s: &str) -> Result<BatchSize> {
     if s == "random" {
         return Ok(BatchSize::Random);
+    }
+    if let Some(n) = s.strip_prefix("zoom") {
+        let input: u32 = n
+            .parse()
+            .with_context(|| format!("--size '{s}': expected zoomN, e.g. zoom96"))?;
+        let rule = dpvl_geometry::CropRule {
+            input,
+            ..Default::default()
+        };
+        rule.validate()
+            .map_err(|e| anyhow::anyhow!("--size {s}: {e}"))?;
+        return Ok(BatchSize::Zoom(rule));
     }
     let (h, w) = s
         .split_once('x')
@@ -192,13 +204,13 @@ pub fn run(a: TrainArgs) -> Result<()> {
         let iou = dpvl_net::train::segmentation_iou(&model, val, a.val_count)?;
         let n = a.val_count.min(val.samples.len());
         // And on crops like the training ones, when training used one fixed size.
-        let crops = match a.config.size {
-            BatchSize::Fixed(h, w) => Some((
+        let crops = match a.config.size.fixed() {
+            Some((h, w)) => Some((
                 h,
                 w,
-                dpvl_net::train::segmentation_iou_crops(&model, val, a.val_count, h, w)?,
+                dpvl_net::train::segmentation_iou_crops(&model, val, a.val_count, a.config.size)?,
             )),
-            BatchSize::Random => None,
+            None => None,
         };
         let report = serde_json::json!({
             "segmentation_iou_whole_images": iou,
