@@ -54,7 +54,7 @@ impl CropRule {
                 self.rotation_deg
             ));
         }
-        if self.input == 0 || self.input % 8 != 0 || self.input > 1024 {
+        if self.input == 0 || !self.input.is_multiple_of(8) || self.input > 1024 {
             return Err(format!(
                 "crop input {}: expected a positive multiple of 8, at most 1024",
                 self.input
