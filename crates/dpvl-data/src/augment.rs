@@ -227,7 +227,8 @@ fn photometric<R: Rng>(rng: &mut R, image: &mut RgbImage, cfg: &AugmentConfig) {
 /// blurred and colour-jittered by `cfg`. With probability `negatives` (or when nothing of the
 /// object is visible) the window is a box of the same kind placed anywhere in the image, most
 /// often on background or other objects; its labels are whatever the mask says there. Without
-/// `cfg` the window is the rule's inference window, with no jitter of any kind.
+/// `cfg` the window is the rule's inference window, with no jitter of any kind. A share
+/// `rule.locator_views` of the windows show the image at the locator's scale instead.
 pub fn augment_zoom<R: Rng>(
     rng: &mut R,
     input: &LabelledImage,
@@ -256,8 +257,25 @@ pub fn augment_zoom<R: Rng>(
         .gen_range(-rule.rotation_deg..=rule.rotation_deg)
         .to_radians();
     let scale = rng.gen_range(rule.scale.0..=rule.scale.1);
+    let locator_view = rule.locator_views > 0.0 && rng.gen_bool(rule.locator_views.min(1.0));
     let negative = negatives > 0.0 && rng.gen_bool(negatives.min(1.0));
     let crop = match visible {
+        // The image at the locator's scale: a window near the object most of the time.
+        _ if locator_view => {
+            let side = n as f64 / rule.locator_scale;
+            let near = visible.filter(|_| rng.gen_bool(0.7));
+            let centre = match near {
+                Some(b) => (
+                    0.5 * (b[0] + b[2]) + rng.gen_range(-0.4..=0.4) * side,
+                    0.5 * (b[1] + b[3]) + rng.gen_range(-0.4..=0.4) * side,
+                ),
+                None => (
+                    rng.gen_range(0.0..=iw as f64),
+                    rng.gen_range(0.0..=ih as f64),
+                ),
+            };
+            Crop::centred(centre, side, 0.0, n)
+        }
         Some(b) if !negative => {
             let m = rule.max_shift;
             let shift = (rng.gen_range(-m..=m), rng.gen_range(-m..=m));
@@ -414,11 +432,15 @@ mod tests {
         let input = LabelledImage {
             image,
             mask,
-            keypoints: vec![Point2::new(120.5, 80.5), Point2::new(101.5, 99.5)],
+            keypoints: vec![Point2::new(120.0, 80.0), Point2::new(101.5, 98.5)],
         };
         let rule = CropRule {
             scale: (1.4, 1.4),
             input: 96,
+            ..Default::default()
+        };
+        let no_locator = CropRule {
+            locator_views: 0.0,
             ..Default::default()
         };
         let out = augment_zoom(&mut ChaCha8Rng::seed_from_u64(0), &input, &rule, None, 0.0);
@@ -445,7 +467,7 @@ mod tests {
         // Jittered windows keep most of the object; negatives mostly miss it.
         let cfg = AugmentConfig::default();
         let mut rng = ChaCha8Rng::seed_from_u64(1);
-        let rule = CropRule::default();
+        let rule = no_locator;
         let full = side * side;
         let mut kept = vec![];
         let mut negatives_on_object = 0;

@@ -10,6 +10,10 @@ use serde::{Deserialize, Serialize};
 /// How a window is drawn around a visible box: its side is `max(w, h) * scale` (a scale drawn
 /// from `scale` in training, their mean at inference), its centre shifted by up to
 /// `max_shift` of the side, rotated by up to `rotation_deg`, and resized to `input` pixels.
+///
+/// The object is first located by the same network on the whole image scaled by
+/// `locator_scale`; `locator_views` of the training windows are views at that scale, so that
+/// the network learns to segment the object there too.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 pub struct CropRule {
     pub scale: (f64, f64),
@@ -17,6 +21,18 @@ pub struct CropRule {
     pub rotation_deg: f64,
     /// The crop's side in pixels: the network's input, a multiple of 8.
     pub input: u32,
+    #[serde(default = "default_locator_views")]
+    pub locator_views: f64,
+    #[serde(default = "default_locator_scale")]
+    pub locator_scale: f64,
+}
+
+fn default_locator_views() -> f64 {
+    0.25
+}
+
+fn default_locator_scale() -> f64 {
+    0.5
 }
 
 impl Default for CropRule {
@@ -26,6 +42,8 @@ impl Default for CropRule {
             max_shift: 0.1,
             rotation_deg: 30.0,
             input: 96,
+            locator_views: default_locator_views(),
+            locator_scale: default_locator_scale(),
         }
     }
 }
@@ -52,6 +70,21 @@ impl CropRule {
             return Err(format!(
                 "crop rotation {}: expected 0 to 180 degrees",
                 self.rotation_deg
+            ));
+        }
+        if !(self.locator_views.is_finite() && (0.0..=1.0).contains(&self.locator_views)) {
+            return Err(format!(
+                "locator views {}: expected a share, 0 to 1",
+                self.locator_views
+            ));
+        }
+        if !(self.locator_scale.is_finite()
+            && self.locator_scale > 0.05
+            && self.locator_scale <= 1.0)
+        {
+            return Err(format!(
+                "locator scale {}: expected more than 0.05, at most 1",
+                self.locator_scale
             ));
         }
         if self.input == 0 || !self.input.is_multiple_of(8) || self.input > 1024 {

@@ -266,6 +266,10 @@ pub struct PredictFlags {
     /// Keep only mask regions with at least this share of the largest region's pixels (0 keeps all).
     #[arg(long, default_value_t = 0.0)]
     pub min_component_share: f64,
+    /// For a checkpoint trained on zoom-in crops: run the network on the whole image instead
+    /// of locating the object and zooming in (for comparison).
+    #[arg(long)]
+    pub no_zoom: bool,
     /// cpu or cuda.
     #[arg(long, default_value = "cpu")]
     pub device: String,
@@ -281,6 +285,7 @@ impl PredictFlags {
             pnp: self.pnp,
             min_foreground: self.min_foreground,
             min_component_share: self.min_component_share,
+            zoom: !self.no_zoom,
             ..Default::default()
         }
     }

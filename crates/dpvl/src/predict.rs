@@ -4,11 +4,14 @@
 //! as PVNet's uncertainty-driven PnP does.
 
 use anyhow::{bail, Context, Result};
+use dpvl_data::augment::LabelledImage;
+use dpvl_geometry::crop::{mask_box, BoxPx, Crop, CropRule};
 use dpvl_geometry::pnp::solve_pnp;
 use dpvl_geometry::voting::{vote_keypoints, VectorField, VoteConfig, VotedKeypoint};
 use dpvl_geometry::{Camera, Pose};
 use dpvl_net::checkpoint::{self, Meta};
 use dpvl_net::precision::Precision;
+use dpvl_net::samples::BatchSize;
 use dpvl_net::train::Model;
 use image::RgbImage;
 use nalgebra::{Matrix2, Point2, Vector3};
@@ -37,6 +40,9 @@ pub struct PredictOptions {
     /// Keep only the connected foreground regions of at least this share of the largest one:
     /// stray detections elsewhere in the image would otherwise join the vote. 0 keeps all.
     pub min_component_share: f64,
+    /// For a checkpoint trained on zoom-in crops: locate, then zoom. Off: the whole image at
+    /// once (for comparison).
+    pub zoom: bool,
 }
 
 impl Default for PredictOptions {
@@ -46,6 +52,7 @@ impl Default for PredictOptions {
             vote: VoteConfig::default(),
             min_foreground: 30,
             min_component_share: 0.0,
+            zoom: true,
         }
     }
 }
@@ -84,6 +91,8 @@ pub struct Predictor {
     model: Model,
     pub meta: Meta,
     pub keypoints_3d: Vec<Vector3<f64>>,
+    /// The zoom-in rule the network was trained with, if it was.
+    pub zoom: Option<CropRule>,
 }
 
 impl Predictor {
@@ -106,10 +115,16 @@ impl Predictor {
             .iter()
             .map(|k| Vector3::new(k[0], k[1], k[2]))
             .collect();
+        // The training windows are in the checkpoint's config: zoom-in needs no flag.
+        let zoom = match meta.config.get("size").cloned().map(serde_json::from_value) {
+            Some(Ok(BatchSize::Zoom(rule))) => Some(rule),
+            _ => None,
+        };
         Ok(Predictor {
             model,
             meta,
             keypoints_3d,
+            zoom,
         })
     }
 
@@ -186,15 +201,86 @@ impl Predictor {
         }
         let mut timings = Timings::default();
         let t0 = Instant::now();
+        if let (Some(rule), true) = (&self.zoom, opts.zoom) {
+            let Some(visible) = self.locate(image, rule)? else {
+                timings.network_ms = ms(t0);
+                return Ok(Prediction {
+                    estimate: Err("object not found: the locator sees no object".into()),
+                    mask: vec![false; (w * h) as usize],
+                    foreground_pixels: 0,
+                    field: None,
+                    timings,
+                });
+            };
+            let crop = rule
+                .at_inference(&visible)
+                .context("the located box makes no window")?;
+            let n = crop.size;
+            let input = LabelledImage {
+                image: image.clone(),
+                mask: vec![false; (w * h) as usize],
+                keypoints: vec![],
+            };
+            let patch = dpvl_data::augment::warp(&input, &crop.forward, n, n).image;
+            let (mask, field) = self.network(&patch)?;
+            timings.network_ms = ms(t0);
+            return self.vote_and_solve(
+                mask,
+                &field,
+                (n, n),
+                Some(&crop),
+                (w, h),
+                camera,
+                opts,
+                timings,
+            );
+        }
         let (mask, field) = self.network(image)?;
         timings.network_ms = ms(t0);
+        self.vote_and_solve(mask, &field, (w, h), None, (w, h), camera, opts, timings)
+    }
 
+    /// The object's visible box, found by the network on the image scaled by the rule's
+    /// locator scale: the largest connected region of its mask, in full-image pixels.
+    pub fn locate(&self, image: &RgbImage, rule: &CropRule) -> Result<Option<BoxPx>> {
+        let (w, h) = image.dimensions();
+        let s = rule.locator_scale;
+        let (lw, lh) = (
+            ((w as f64 * s).round() as u32).max(8),
+            ((h as f64 * s).round() as u32).max(8),
+        );
+        let small = image::imageops::resize(image, lw, lh, image::imageops::FilterType::Triangle);
+        let (mask, _) = self.network(&small)?;
+        let largest = keep_large_components(&mask, lw as usize, lh as usize, 1.0);
+        let (sx, sy) = (w as f64 / lw as f64, h as f64 / lh as f64);
+        Ok(mask_box(&largest, lw as usize).map(|b| [b[0] * sx, b[1] * sy, b[2] * sx, b[3] * sy]))
+    }
+
+    /// Voting and PnP on a network output of `size` (the image's, or a crop's whose keypoints,
+    /// covariances, mask and field go back to the image through `crop`).
+    #[allow(clippy::too_many_arguments)]
+    fn vote_and_solve(
+        &self,
+        mask: Vec<bool>,
+        field: &[f32],
+        size: (u32, u32),
+        crop: Option<&Crop>,
+        image_size: (u32, u32),
+        camera: &Camera,
+        opts: &PredictOptions,
+        timings: Timings,
+    ) -> Result<Prediction> {
+        let (w, h) = size;
         let t1 = Instant::now();
         let mask = keep_large_components(&mask, w as usize, h as usize, opts.min_component_share);
         let foreground_pixels = mask.iter().filter(|&&m| m).count();
+        let image_mask = match crop {
+            Some(c) => mask_to_image(&mask, c, image_size),
+            None => mask.clone(),
+        };
         let mut prediction = Prediction {
             estimate: Err(String::new()),
-            mask,
+            mask: image_mask,
             foreground_pixels,
             field: None,
             timings,
@@ -207,16 +293,25 @@ impl Predictor {
             prediction.timings.voting_ms = ms(t1);
             return Ok(prediction);
         }
-        let field = VectorField::from_dense(&prediction.mask, &field, w as usize, h as usize, 9)
+        let field = VectorField::from_dense(&mask, field, w as usize, h as usize, 9)
             .map_err(anyhow::Error::msg)?;
         let voted = vote_keypoints(&field, &opts.vote);
         prediction.timings.voting_ms = ms(t1);
-        prediction.field = Some(field);
-        let Some(keypoints) = voted.into_iter().collect::<Option<Vec<VotedKeypoint>>>() else {
+        prediction.field = Some(match crop {
+            Some(c) => field_to_image(&field, c),
+            None => field,
+        });
+        let Some(mut keypoints) = voted.into_iter().collect::<Option<Vec<VotedKeypoint>>>() else {
             prediction.estimate =
                 Err("object not found: the vectors do not agree on every keypoint".into());
             return Ok(prediction);
         };
+        if let Some(c) = crop {
+            for k in &mut keypoints {
+                k.location = c.to_image(&k.location);
+                k.covariance = c.covariance_to_image(&k.covariance);
+            }
+        }
 
         let t2 = Instant::now();
         let points_2d: Vec<Point2<f64>> = keypoints.iter().map(|k| k.location).collect();
@@ -236,6 +331,74 @@ impl Predictor {
             Err(e) => Err(format!("object not found: PnP failed ({e})")),
         };
         Ok(prediction)
+    }
+}
+
+/// A crop's mask as a mask of the whole `size` image (nearest crop pixel; false outside it).
+pub fn mask_to_image(mask: &[bool], crop: &Crop, size: (u32, u32)) -> Vec<bool> {
+    let (w, h) = size;
+    let n = crop.size as f64;
+    let mut out = vec![false; (w * h) as usize];
+    if !mask.iter().any(|&m| m) {
+        return out;
+    }
+    // Only the image pixels under the crop's window can be set.
+    let corners =
+        [(0.0, 0.0), (n, 0.0), (0.0, n), (n, n)].map(|(x, y)| crop.to_image(&Point2::new(x, y)));
+    let clamp = |v: f64, hi: u32| (v.max(0.0) as u32).min(hi);
+    let x0 = clamp(
+        corners.iter().map(|p| p.x).fold(f64::MAX, f64::min).floor(),
+        w,
+    );
+    let x1 = clamp(
+        corners.iter().map(|p| p.x).fold(f64::MIN, f64::max).ceil(),
+        w,
+    );
+    let y0 = clamp(
+        corners.iter().map(|p| p.y).fold(f64::MAX, f64::min).floor(),
+        h,
+    );
+    let y1 = clamp(
+        corners.iter().map(|p| p.y).fold(f64::MIN, f64::max).ceil(),
+        h,
+    );
+    for j in y0..y1 {
+        for i in x0..x1 {
+            let q = crop.to_crop(&Point2::new(i as f64 + 0.5, j as f64 + 0.5));
+            let (ci, cj) = (q.x.floor(), q.y.floor());
+            if ci >= 0.0 && cj >= 0.0 && ci < n && cj < n {
+                out[(j * w + i) as usize] = mask[(cj as usize) * crop.size as usize + ci as usize];
+            }
+        }
+    }
+    out
+}
+
+/// A crop's vector field in image coordinates: pixels through the inverse map, vectors
+/// through its linear part (directions only matter to the vote).
+pub fn field_to_image(field: &VectorField, crop: &Crop) -> VectorField {
+    let inv = crop
+        .linear()
+        .try_inverse()
+        .unwrap_or_else(Matrix2::identity);
+    VectorField {
+        pixels: field
+            .pixels
+            .iter()
+            .map(|p| {
+                let q = crop.to_image(&Point2::new(p[0] as f64, p[1] as f64));
+                [q.x as f32, q.y as f32]
+            })
+            .collect(),
+        vectors: field
+            .vectors
+            .iter()
+            .map(|v| {
+                let u = inv * nalgebra::Vector2::new(v[0] as f64, v[1] as f64);
+                [u.x as f32, u.y as f32]
+            })
+            .collect(),
+        keypoints: field.keypoints,
     }
 }
 
@@ -372,6 +535,49 @@ pub fn read_pose(path: &Path) -> Result<Pose> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Votes in a zoomed crop give the keypoint in the image, through the crop's inverse, and
+    /// the crop's mask lands on the image pixels under the window.
+    #[test]
+    fn crop_outputs_go_back_to_the_image() {
+        let crop = Crop::around(&[300.0, 200.0, 360.0, 240.0], 1.4, (0.05, 0.0), 0.3, 64).unwrap();
+        let kc = Point2::new(40.0, 22.0);
+        let (mut pixels, mut vectors) = (vec![], vec![]);
+        for j in 10..50 {
+            for i in 12..52 {
+                let p = [i as f32 + 0.5, j as f32 + 0.5];
+                let d = nalgebra::Vector2::new(kc.x - p[0] as f64, kc.y - p[1] as f64).normalize();
+                pixels.push(p);
+                vectors.push([d.x as f32, d.y as f32]);
+            }
+        }
+        let field = VectorField {
+            pixels,
+            vectors,
+            keypoints: 1,
+        };
+        let in_crop = vote_keypoints(&field, &VoteConfig::default())[0]
+            .clone()
+            .unwrap();
+        assert!((in_crop.location - kc).norm() < 1e-3);
+        let back = crop.to_image(&in_crop.location);
+        let in_image = vote_keypoints(&field_to_image(&field, &crop), &VoteConfig::default())[0]
+            .clone()
+            .unwrap();
+        assert!(
+            (in_image.location - back).norm() < 1e-2,
+            "{} vs {back}",
+            in_image.location
+        );
+        assert!((back - crop.to_image(&kc)).norm() < 1e-2);
+        // A full crop mask covers the window's area: (60 * 1.4)^2 image pixels.
+        let mask = mask_to_image(&vec![true; 64 * 64], &crop, (640, 480));
+        let area = mask.iter().filter(|&&m| m).count() as f64;
+        assert!((area / (84.0 * 84.0) - 1.0).abs() < 0.02, "{area}");
+        let centre = crop.to_image(&Point2::new(32.0, 32.0));
+        assert!(mask[centre.y as usize * 640 + centre.x as usize]);
+        assert!(!mask[0]);
+    }
 
     #[test]
     fn small_components_are_dropped() {

@@ -389,3 +389,59 @@ fn the_ablation_runs_resumes_and_compares_fairly() {
     assert!(lost.is_file());
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+/// A checkpoint trained on zoom-in crops predicts through the locator and the zoomed crop
+/// with no flag (its crop rule is in the checkpoint), and through the whole image with
+/// `--no-zoom`; both give a pose or an explicit "not found".
+#[test]
+fn a_zoom_checkpoint_locates_then_zooms() {
+    let f = fixture();
+    let run = f.dir.join("run-zoom");
+    ok(&dpvl(&[
+        "train",
+        "--data",
+        s(&f.dir.join("train")),
+        "--object",
+        "1",
+        "--out",
+        s(&run),
+        "--size",
+        "zoom64",
+        "--batch",
+        "2",
+        "--max-steps",
+        "3",
+    ]));
+    let checkpoint = run.join("checkpoint.safetensors");
+    let image = f.test.join("rgb/000000.png");
+    let overlay = f.dir.join("overlay-zoom.png");
+    for extra in [&[][..], &["--no-zoom"][..]] {
+        let mut args = vec![
+            "predict",
+            "--checkpoint",
+            s(&checkpoint),
+            "--image",
+            s(&image),
+            "--out",
+            s(&overlay),
+        ];
+        args.extend_from_slice(extra);
+        let j = json(&ok(&dpvl(&args)));
+        check_prediction(&j);
+        let img = image::open(&overlay).unwrap();
+        assert_eq!((img.width(), img.height()), (640, 480));
+    }
+    // A corrupt crop rule in the config is not zoomed with: size "zoom0" is refused at training.
+    let o = dpvl(&[
+        "train",
+        "--data",
+        s(&f.dir.join("train")),
+        "--object",
+        "1",
+        "--out",
+        s(&f.dir.join("run-zoom0")),
+        "--size",
+        "zoom0",
+    ]);
+    fails_cleanly(&o, "multiple of 8");
+}
