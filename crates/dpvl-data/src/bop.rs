@@ -274,6 +274,12 @@ impl Scene {
                 if !rm.iter().chain(&tm).all(|v| v.is_finite()) {
                     return Err(bad());
                 }
+                if !Pose::is_rotation(&rm, crate::results::ROTATION_TOLERANCE) {
+                    return Err(DataError::new(
+                        &gt_path,
+                        format!("image {im_id}, instance {i}: cam_R_m2c is not a rotation matrix (orthonormal with determinant +1, to 1e-2)"),
+                    ));
+                }
                 instances.push(GtInstance {
                     obj_id: r.obj_id,
                     pose: Pose::from_bop(&rm, &tm),

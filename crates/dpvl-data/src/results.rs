@@ -7,6 +7,10 @@ use std::path::Path;
 
 pub const HEADER: &str = "scene_id,im_id,obj_id,score,R,t,time";
 
+/// How far from orthonormal a stored R may be: BOP files round it, and LM-O's own ground
+/// truth is off by up to 0.002.
+pub const ROTATION_TOLERANCE: f64 = 1e-2;
+
 /// One estimate.
 #[derive(Clone, Debug, PartialEq)]
 pub struct BopResult {
@@ -60,6 +64,11 @@ pub fn parse_results(text: &str, path: &Path) -> Result<Vec<BopResult>> {
         let pose = Pose::from_bop(&r, &t);
         if !pose.is_finite() {
             return Err(bad("the pose is not finite"));
+        }
+        if !Pose::is_rotation(&r, ROTATION_TOLERANCE) {
+            return Err(bad(
+                "R is not a rotation matrix (orthonormal with determinant +1, to 1e-2)",
+            ));
         }
         out.push(BopResult {
             scene_id: id(f[0], "scene_id")?,
@@ -142,12 +151,19 @@ mod tests {
         assert!(parse_results("nope\n", p).is_err());
         let row = "2,3,1,1.0,1 0 0 0 1 0 0 0 1,0 0 500,0.1";
         assert!(parse_results(&format!("{HEADER}\n{row}\n"), p).is_ok());
+        // A rotation rounded to 6 digits, as BOP files store it, is one.
+        let rounded = "2,3,1,1.0,0.707107 -0.707107 0 0.707107 0.707107 0 0 0 1,0 0 500,0.1";
+        assert!(parse_results(&format!("{HEADER}\n{rounded}\n"), p).is_ok());
         for bad in [
             "2,3,1,1.0,1 0 0 0 1 0 0 0,0 0 500,0.1",
             "2,3,1,1.0,1 0 0 0 1 0 0 0 1,0 0,0.1",
             "x,3,1,1.0,1 0 0 0 1 0 0 0 1,0 0 500,0.1",
             "2,3,1,1.0,1 0 0 0 1 0 0 0 1,0 0 NaN,0.1",
             "2,3,1,1.0",
+            // 0.9 R, 3 R and a reflection are no rotations: scoring them would make up numbers.
+            "2,3,1,1.0,0.9 0 0 0 0.9 0 0 0 0.9,0 0 500,0.1",
+            "2,3,1,1.0,3 0 0 0 3 0 0 0 3,0 0 500,0.1",
+            "2,3,1,1.0,-1 0 0 0 1 0 0 0 1,0 0 500,0.1",
         ] {
             let e = parse_results(&format!("{HEADER}\n{row}\n{bad}\n"), p).unwrap_err();
             assert!(e.to_string().contains("line 3"), "{e}");

@@ -29,6 +29,16 @@ impl Pose {
         }
     }
 
+    /// Whether BOP's row-major `r` is a rotation: orthonormal (every entry of R^T R - I within
+    /// `tol`) with determinant +1 (within `tol`). BOP files round R to a few digits and LM-O's
+    /// own ground truth is off by up to 0.002, so a `tol` of 1e-2 accepts them; a scaled or
+    /// reflected matrix is not a pose, and scoring it as one would make up a number.
+    pub fn is_rotation(r: &[f64; 9], tol: f64) -> bool {
+        let m = Matrix3::from_row_slice(r);
+        let off = (m.transpose() * m - Matrix3::identity()).abs().max();
+        off <= tol && (m.determinant() - 1.0).abs() <= tol
+    }
+
     /// BOP's row-major R and t.
     pub fn to_bop(&self) -> ([f64; 9], [f64; 3]) {
         let mut r = [0.0; 9];

@@ -275,6 +275,33 @@ impl Model {
     }
 }
 
+/// The settings of `now` that differ from `saved` in a way that changes what the steps already
+/// run did, as `name: saved -> now`. The number of epochs and the checkpoint interval only
+/// say how long to go on and how often to save, so a resumed run may extend them.
+pub fn changed_settings(saved: &TrainConfig, now: &TrainConfig) -> Result<Vec<String>> {
+    let neutral = |c: &TrainConfig| TrainConfig {
+        epochs: 1,
+        checkpoint_every: 1,
+        ..c.clone()
+    };
+    let (a, b) = (
+        serde_json::to_value(neutral(saved))?,
+        serde_json::to_value(neutral(now))?,
+    );
+    let (Some(a), Some(b)) = (a.as_object(), b.as_object()) else {
+        bail!("a training configuration is not a JSON object");
+    };
+    Ok(a.iter()
+        .filter(|(k, v)| b.get(*k) != Some(v))
+        .map(|(k, v)| {
+            format!(
+                "{k}: {v} -> {}",
+                b.get(k).unwrap_or(&serde_json::Value::Null)
+            )
+        })
+        .collect())
+}
+
 /// Where a run keeps its files.
 pub fn checkpoint_path(run: &Path) -> PathBuf {
     run.join("checkpoint.safetensors")
@@ -468,6 +495,25 @@ pub fn train(
             cfg.background_crops
         );
     }
+    if !(cfg.lr.is_finite() && cfg.lr > 0.0) {
+        bail!("--lr must be a positive number, got {}", cfg.lr);
+    }
+    if !(cfg.lr_decay.is_finite() && cfg.lr_decay > 0.0 && cfg.lr_decay <= 1.0) {
+        bail!(
+            "the learning-rate decay must be in (0, 1], got {}",
+            cfg.lr_decay
+        );
+    }
+    if !(cfg.lr_min.is_finite() && cfg.lr_min >= 0.0 && cfg.lr_min <= cfg.lr) {
+        bail!(
+            "the learning-rate floor must be between 0 and --lr ({}), got {}",
+            cfg.lr,
+            cfg.lr_min
+        );
+    }
+    if cfg.lr_every_epochs == 0 {
+        bail!("--lr-every-epochs must be at least 1");
+    }
     if !cfg.lambda.is_finite() || cfg.lambda < 0.0 {
         bail!("lambda must be a non-negative number, got {}", cfg.lambda);
     }
@@ -504,11 +550,12 @@ pub fn train(
         let (meta, tensors) = checkpoint::load(&ckpt)?;
         let saved: TrainConfig = serde_json::from_value(meta.config.clone())
             .with_context(|| format!("{}: unreadable config", ckpt.display()))?;
-        if &saved != cfg {
+        let changed = changed_settings(&saved, cfg)?;
+        if !changed.is_empty() {
             bail!(
-                "{} was trained with different settings ({}); resume with the same ones",
+                "{} was trained with other settings: {}. Resume with the same ones (only --epochs, --max-steps, --minutes and --checkpoint-every may change)",
                 ckpt.display(),
-                meta.config
+                changed.join(", ")
             );
         }
         model.load_weights(&tensors, &ckpt)?;

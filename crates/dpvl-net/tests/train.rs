@@ -257,9 +257,35 @@ fn check_resume(name: &str, cfg: TrainConfig) -> String {
     let e = run_steps(&set, &other, &dir.join("b"), true, 5)
         .err()
         .unwrap();
-    assert!(e.to_string().contains("different settings"), "{e}");
+    assert!(e.to_string().contains("other settings: lambda"), "{e}");
     std::fs::remove_dir_all(&dir).unwrap();
     la
+}
+
+/// Extending a run is the common reason to resume: a run stopped at its last epoch goes on
+/// with more epochs, and ends where a run given those epochs from the start ends.
+#[test]
+fn a_run_resumed_with_more_epochs_equals_one_that_had_them_from_the_start() {
+    let dir = tmp("extend");
+    let data = dataset(&dir, 3, Mode::Render);
+    let set = training_set(&data, 1).unwrap();
+    // 3 images at batch 2: 2 steps an epoch.
+    let short = TrainConfig {
+        epochs: 1,
+        ..small_config()
+    };
+    let long = TrainConfig {
+        epochs: 2,
+        checkpoint_every: 3,
+        ..small_config()
+    };
+    let whole = run_steps(&set, &long, &dir.join("whole"), false, 100).unwrap();
+    run_steps(&set, &short, &dir.join("extended"), false, 100).unwrap();
+    let extended = run_steps(&set, &long, &dir.join("extended"), true, 100).unwrap();
+    let log = std::fs::read_to_string(dpvl_net::train::log_path(&dir.join("extended"))).unwrap();
+    assert_eq!(log.lines().count(), 1 + 4, "{log}");
+    assert_eq!(weights(&whole), weights(&extended));
+    std::fs::remove_dir_all(&dir).unwrap();
 }
 
 #[test]
@@ -287,6 +313,20 @@ fn bad_training_input_is_a_clear_error() {
         .err()
         .unwrap();
     assert!(e.to_string().contains("checkpoint"), "{e}");
+    // Learning rates that are no learning rate.
+    for lr in [0.0, -1.0, f64::NAN, f64::INFINITY] {
+        let cfg = TrainConfig {
+            lr,
+            ..small_config()
+        };
+        let e = run_steps(&set, &cfg, &dir.join("lr"), false, 1)
+            .err()
+            .unwrap();
+        assert!(
+            e.to_string().contains("--lr must be a positive number"),
+            "{e}"
+        );
+    }
     // A NaN loss: an absurd learning rate blows the weights up after the first step.
     let run = dir.join("nan");
     let cfg = TrainConfig {

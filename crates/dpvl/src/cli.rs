@@ -779,6 +779,19 @@ fn eval_results(
     let ds = BopDataset::open(dataset)?;
     let res = dpvl_data::results::read_results(results)?;
     let report = eval::evaluate(&ds, &res, objects, &Thresholds::default())?;
+    if report.unmatched_estimates > 0 {
+        eprintln!(
+            "warning: {} of the {} estimates are for a scene, image and object that {} does not annotate{}",
+            report.unmatched_estimates,
+            res.len(),
+            dataset.display(),
+            if report.unmatched_estimates == res.len() {
+                ": is it the results of another dataset?"
+            } else {
+                ""
+            }
+        );
+    }
     if json {
         println!("{}", serde_json::to_string_pretty(&report)?);
     } else {

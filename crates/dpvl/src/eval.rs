@@ -6,7 +6,7 @@
 //! estimate of the same object in the same image (highest score first, each to the free GT
 //! instance it fits best); a GT instance with no estimate counts as wrong.
 
-use anyhow::{Context, Result};
+use anyhow::{bail, Context, Result};
 use dpvl_data::{BopDataset, BopResult, Mesh};
 use dpvl_geometry::metrics::{add_or_add_s, PoseErrors, Thresholds};
 use dpvl_geometry::ModelPoints;
@@ -76,6 +76,9 @@ pub struct EvalReport {
     pub mean_projection_2d: f64,
     pub mean_cm_degree: f64,
     pub instances: Vec<InstanceScore>,
+    /// Estimates (of the objects scored) for a scene, image and object that the dataset does
+    /// not annotate: a results file for another dataset scores 0% with all of them here.
+    pub unmatched_estimates: usize,
 }
 
 /// Scores `results` against every GT instance of `dataset` (restricted to `objects` when
@@ -95,6 +98,23 @@ pub fn evaluate(
         .collect();
     obj_ids.sort_unstable();
     obj_ids.dedup();
+    // A table of 0% for objects the dataset never shows would be a made-up number.
+    if let Some(asked) = objects {
+        let missing: Vec<String> = asked
+            .iter()
+            .filter(|id| !obj_ids.contains(id))
+            .map(|id| id.to_string())
+            .collect();
+        if !missing.is_empty() {
+            bail!(
+                "--objects: the dataset has no ground-truth instance of object {}",
+                missing.join(", ")
+            );
+        }
+    }
+    if obj_ids.is_empty() {
+        bail!("the dataset has no ground-truth instance to score");
+    }
     let mut models = HashMap::new();
     for &id in &obj_ids {
         let info = dataset
@@ -192,13 +212,19 @@ pub fn evaluate(
         })
         .collect();
     let instances: Vec<InstanceScore> = scored.into_iter().flatten().collect();
-    Ok(summarise(
+    let unmatched_estimates = results
+        .iter()
+        .filter(|r| wanted(r.obj_id) && !groups.contains_key(&(r.scene_id, r.im_id, r.obj_id)))
+        .count();
+    let mut report = summarise(
         instances,
         &models
             .iter()
             .map(|(k, v)| (*k, v.1.is_symmetric()))
             .collect(),
-    ))
+    );
+    report.unmatched_estimates = unmatched_estimates;
+    Ok(report)
 }
 
 fn percent(n: usize, of: usize) -> f64 {
@@ -243,6 +269,7 @@ fn summarise(instances: Vec<InstanceScore>, symmetric: &HashMap<u32, bool>) -> E
         mean_cm_degree: mean(|o| o.cm_degree),
         objects,
         instances,
+        unmatched_estimates: 0,
     }
 }
 

@@ -188,6 +188,7 @@ pub fn run(a: PredictArgs) -> Result<()> {
                 let stem = image.file_stem().unwrap_or_default().to_string_lossy();
                 image.with_file_name(format!("{stem}_dpvl.png"))
             });
+            refuse_to_overwrite(&overlay_path, &[image.as_path(), a.checkpoint.as_path()])?;
             write_overlay(&predictor, &img, &camera, &p, gt.as_ref(), &overlay_path)?;
             let mut j = to_json(&predictor, image, &p, &camera, gt.as_ref());
             j.overlay = Some(overlay_path.display().to_string());
@@ -202,6 +203,51 @@ pub fn run(a: PredictArgs) -> Result<()> {
         }
         _ => bail!("give either --image I.png or --images DIR"),
     }
+}
+
+/// An error when `output` is one of `inputs` (the same file, however it is spelled).
+pub fn refuse_to_overwrite(output: &Path, inputs: &[&Path]) -> Result<()> {
+    let same = |a: &Path, b: &Path| match (a.canonicalize(), b.canonicalize()) {
+        (Ok(x), Ok(y)) => x == y,
+        _ => false,
+    };
+    if let Some(input) = inputs.iter().find(|i| same(output, i)) {
+        bail!(
+            "{} would overwrite the input {}; choose another --out",
+            output.display(),
+            input.display()
+        );
+    }
+    Ok(())
+}
+
+/// The names of each image's outputs: its file stem, or its whole file name (`a_png`,
+/// `a_jpg`) where two images share a stem, so that no result overwrites another.
+fn output_stems(files: &[PathBuf]) -> Vec<String> {
+    let stem = |f: &PathBuf| {
+        f.file_stem()
+            .unwrap_or_default()
+            .to_string_lossy()
+            .to_string()
+    };
+    let mut count = std::collections::HashMap::new();
+    for f in files {
+        *count.entry(stem(f)).or_insert(0usize) += 1;
+    }
+    files
+        .iter()
+        .map(|f| {
+            let s = stem(f);
+            if count[&s] > 1 {
+                f.file_name()
+                    .unwrap_or_default()
+                    .to_string_lossy()
+                    .replace('.', "_")
+            } else {
+                s
+            }
+        })
+        .collect()
 }
 
 #[derive(Serialize)]
@@ -253,12 +299,16 @@ fn predict_folder(
         mean_timings_ms: Default::default(),
     };
     let mut timed = 0usize;
-    for f in &files {
-        let stem = f
-            .file_stem()
-            .unwrap_or_default()
-            .to_string_lossy()
-            .to_string();
+    let stems = output_stems(&files);
+    let inputs: Vec<&Path> = files.iter().map(|f| f.as_path()).collect();
+    for name in stems
+        .iter()
+        .flat_map(|s| [format!("{s}.json"), format!("{s}_overlay.png")])
+    {
+        refuse_to_overwrite(&out.join(name), &inputs)?;
+    }
+    refuse_to_overwrite(&out.join("summary.json"), &inputs)?;
+    for (f, stem) in files.iter().zip(&stems) {
         // One bad file is reported in the summary; the others still run.
         let one = || -> Result<PredictionJson> {
             let img = read_rgb(f)?;

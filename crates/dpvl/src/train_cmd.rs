@@ -138,6 +138,9 @@ pub struct TrainArgs {
 
 pub fn run(a: TrainArgs) -> Result<()> {
     let device = parse_device(&a.device)?;
+    if !a.val.is_empty() && a.val_count == 0 {
+        bail!("--val-count must be at least 1 when --val is given");
+    }
     let precision = resolve_precision(a.precision, device);
     let budget = a.minutes.map(minutes_budget).transpose()?;
     let (mesh, object) = resolve_object(&a.object, &a.data)?;
@@ -167,13 +170,21 @@ pub fn run(a: TrainArgs) -> Result<()> {
         precision,
         channels_last: true,
     };
+    let ckpt = dpvl_net::train::checkpoint_path(&a.out);
     eprintln!(
         "training object {} on {} instances ({}x{} images), {} on {:?}",
         object.obj_id,
         set.samples.len(),
         set.image_size.0,
         set.image_size.1,
-        if a.resume { "resuming" } else { "starting" },
+        match (a.resume, ckpt.is_file()) {
+            (true, true) => "resuming".to_string(),
+            (true, false) => format!(
+                "starting fresh (--resume, but {} has no checkpoint)",
+                a.out.display()
+            ),
+            _ => "starting".to_string(),
+        },
         device
     );
     let pb = ProgressBar::new(0);
