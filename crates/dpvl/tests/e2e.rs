@@ -445,3 +445,97 @@ fn a_zoom_checkpoint_locates_then_zooms() {
     ]);
     fails_cleanly(&o, "multiple of 8");
 }
+
+/// Careless use loses no file and makes up no number: an output named like an input is
+/// refused, two images sharing a stem get two result sets, a pose that is no rotation is
+/// refused, and objects the dataset does not show are an error rather than a table of 0%.
+#[test]
+fn careless_use_loses_no_file_and_makes_up_no_number() {
+    let f = fixture();
+    let image = f.test.join("rgb/000000.png");
+    let copy = f.dir.join("photo.png");
+    std::fs::copy(&image, &copy).unwrap();
+    let before = std::fs::read(&copy).unwrap();
+    let ck = s(&f.checkpoint);
+    fails_cleanly(
+        &dpvl(&[
+            "predict",
+            "--checkpoint",
+            ck,
+            "--image",
+            s(&copy),
+            "--out",
+            s(&copy),
+        ]),
+        "would overwrite the input",
+    );
+    assert_eq!(
+        std::fs::read(&copy).unwrap(),
+        before,
+        "the input is untouched"
+    );
+    // a.png and a.jpg in one folder: both get their own JSON.
+    let dir = f.dir.join("same-stem");
+    std::fs::create_dir_all(&dir).unwrap();
+    std::fs::copy(&image, dir.join("a.png")).unwrap();
+    image::open(&image)
+        .unwrap()
+        .to_rgb8()
+        .save(dir.join("a.jpg"))
+        .unwrap();
+    let out = dir.join("out");
+    ok(&dpvl(&[
+        "predict",
+        "--checkpoint",
+        ck,
+        "--images",
+        s(&dir),
+        "--out",
+        s(&out),
+    ]));
+    for name in [
+        "a_png.json",
+        "a_jpg.json",
+        "a_png_overlay.png",
+        "a_jpg_overlay.png",
+    ] {
+        assert!(out.join(name).is_file(), "{name} missing");
+    }
+    // A results file whose R is 0.9 x a rotation is refused; one for images the dataset does
+    // not have is scored, with a warning; an object it does not show is an error.
+    let dataset = s(f.test.parent().unwrap().parent().unwrap());
+    let csv = f.dir.join("scaled.csv");
+    std::fs::write(
+        &csv,
+        "scene_id,im_id,obj_id,score,R,t,time\n0,0,1,1,0.9 0 0 0 0.9 0 0 0 0.9,0 0 800,0.1\n",
+    )
+    .unwrap();
+    fails_cleanly(
+        &dpvl(&["eval", "--results", s(&csv), "--dataset", dataset]),
+        "not a rotation matrix",
+    );
+    std::fs::write(
+        &csv,
+        "scene_id,im_id,obj_id,score,R,t,time\n7,99,1,1,1 0 0 0 1 0 0 0 1,0 0 800,0.1\n",
+    )
+    .unwrap();
+    let o = dpvl(&["eval", "--results", s(&csv), "--dataset", dataset]);
+    ok(&o);
+    assert!(
+        String::from_utf8_lossy(&o.stderr).contains("does not annotate"),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    fails_cleanly(
+        &dpvl(&[
+            "eval",
+            "--results",
+            s(&csv),
+            "--dataset",
+            dataset,
+            "--objects",
+            "99",
+        ]),
+        "no ground-truth instance of object 99",
+    );
+}
