@@ -28,7 +28,22 @@ pub enum PnpError {
     Degenerate(&'static str),
     #[error("no solution puts the points in front of the camera")]
     NoSolution,
+    #[error("{0}")]
+    OutOfRange(&'static str),
+    #[error("{0} 3D points but {1} weights")]
+    WeightCount(usize, usize),
+    #[error("weight {0} is not a symmetric positive definite 2x2 matrix")]
+    BadWeight(usize),
 }
+
+/// The largest coordinate (mm or px) and focal length PnP accepts. Its sums of squares must
+/// stay far from overflow: 1e200 is finite, its square is not, and nalgebra's decompositions
+/// never converge on infinities.
+const MAX_MAGNITUDE: f64 = 1e9;
+/// The smallest focal length (px) PnP accepts: below it the normalised coordinates overflow.
+const MIN_FOCAL: f64 = 1e-3;
+/// Iteration caps of the eigen and singular value decompositions (they converge in tens).
+const MAX_DECOMPOSITION_ITERATIONS: usize = 10_000;
 
 type Vec12 = SVector<f64, 12>;
 type Mat12 = SMatrix<f64, 12, 12>;
@@ -55,6 +70,21 @@ fn check_input(
     if !(finite_3d && finite_2d && finite_cam) || cam.fx <= 0.0 || cam.fy <= 0.0 {
         return Err(PnpError::NonFinite);
     }
+    let small = |v: f64| v.abs() <= MAX_MAGNITUDE;
+    if !points_3d.iter().all(|p| p.iter().all(|&v| small(v))) {
+        return Err(PnpError::OutOfRange(
+            "a 3D point is farther than 1e9 mm from the origin",
+        ));
+    }
+    if !points_2d.iter().all(|p| small(p.x) && small(p.y)) {
+        return Err(PnpError::OutOfRange("a 2D point is beyond 1e9 px"));
+    }
+    let focal_ok = |f: f64| (MIN_FOCAL..=MAX_MAGNITUDE).contains(&f);
+    if !(focal_ok(cam.fx) && focal_ok(cam.fy) && small(cam.cx) && small(cam.cy)) {
+        return Err(PnpError::OutOfRange(
+            "the camera's focal lengths must be within 1e-3 to 1e9 px and its principal point within 1e9 px",
+        ));
+    }
     Ok(())
 }
 
@@ -74,7 +104,10 @@ pub fn epnp(
         let d = p - centroid;
         cov += d * d.transpose();
     }
-    let eig = SymmetricEigen::new(cov / n as f64);
+    let eig = SymmetricEigen::try_new(cov / n as f64, f64::EPSILON, MAX_DECOMPOSITION_ITERATIONS)
+        .ok_or(PnpError::Degenerate(
+        "the 3D points' covariance has no eigenvectors",
+    ))?;
     let mut order = [0usize, 1, 2];
     order.sort_by(|&a, &b| eig.eigenvalues[b].total_cmp(&eig.eigenvalues[a]));
     let lmax = eig.eigenvalues[order[0]];
@@ -165,7 +198,7 @@ pub fn epnp(
 /// generic triangular solves.)
 fn null_space(mtm: &Mat12) -> Option<[Vec12; 4]> {
     let scale = mtm.trace().max(f64::MIN_POSITIVE);
-    let eig = SymmetricEigen::new(*mtm);
+    let eig = SymmetricEigen::try_new(*mtm, f64::EPSILON, MAX_DECOMPOSITION_ITERATIONS)?;
     let mut idx: [usize; 12] = std::array::from_fn(|i| i);
     idx.sort_by(|&a, &b| eig.eigenvalues[a].total_cmp(&eig.eigenvalues[b]));
     let null: [Vec12; 4] = std::array::from_fn(|i| eig.eigenvectors.column(idx[i]).into_owned());
@@ -176,7 +209,7 @@ fn null_space(mtm: &Mat12) -> Option<[Vec12; 4]> {
     if consistent {
         return Some(null);
     }
-    let svd = mtm.svd(false, true);
+    let svd = mtm.try_svd(false, true, f64::EPSILON, MAX_DECOMPOSITION_ITERATIONS)?;
     let vt = svd.v_t?;
     idx.sort_by(|&a, &b| svd.singular_values[a].total_cmp(&svd.singular_values[b]));
     Some(std::array::from_fn(|i| vt.row(idx[i]).transpose()))
@@ -237,7 +270,7 @@ fn least_squares<const C: usize>(
         None => {
             let d = nalgebra::DMatrix::<f64>::from_fn(6, C, |r, c| a[(r, c)]);
             let x = d
-                .svd(true, true)
+                .try_svd(true, true, f64::EPSILON, MAX_DECOMPOSITION_ITERATIONS)?
                 .solve(&nalgebra::DVector::from_column_slice(b.as_slice()), 1e-12)
                 .ok()?;
             SVector::<f64, C>::from_fn(|i, _| x[i])
@@ -360,7 +393,9 @@ fn procrustes(src: &[Vector3<f64>], dst: &[Vector3<f64>]) -> Vec<Pose> {
     for (s, d) in src.iter().zip(dst) {
         h += (d - cd) * (s - cs).transpose();
     }
-    let svd = h.svd(true, true);
+    let Some(svd) = h.try_svd(true, true, f64::EPSILON, MAX_DECOMPOSITION_ITERATIONS) else {
+        return vec![];
+    };
     let (Some(u), Some(vt)) = (svd.u, svd.v_t) else {
         return vec![];
     };
@@ -510,10 +545,20 @@ pub fn solve_pnp(
 ) -> Result<Pose, PnpError> {
     if let Some(w) = weights {
         if w.len() != points_3d.len() {
-            return Err(PnpError::LengthMismatch(points_3d.len(), w.len()));
+            return Err(PnpError::WeightCount(points_3d.len(), w.len()));
         }
         if !w.iter().all(|m| m.iter().all(|v| v.is_finite())) {
             return Err(PnpError::NonFinite);
+        }
+        // An information matrix: symmetric with positive eigenvalues (a zero or negative
+        // weight would let the refinement run away from the point or towards a saddle).
+        let spd = |m: &Matrix2<f64>| {
+            (m[(0, 1)] - m[(1, 0)]).abs() <= 1e-9 * m.abs().max().max(1e-300)
+                && m[(0, 0)] > 0.0
+                && m.determinant() > 0.0
+        };
+        if let Some(i) = w.iter().position(|m| !spd(m)) {
+            return Err(PnpError::BadWeight(i));
         }
     }
     let initial = epnp(points_3d, points_2d, cam)?;
@@ -527,6 +572,48 @@ mod tests {
     use super::*;
     use rand::{Rng, SeedableRng};
     use rand_chacha::ChaCha8Rng;
+
+    /// Inputs that once spun nalgebra's decompositions forever (their squares overflow) are
+    /// errors now, as are weights of the wrong count or sign.
+    #[test]
+    fn absurd_magnitudes_and_weights_are_errors_not_hangs() {
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        let (_, p3, p2) = case(&mut rng);
+        let cam = Camera::LINEMOD;
+        let mut far_2d = p2.clone();
+        far_2d[0] = Point2::new(1e200, 1e200);
+        assert!(matches!(
+            solve_pnp(&p3, &far_2d, &cam, None),
+            Err(PnpError::OutOfRange(_))
+        ));
+        let huge_3d: Vec<_> = p3.iter().map(|p| p * 1e160).collect();
+        assert!(matches!(
+            solve_pnp(&huge_3d, &p2, &cam, None),
+            Err(PnpError::OutOfRange(_))
+        ));
+        for (fx, cx) in [(1e-200, cam.cx), (cam.fx, 1e300)] {
+            let c = Camera { fx, cx, ..cam };
+            assert!(matches!(
+                solve_pnp(&p3, &p2, &c, None),
+                Err(PnpError::OutOfRange(_))
+            ));
+        }
+        let w = vec![Matrix2::identity(); 8];
+        let e = solve_pnp(&p3, &p2, &cam, Some(&w)).unwrap_err();
+        assert!(e.to_string().contains("9 3D points but 8 weights"), "{e}");
+        for bad in [
+            Matrix2::zeros(),
+            -Matrix2::identity(),
+            Matrix2::new(1.0, 2.0, 0.0, 1.0),
+        ] {
+            let mut w = vec![Matrix2::identity(); 9];
+            w[4] = bad;
+            assert!(matches!(
+                solve_pnp(&p3, &p2, &cam, Some(&w)),
+                Err(PnpError::BadWeight(4))
+            ));
+        }
+    }
 
     /// An LM-O-like case: 9 points within a 10 cm object, 0.4 to 1.5 m away.
     fn case(rng: &mut ChaCha8Rng) -> (Pose, Vec<Vector3<f64>>, Vec<Point2<f64>>) {
