@@ -190,6 +190,48 @@ pub struct PvNet {
     pub channels_last: bool,
 }
 
+/// Runs `f`, turning libtorch's out-of-memory failure (which tch raises as a panic) into an
+/// error that says what to do. Other panics are bugs and go on unwinding.
+pub fn guard_memory<T>(what: &str, f: impl FnOnce() -> Result<T>) -> Result<T> {
+    match std::panic::catch_unwind(std::panic::AssertUnwindSafe(f)) {
+        Ok(r) => r,
+        Err(payload) => {
+            let msg = payload
+                .downcast_ref::<String>()
+                .map(String::as_str)
+                .or_else(|| payload.downcast_ref::<&str>().copied())
+                .unwrap_or("");
+            if is_out_of_memory(msg) {
+                // libtorch's message carries a C++ backtrace: keep the size it asked for.
+                let asked = msg
+                    .split("you tried to allocate ")
+                    .nth(1)
+                    .and_then(|r| r.split(' ').next())
+                    .and_then(|n| n.parse::<f64>().ok())
+                    .map(|b| format!(" (one allocation of {:.0} MB failed)", b / 1e6))
+                    .unwrap_or_default();
+                bail!(
+                    "{what} ran out of memory{asked}: use a smaller image, --size or --batch, or --device cuda"
+                );
+            }
+            std::panic::resume_unwind(payload)
+        }
+    }
+}
+
+/// Whether a libtorch error message is an allocation failure.
+pub fn is_out_of_memory(msg: &str) -> bool {
+    [
+        "DefaultCPUAllocator",
+        "out of memory",
+        "Out of memory",
+        "can't allocate",
+        "bad_alloc",
+    ]
+    .iter()
+    .any(|k| msg.contains(k))
+}
+
 /// The same `[N, C, H, W]` tensor stored channels-last (NHWC strides), as PyTorch's
 /// `contiguous(memory_format=torch.channels_last)`. Other ranks are returned as they are.
 pub fn to_channels_last(t: &Tensor) -> Tensor {
@@ -260,8 +302,15 @@ impl PvNet {
         &self.convraw.conv.ws
     }
 
-    /// `image`: `[B, 3, H, W]` RGB in [0, 1], H and W multiples of 8.
+    /// `image`: `[B, 3, H, W]` RGB in [0, 1], H and W multiples of 8. Running out of memory
+    /// (a huge image or batch) is an error, not a panic.
     pub fn forward_t(&self, image: &Tensor, train: bool) -> Result<Output> {
+        guard_memory("the network's forward pass", || {
+            self.forward_unguarded(image, train)
+        })
+    }
+
+    fn forward_unguarded(&self, image: &Tensor, train: bool) -> Result<Output> {
         let size = image.size();
         if size.len() != 4
             || size[1] != 3

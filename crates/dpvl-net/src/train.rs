@@ -268,6 +268,21 @@ impl Model {
                         var.size()
                     );
                 }
+                // fp32 as trained, or bf16 / fp16 as shipped; anything else is not weights.
+                use tch::Kind;
+                if ![Kind::Float, Kind::Double, Kind::BFloat16, Kind::Half].contains(&src.kind()) {
+                    bail!(
+                        "{}: {name} is stored as {:?}, not as floating-point weights",
+                        source.display(),
+                        src.kind()
+                    );
+                }
+                if !bool::try_from(src.isfinite().all()).unwrap_or(false) {
+                    bail!(
+                        "{}: {name} holds NaN or infinite values (a run that diverged?)",
+                        source.display()
+                    );
+                }
                 var.copy_(&src.to_device(var.device()));
             }
             Ok(())
@@ -692,7 +707,10 @@ pub fn train(
                     ckpt.display()
                 );
             }
-            total.backward();
+            crate::network::guard_memory("the backward pass", || {
+                total.backward();
+                Ok(())
+            })?;
             adam.step(&params, lr);
             let rec = StepRecord {
                 step,
@@ -826,6 +844,53 @@ pub fn segmentation_iou(model: &Model, set: &TrainingSet, count: usize) -> Resul
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Weights load from fp32, bf16 or fp16 tensors; integer or non-finite ones are refused
+    /// with the tensor's name.
+    #[test]
+    fn weights_are_checked_on_load() {
+        let source = Model::new(Device::Cpu, 1);
+        let saved =
+            |f: &dyn Fn(&str, Tensor) -> Tensor| -> std::collections::HashMap<String, Tensor> {
+                source
+                    .variables()
+                    .into_iter()
+                    .map(|(n, t)| (format!("model.{n}"), f(&n, t.copy())))
+                    .collect()
+            };
+        let path = Path::new("w.safetensors");
+        let mut m = Model::new(Device::Cpu, 2);
+        m.load_weights(&saved(&|_, t| t.to_kind(tch::Kind::BFloat16)), path)
+            .unwrap();
+        let a = &m.vs.variables()["conv8s.0.weight"];
+        let b = &source.vs.variables()["conv8s.0.weight"];
+        let rel = ((a - b).abs().max() / b.abs().max()).double_value(&[]);
+        assert!(
+            rel < 1e-2,
+            "bf16 weights load to within bf16's precision: {rel}"
+        );
+        let nan = saved(&|n, t| {
+            if n == "conv8s.0.weight" {
+                t * f64::NAN
+            } else {
+                t
+            }
+        });
+        let e = m.load_weights(&nan, path).unwrap_err().to_string();
+        assert!(e.contains("conv8s.0.weight") && e.contains("NaN"), "{e}");
+        let ints = saved(&|n, t| {
+            if n == "convraw.3.bias" {
+                t.to_kind(tch::Kind::Int)
+            } else {
+                t
+            }
+        });
+        let e = m.load_weights(&ints, path).unwrap_err().to_string();
+        assert!(
+            e.contains("convraw.3.bias") && e.contains("not as floating-point"),
+            "{e}"
+        );
+    }
 
     #[test]
     fn initialisation_depends_on_the_seed_only() {

@@ -3,6 +3,20 @@
 use clap::Parser;
 
 fn main() {
+    // libtorch's allocation failures reach us as panics, which the commands turn into errors
+    // (dpvl_net::network::guard_memory); keep the default hook's backtrace for real bugs only.
+    let default_hook = std::panic::take_hook();
+    std::panic::set_hook(Box::new(move |info| {
+        let msg = info
+            .payload()
+            .downcast_ref::<String>()
+            .map(String::as_str)
+            .or_else(|| info.payload().downcast_ref::<&str>().copied())
+            .unwrap_or("");
+        if !dpvl_net::network::is_out_of_memory(msg) {
+            default_hook(info);
+        }
+    }));
     let cli = dpvl::cli::Cli::parse();
     if let Err(e) = dpvl::cli::run(cli) {
         eprintln!("error: {e:#}");
