@@ -95,3 +95,36 @@ fn bad_train_settings_are_errors() {
     fails_cleanly(&dpvl(&base(&[])), "no BOP scene");
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+/// Running out of memory is a clear error with advice, not a panic (exit 101): 2048x2048
+/// crops at batch 8 in fp32 under a 14 GB address-space limit, as the issue reproduced it.
+#[test]
+fn running_out_of_memory_is_an_error_not_a_panic() {
+    let dir = tmp("oom");
+    let data = dir.join("data");
+    ok(&dpvl(&[
+        "synth",
+        "--model",
+        APE,
+        "--out",
+        data.to_str().unwrap(),
+        "--count",
+        "2",
+        "--mode",
+        "render",
+    ]));
+    let o = std::process::Command::new("bash")
+        .arg("-c")
+        .arg(format!(
+            "ulimit -v 14000000 && exec {} train --data {} --object 1 --out {} --size 2048x2048 --batch 8 --max-steps 1 --precision fp32",
+            env!("CARGO_BIN_EXE_dpvl"),
+            data.display(),
+            dir.join("run").display()
+        ))
+        .output()
+        .unwrap();
+    fails_cleanly(&o, "ran out of memory");
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("smaller image, --size or --batch"), "{err}");
+    assert!(!err.contains("frame #"), "no C++ backtrace: {err}");
+}
