@@ -112,9 +112,13 @@ pub enum Command {
         /// The object's CAD model (PLY, mm). Its id is taken from a name like obj_000001.ply.
         #[arg(long)]
         model: PathBuf,
-        /// The output dataset folder.
+        /// The output dataset folder: new or empty, unless --overwrite.
         #[arg(long)]
         out: PathBuf,
+        /// Replace the dataset an earlier `dpvl synth` wrote in --out (refused when the folder
+        /// holds anything else).
+        #[arg(long)]
+        overwrite: bool,
         #[arg(long, default_value_t = 100)]
         count: usize,
         #[arg(long, value_enum, default_value_t = SynthMode::Paste)]
@@ -677,6 +681,7 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Synth {
             model,
             out,
+            overwrite,
             count,
             mode,
             distractors,
@@ -691,6 +696,7 @@ pub fn run(cli: Cli) -> Result<()> {
                 seed,
                 upper_hemisphere,
                 truncation,
+                overwrite,
             };
             crate::synth::synth(&model, &out, &distractors, backgrounds.as_deref(), &opts)
         }

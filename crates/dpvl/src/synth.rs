@@ -18,6 +18,59 @@ pub struct SynthOptions {
     pub seed: u64,
     pub upper_hemisphere: bool,
     pub truncation: f64,
+    /// Replace a dataset an earlier synth wrote in the output folder.
+    pub overwrite: bool,
+}
+
+/// What `dpvl synth` writes in its output folder.
+const SYNTH_OUTPUTS: [&str; 3] = ["train", "models", "camera.json"];
+
+/// Makes sure writing a dataset into `out` destroys nothing it should not: a new or empty
+/// folder is used as it is; a non-empty one only with `overwrite`, and only when everything
+/// in it is what synth writes, which is then removed (so that no old annotation outlives the
+/// images it described).
+pub fn prepare_output(out: &Path, overwrite: bool) -> Result<()> {
+    if !out.exists() {
+        return Ok(());
+    }
+    if !out.is_dir() {
+        bail!("{} exists and is not a folder", out.display());
+    }
+    let entries: Vec<String> = std::fs::read_dir(out)
+        .with_context(|| format!("cannot read {}", out.display()))?
+        .filter_map(|e| e.ok())
+        .map(|e| e.file_name().to_string_lossy().to_string())
+        .collect();
+    if entries.is_empty() {
+        return Ok(());
+    }
+    if !overwrite {
+        bail!(
+            "{} is not empty; pass --overwrite to replace the dataset dpvl synth wrote there, or choose another --out",
+            out.display()
+        );
+    }
+    let foreign: Vec<&String> = entries
+        .iter()
+        .filter(|e| !SYNTH_OUTPUTS.contains(&e.as_str()))
+        .collect();
+    if !foreign.is_empty() {
+        bail!(
+            "--overwrite: {} also holds {} that dpvl synth did not write; nothing was removed. Choose another --out",
+            out.display(),
+            foreign.iter().map(|s| s.as_str()).collect::<Vec<_>>().join(", ")
+        );
+    }
+    for e in &entries {
+        let p = out.join(e);
+        if p.is_dir() {
+            std::fs::remove_dir_all(&p)
+        } else {
+            std::fs::remove_file(&p)
+        }
+        .with_context(|| format!("cannot remove {}", p.display()))?;
+    }
+    Ok(())
 }
 
 /// The BOP object id in a model's file name (`obj_000005.ply` is 5).
@@ -91,6 +144,8 @@ pub fn synth(
         distractors: &others,
         backgrounds: &backgrounds,
     };
+    // Only now that the inputs are read: a bad model must not cost the old dataset.
+    prepare_output(out, o.overwrite)?;
     let pb = progress_bar(o.count, "synth");
     let start = Instant::now();
     write_synthetic_dataset(out, &job, |done| pb.set_position(done as u64))

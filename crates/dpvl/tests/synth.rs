@@ -247,3 +247,54 @@ fn render_gt_writes_masks_for_lmo() {
     }
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+/// Synthesis never destroys what it did not write: a non-empty --out is refused; --overwrite
+/// replaces an earlier synth's dataset whole (no old annotation outlives its images), and
+/// refuses a folder that holds anything else, removing nothing.
+#[test]
+fn synth_into_an_existing_folder_destroys_nothing_it_did_not_write() {
+    let dir = tmp("synth-existing");
+    let out = dir.join("ds");
+    let args = |extra: &[&str]| {
+        let mut a = vec![
+            "synth",
+            "--model",
+            APE,
+            "--out",
+            out.to_str().unwrap(),
+            "--count",
+            "2",
+            "--mode",
+            "render",
+        ];
+        a.extend_from_slice(extra);
+        dpvl(&a)
+    };
+    common::ok(&args(&["--seed", "1"]));
+    fails_cleanly(&args(&["--seed", "2"]), "is not empty; pass --overwrite");
+    common::ok(&args(&["--seed", "3", "--overwrite"]));
+    // The overwritten dataset equals a fresh one with that seed.
+    let fresh = dir.join("fresh");
+    common::ok(&dpvl(&[
+        "synth",
+        "--model",
+        APE,
+        "--out",
+        fresh.to_str().unwrap(),
+        "--count",
+        "2",
+        "--mode",
+        "render",
+        "--seed",
+        "3",
+    ]));
+    assert!(
+        tree_bytes(&out) == tree_bytes(&fresh),
+        "old files survived --overwrite"
+    );
+    // A folder with someone else's file: refused even with --overwrite, and kept whole.
+    std::fs::write(out.join("notes.txt"), "mine").unwrap();
+    fails_cleanly(&args(&["--overwrite"]), "notes.txt");
+    assert!(out.join("camera.json").is_file() && out.join("notes.txt").is_file());
+    std::fs::remove_dir_all(&dir).unwrap();
+}
