@@ -88,7 +88,15 @@ fn models_info_from_raw(raw: BTreeMap<String, RawModelInfo>, path: &Path) -> Res
                     format!("object {id} has a symmetry that is not 16 finite numbers"),
                 ));
             }
-            syms.push(Pose::from_matrix4(&Matrix4::from_row_slice(s)).orthonormalised());
+            let m = Matrix4::from_row_slice(s);
+            let r: [f64; 9] = std::array::from_fn(|k| m[(k / 3, k % 3)]);
+            if !Pose::is_rotation(&r, crate::results::ROTATION_TOLERANCE) {
+                return Err(DataError::new(
+                    path,
+                    format!("object {id} has a symmetry whose rotation part is not a rotation"),
+                ));
+            }
+            syms.push(Pose::from_matrix4(&m).orthonormalised());
         }
         out.insert(
             id,

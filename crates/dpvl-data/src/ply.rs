@@ -208,8 +208,9 @@ impl PropertyAccess for Element {
     }
 }
 
-/// The element counts of the header must be numbers that fit a u64: ply-rs panics on a
-/// longer run of digits, so they are checked before it reads the header.
+/// The element counts and the format version of the header must be numbers that fit a u64:
+/// ply-rs panics on a longer run of digits (the fuzz suite found the version), so they are
+/// checked before it reads the header.
 fn check_element_counts(bytes: &[u8]) -> std::result::Result<(), String> {
     let end = bytes
         .windows(10)
@@ -218,7 +219,17 @@ fn check_element_counts(bytes: &[u8]) -> std::result::Result<(), String> {
     let header = String::from_utf8_lossy(&bytes[..end]);
     for line in header.lines() {
         let mut words = line.split_whitespace();
-        if words.next() != Some("element") {
+        let first = words.next();
+        if first == Some("format") {
+            let too_long = line
+                .split(|c: char| !c.is_ascii_digit())
+                .any(|run| !run.is_empty() && run.parse::<u64>().is_err());
+            if too_long {
+                return Err(format!("not a valid PLY header: version in '{line}'"));
+            }
+            continue;
+        }
+        if first != Some("element") {
             continue;
         }
         let count = words.nth(1).unwrap_or("");

@@ -113,7 +113,14 @@ impl Pose {
     /// Projects `r` onto SO(3) (nearest rotation in Frobenius norm), for matrices read from
     /// text files with few digits.
     pub fn orthonormalised(&self) -> Pose {
-        let q = UnitQuaternion::from_matrix(&self.r);
+        // nalgebra's default iterates until convergence, which a far-from-rotation matrix
+        // never reaches (the fuzz suite hung on one): cap it.
+        let q = UnitQuaternion::from_matrix_eps(
+            &self.r,
+            f64::EPSILON,
+            1000,
+            UnitQuaternion::identity(),
+        );
         Pose {
             r: *q.to_rotation_matrix().matrix(),
             t: self.t,

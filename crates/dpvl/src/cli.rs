@@ -754,7 +754,13 @@ fn pnp(refine: bool) -> Result<()> {
     std::io::stdin()
         .read_to_string(&mut text)
         .context("cannot read stdin")?;
-    let input: PnpIn = serde_json::from_str(&text).context("stdin is not {\"K\": [9 numbers], \"points_3d\": [[x,y,z],...], \"points_2d\": [[u,v],...]}")?;
+    println!("{}", pnp_json(&text, refine)?);
+    Ok(())
+}
+
+/// `dpvl pnp` on a JSON text: the pose and reprojection error as JSON.
+pub fn pnp_json(text: &str, refine: bool) -> Result<String> {
+    let input: PnpIn = serde_json::from_str(text).context("stdin is not {\"K\": [9 numbers], \"points_3d\": [[x,y,z],...], \"points_2d\": [[u,v],...]}")?;
     let cam = Camera::from_k(&input.k, 0, 0).map_err(anyhow::Error::msg)?;
     let p3: Vec<Vector3<f64>> = input.points_3d.iter().map(|p| Vector3::from(*p)).collect();
     let p2: Vec<Point2<f64>> = input.points_2d.iter().map(|p| Point2::from(*p)).collect();
@@ -772,8 +778,7 @@ fn pnp(refine: bool) -> Result<()> {
         t,
         reprojection_error_px: dpvl_geometry::pnp::reprojection_error(&pose, &p3, &p2, &cam),
     };
-    println!("{}", serde_json::to_string(&out)?);
-    Ok(())
+    Ok(serde_json::to_string(&out)?)
 }
 
 fn eval_results(
