@@ -97,6 +97,28 @@ fn load_object(path: &Path, fallback_id: u32) -> Result<SceneObject> {
     SceneObject::new(id, mesh).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))
 }
 
+/// A word on stderr when a model's size is implausible for millimetres (BOP's unit): a model in
+/// metres renders a 0.1 mm object, invisible at any distance the poses use.
+pub fn warn_if_not_millimetres(path: &Path, diameter_mm: f64) {
+    if let Some(why) = implausible_size(diameter_mm) {
+        eprintln!(
+            "warning: {} has a diameter of {diameter_mm:.4} units; {why}",
+            path.display()
+        );
+    }
+}
+
+/// Why a diameter (in the file's units, taken as mm) is implausible, if it is.
+pub fn implausible_size(diameter_mm: f64) -> Option<&'static str> {
+    if diameter_mm < 5.0 {
+        Some("dpvl expects millimetres, so this object is under 5 mm across (is the model in metres? scale it by 1000)")
+    } else if diameter_mm > 10_000.0 {
+        Some("dpvl expects millimetres, so this object is over 10 m across (is the model in micrometres?)")
+    } else {
+        None
+    }
+}
+
 pub fn synth(
     model: &Path,
     out: &Path,
@@ -108,6 +130,7 @@ pub fn synth(
         bail!("--count must be at least 1");
     }
     let target = load_object(model, 1)?;
+    warn_if_not_millimetres(model, target.mesh.diameter());
     let mut others = Vec::new();
     for (i, p) in distractors.iter().enumerate() {
         let d = load_object(p, 1000 + i as u32)?;
@@ -165,6 +188,20 @@ pub fn synth(
         secs,
         o.count as f64 / secs
     );
+    // A dataset in which the object never shows trains nothing: say so rather than succeed.
+    let ds = dpvl_data::BopDataset::open(out)?;
+    let visible: u64 = ds
+        .instances()
+        .filter(|(_, _, _, g)| g.obj_id == target.obj_id)
+        .filter_map(|(_, im, i, _)| im.info.as_ref().map(|info| info[i].px_count_visib as u64))
+        .sum();
+    if visible == 0 {
+        bail!(
+            "object {} is not visible in any of the {} images (0 visible pixels): check the model's units (millimetres) and size",
+            target.obj_id,
+            o.count
+        );
+    }
     Ok(())
 }
 

@@ -298,3 +298,30 @@ fn synth_into_an_existing_folder_destroys_nothing_it_did_not_write() {
     assert!(out.join("camera.json").is_file() && out.join("notes.txt").is_file());
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+/// A model in metres (the ape scaled by 0.001) is warned about, and since the object then
+/// shows in no image the synthesis fails instead of writing a useless dataset quietly.
+#[test]
+fn a_model_in_metres_is_warned_about_and_refused_when_invisible() {
+    let dir = tmp("synth-metres");
+    let mut mesh = Mesh::read_ply(Path::new(APE)).unwrap();
+    for v in &mut mesh.vertices {
+        *v = v.map(|c| c * 0.001);
+    }
+    let model = dir.join("obj_000001.ply");
+    mesh.write_ply(&model).unwrap();
+    let o = dpvl(&[
+        "synth",
+        "--model",
+        model.to_str().unwrap(),
+        "--out",
+        dir.join("ds").to_str().unwrap(),
+        "--count",
+        "3",
+        "--mode",
+        "render",
+    ]);
+    fails_cleanly(&o, "not visible in any of the 3 images");
+    assert!(String::from_utf8_lossy(&o.stderr).contains("is the model in metres?"));
+    std::fs::remove_dir_all(&dir).unwrap();
+}
