@@ -193,7 +193,7 @@ pub fn synth(
     let visible: u64 = ds
         .instances()
         .filter(|(_, _, _, g)| g.obj_id == target.obj_id)
-        .filter_map(|(_, im, i, _)| im.info.as_ref().map(|info| info[i].px_count_visib as u64))
+        .filter_map(|(_, im, i, _)| im.info.as_ref().map(|info| info[i].px_count_visib))
         .sum();
     if visible == 0 {
         bail!(
