@@ -111,6 +111,14 @@ impl VectorField {
     /// that DPVL alone cannot see, since v and -v draw the same line (paper Sec. 3.4). `None`
     /// when there is no pixel or the keypoint count differs.
     pub fn consistency(&self, truth: &[Point2<f64>]) -> Option<f64> {
+        self.share_within(truth, 90.0)
+    }
+
+    /// The share of (pixel, keypoint) pairs whose vector is within `degrees` of the direction
+    /// from the pixel to the true keypoint (the zoom-in study's "within 10 degrees"). `None`
+    /// when there is no pixel or the keypoint count differs.
+    pub fn share_within(&self, truth: &[Point2<f64>], degrees: f64) -> Option<f64> {
+        let cos_min = degrees.to_radians().cos();
         if truth.len() != self.keypoints || self.pixels.is_empty() {
             return None;
         }
@@ -122,7 +130,14 @@ impl VectorField {
                 .zip(self.vectors_of(k))
                 .filter(|(p, v)| {
                     let d = (t.x - p[0] as f64, t.y - p[1] as f64);
-                    v[0] as f64 * d.0 + v[1] as f64 * d.1 > 0.0
+                    let dot = v[0] as f64 * d.0 + v[1] as f64 * d.1;
+                    let norms = (v[0] as f64).hypot(v[1] as f64) * d.0.hypot(d.1);
+                    // At 90 degrees this is the sign test, whatever the norms.
+                    if degrees >= 90.0 {
+                        dot > 0.0
+                    } else {
+                        norms > 0.0 && dot > cos_min * norms
+                    }
                 })
                 .count();
         }
@@ -381,6 +396,21 @@ mod tests {
         assert!((c - 0.5).abs() < 1e-3, "{c}");
         assert_eq!(field.consistency(&truth[..1]), None);
         assert_eq!(VectorField::default().consistency(&[]), None);
+        // Exact vectors are all within 10 degrees; turning the first keypoint's by 15 degrees
+        // (and with the second flipped) leaves none within 10, and all within 20 for the first.
+        let mut field = synthetic_field(&mut rng, &kps);
+        assert_eq!(field.share_within(&truth, 10.0), Some(1.0));
+        let (c, s) = (15f32.to_radians().cos(), 15f32.to_radians().sin());
+        let m = field.pixels.len();
+        for v in &mut field.vectors[..m] {
+            *v = [c * v[0] - s * v[1], s * v[0] + c * v[1]];
+        }
+        for v in &mut field.vectors[m..] {
+            *v = [-v[0], -v[1]];
+        }
+        assert_eq!(field.share_within(&truth, 10.0), Some(0.0));
+        let w20 = field.share_within(&truth, 20.0).unwrap();
+        assert!((w20 - 0.5).abs() < 1e-9, "{w20}");
     }
 
     fn random_keypoints(rng: &mut ChaCha8Rng) -> Vec<[f32; 2]> {

@@ -461,11 +461,19 @@ pub fn run(cli: Cli) -> Result<()> {
                         v.map_or("-".into(), |v| format!("{v:.digits$}"))
                     };
                     println!(
-                        "keypoint error {} px, hypothesis spread {} px, vector consistency {}",
+                        "keypoint error {} px, hypothesis spread {} px, vector consistency {}, vectors within 10 deg {}",
                         f(d.keypoint_error_px, 2),
                         f(d.hypothesis_spread_px, 2),
-                        f(d.vector_consistency, 3)
+                        f(d.vector_consistency, 3),
+                        f(d.vectors_within_10deg, 3)
                     );
+                    if d.locator_recall.is_some() {
+                        println!(
+                            "locator: recall {} (box IoU >= 0.5), {} false positives per image",
+                            f(d.locator_recall, 3),
+                            f(d.locator_false_positives_per_image, 3)
+                        );
+                    }
                 }
                 Ok(())
             }

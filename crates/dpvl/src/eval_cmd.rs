@@ -41,6 +41,12 @@ pub struct KeypointDiagnostics {
     /// The share of predicted-foreground (pixel, keypoint) pairs whose vector points towards
     /// the GT keypoint.
     pub vector_consistency: Option<f64>,
+    /// The share of those pairs whose vector is within 10 degrees of the true direction.
+    pub vectors_within_10deg: Option<f64>,
+    /// Zoom-in checkpoints: the share of visible instances whose located box overlaps their
+    /// visible box with IoU >= 0.5, and the located boxes per image that overlap none.
+    pub locator_recall: Option<f64>,
+    pub locator_false_positives_per_image: Option<f64>,
 }
 
 /// Running sums for [`KeypointDiagnostics`].
@@ -49,6 +55,11 @@ struct DiagnosticSums {
     error: (f64, usize),
     spread: (f64, usize),
     consistency: (f64, usize),
+    within_10deg: (f64, usize),
+    /// Visible instances found by the locator, of those it was asked for.
+    located: (usize, usize),
+    /// Images with a located box that overlaps no visible instance, of the images.
+    false_located: (usize, usize),
 }
 
 impl DiagnosticSums {
@@ -56,6 +67,10 @@ impl DiagnosticSums {
         if let Some(c) = p.field.as_ref().and_then(|f| f.consistency(truth)) {
             self.consistency.0 += c;
             self.consistency.1 += 1;
+        }
+        if let Some(c) = p.field.as_ref().and_then(|f| f.share_within(truth, 10.0)) {
+            self.within_10deg.0 += c;
+            self.within_10deg.1 += 1;
         }
         if let Ok(e) = &p.estimate {
             let n = e.keypoints.len().max(1) as f64;
@@ -77,12 +92,45 @@ impl DiagnosticSums {
         }
     }
 
+    /// The locator's box against the object's visible boxes (x, y, w, h as BOP stores them).
+    fn add_location(&mut self, p: &crate::predict::Prediction, visible: &[[i64; 4]]) {
+        let Some(found) = p.located else {
+            self.located.1 += visible.len().min(1);
+            self.false_located.1 += 1;
+            return;
+        };
+        let boxes: Vec<[f64; 4]> = visible
+            .iter()
+            .map(|b| {
+                [
+                    b[0] as f64,
+                    b[1] as f64,
+                    (b[0] + b[2]) as f64,
+                    (b[1] + b[3]) as f64,
+                ]
+            })
+            .collect();
+        let hit = boxes
+            .iter()
+            .any(|b| dpvl_geometry::crop::box_iou(&found, b) >= 0.5);
+        if !visible.is_empty() {
+            self.located.0 += hit as usize;
+            self.located.1 += 1;
+        }
+        self.false_located.0 += !hit as usize;
+        self.false_located.1 += 1;
+    }
+
     fn finish(&self) -> KeypointDiagnostics {
         let mean = |(s, n): (f64, usize)| (n > 0).then(|| s / n as f64);
+        let share = |(k, n): (usize, usize)| (n > 0).then(|| k as f64 / n as f64);
         KeypointDiagnostics {
             keypoint_error_px: mean(self.error),
             hypothesis_spread_px: mean(self.spread),
             vector_consistency: mean(self.consistency),
+            vectors_within_10deg: mean(self.within_10deg),
+            locator_recall: share(self.located),
+            locator_false_positives_per_image: share(self.false_located),
         }
     }
 }
@@ -165,6 +213,19 @@ pub fn evaluate_checkpoints(a: &EvalArgs) -> Result<CheckpointEval> {
             .iter()
             .find(|g| g.obj_id == predictor.meta.obj_id)
             .map(|g| g.pose);
+        if predictor.zoom.is_some() && a.options.zoom {
+            // The visible boxes of this object's instances that show at all.
+            let visible: Vec<[i64; 4]> = im
+                .instances
+                .iter()
+                .enumerate()
+                .filter(|(_, g)| g.obj_id == predictor.meta.obj_id)
+                .filter_map(|(i, _)| im.info.as_ref().map(|info| &info[i]))
+                .filter(|info| info.px_count_visib > 0)
+                .map(|info| info.bbox_visib)
+                .collect();
+            diagnostics.add_location(&p, &visible);
+        }
         if let Some(gt) = &gt {
             let truth: Option<Vec<_>> = predictor
                 .keypoints_3d

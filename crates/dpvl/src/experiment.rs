@@ -368,6 +368,7 @@ fn scores(e: &crate::eval_cmd::CheckpointEval) -> Scores {
         keypoint_error_px,
         hypothesis_spread_px,
         vector_consistency,
+        ..
     } = e.diagnostics.clone();
     Scores {
         add_s: e.report.mean_add_s,

@@ -84,6 +84,8 @@ pub struct Prediction {
     /// The foreground's predicted vectors, when there was enough foreground to vote.
     pub field: Option<VectorField>,
     pub timings: Timings,
+    /// The object's box as the locator found it (zoom-in checkpoints only).
+    pub located: Option<BoxPx>,
 }
 
 /// A trained network with the object it knows, ready to predict.
@@ -210,6 +212,7 @@ impl Predictor {
                     foreground_pixels: 0,
                     field: None,
                     timings,
+                    located: None,
                 });
             };
             let crop = rule
@@ -224,7 +227,7 @@ impl Predictor {
             let patch = dpvl_data::augment::warp(&input, &crop.forward, n, n).image;
             let (mask, field) = self.network(&patch)?;
             timings.network_ms = ms(t0);
-            return self.vote_and_solve(
+            let mut p = self.vote_and_solve(
                 mask,
                 &field,
                 (n, n),
@@ -233,7 +236,9 @@ impl Predictor {
                 camera,
                 opts,
                 timings,
-            );
+            )?;
+            p.located = Some(visible);
+            return Ok(p);
         }
         let (mask, field) = self.network(image)?;
         timings.network_ms = ms(t0);
@@ -284,6 +289,7 @@ impl Predictor {
             foreground_pixels,
             field: None,
             timings,
+            located: None,
         };
         if foreground_pixels < opts.min_foreground.max(2) {
             prediction.estimate = Err(format!(
