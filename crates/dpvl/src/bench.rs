@@ -312,6 +312,9 @@ pub struct PredictBench {
     pub total_ms: f64,
     pub precision: Precision,
     pub channels_last: bool,
+    /// Whether the zoom-in path ran (locate at the locator's scale, then the crop): the network
+    /// figure is both passes.
+    pub zoom: bool,
 }
 
 fn median(mut v: Vec<f64>) -> f64 {
@@ -329,11 +332,13 @@ pub fn bench_predict(
     warmup: usize,
     precision: Precision,
     channels_last: bool,
+    zoom: bool,
 ) -> Result<PredictBench> {
     use crate::predict::{PredictOptions, Predictor};
     let runs = runs.max(1);
     let (mut net, mut vote, mut pnp) = (vec![], vec![], vec![]);
     let (w, h, fg, trained);
+    let mut zoomed = false;
     match (checkpoint, image) {
         (Some(c), Some(i)) => {
             let mut p = Predictor::load(c, tch::Device::Cpu, precision)?;
@@ -345,7 +350,11 @@ pub fn bench_predict(
                 height: img.height(),
                 ..cam
             };
-            let opts = PredictOptions::default();
+            let opts = PredictOptions {
+                zoom,
+                ..Default::default()
+            };
+            zoomed = zoom && p.zoom.is_some();
             let mut last = 0;
             for r in 0..warmup + runs {
                 let out = p.predict(&img, &cam, &opts)?;
@@ -411,5 +420,6 @@ pub fn bench_predict(
         total_ms: n + v + p,
         precision,
         channels_last,
+        zoom: zoomed,
     })
 }

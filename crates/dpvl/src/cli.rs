@@ -355,6 +355,9 @@ pub enum BenchCommand {
         runs: usize,
         #[arg(long, default_value_t = 2)]
         warmup: usize,
+        /// With a zoom-in checkpoint: time the whole-image path instead of locate-and-zoom.
+        #[arg(long)]
+        no_zoom: bool,
         /// fp32, bf16 (autocast: convolutions in bfloat16, fp32 weights and losses), or auto:
         /// bf16 on CUDA and on CPUs with AMX-BF16 or AVX512-BF16, fp32 elsewhere.
         #[arg(long, default_value = "auto")]
@@ -547,6 +550,7 @@ pub fn run(cli: Cli) -> Result<()> {
                 image,
                 runs,
                 warmup,
+                no_zoom,
                 precision,
                 nchw,
                 json,
@@ -559,15 +563,17 @@ pub fn run(cli: Cli) -> Result<()> {
                     warmup,
                     precision,
                     !nchw,
+                    !no_zoom,
                 )?;
                 if json {
                     println!("{}", serde_json::to_string_pretty(&b)?);
                 } else {
                     println!(
-                        "predict at {}x{} ({}, {} object pixels), median of {} on {} threads: network {:.1} ms, voting {:.2} ms, PnP {:.3} ms, total {:.1} ms",
+                        "predict at {}x{} ({}{}, {} object pixels), median of {} on {} threads: network {:.1} ms, voting {:.2} ms, PnP {:.3} ms, total {:.1} ms",
                         b.width,
                         b.height,
                         if b.trained { "trained checkpoint" } else { "random weights" },
+                        if b.zoom { ", locate then zoom" } else { "" },
                         b.foreground_pixels,
                         b.runs,
                         b.threads,
