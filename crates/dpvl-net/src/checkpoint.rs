@@ -59,6 +59,40 @@ pub fn save(path: &Path, meta: &Meta, named: &[(String, Tensor)]) -> Result<()> 
     Ok(())
 }
 
+/// Writes the weights of checkpoint `src` alone (no optimiser state), stored as `kind` (bf16
+/// or fp16 halve them: about 26 MB for PVNet), with the same metadata, so that the file
+/// predicts, evaluates and warm-starts a training as the checkpoint does. Refuses to write
+/// over `src`.
+pub fn export_weights(src: &Path, dst: &Path, kind: Kind) -> Result<usize> {
+    if dst.exists() && dst.canonicalize().ok() == src.canonicalize().ok() {
+        bail!(
+            "{} would overwrite the checkpoint it exports",
+            dst.display()
+        );
+    }
+    let (meta, tensors) = load(src)?;
+    let mut named: Vec<(String, Tensor)> = tensors
+        .into_iter()
+        .filter(|(n, _)| n.starts_with("model."))
+        .map(|(n, t)| {
+            // BN's batch counters and other integer buffers keep their kind.
+            let t = if t.is_floating_point() {
+                t.to_kind(kind)
+            } else {
+                t
+            };
+            (n, t)
+        })
+        .collect();
+    if named.is_empty() {
+        bail!("{}: no weights to export", src.display());
+    }
+    named.sort_by(|a, b| a.0.cmp(&b.0));
+    let n = named.len();
+    save(dst, &meta, &named)?;
+    Ok(n)
+}
+
 /// Reads a checkpoint. A missing, truncated or foreign file is an error naming it.
 pub fn load(path: &Path) -> Result<(Meta, HashMap<String, Tensor>)> {
     if !path.is_file() {

@@ -392,6 +392,9 @@ pub struct RunOptions {
     pub deadline: Option<Instant>,
     /// ImageNet weights for the backbone (torchvision's resnet18 names), for a fresh run.
     pub backbone_weights: Option<PathBuf>,
+    /// A dpvl checkpoint or exported weights to start a fresh run from (all of the network;
+    /// the optimiser starts anew).
+    pub init_weights: Option<PathBuf>,
     /// Held-out data scored at the end of every epoch into `val_log.csv`.
     pub validation: Option<Validation>,
     /// What the network computes in (the default: `auto`'s choice for the CPU).
@@ -476,6 +479,7 @@ impl Default for RunOptions {
             max_steps: None,
             deadline: None,
             backbone_weights: None,
+            init_weights: None,
             validation: None,
             precision: crate::precision::resolve(
                 crate::precision::PrecisionChoice::Auto,
@@ -613,6 +617,9 @@ pub fn train(
             "{} already holds a run; pass --resume to continue it, or choose another --out",
             run.display()
         );
+    } else if let Some(w) = &opts.init_weights {
+        let (_, tensors) = checkpoint::load(w)?;
+        model.load_weights(&tensors, w)?;
     } else if let Some(w) = &opts.backbone_weights {
         crate::weights::load_backbone(&mut model, w)?;
     }

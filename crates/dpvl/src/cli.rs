@@ -106,6 +106,18 @@ pub enum Command {
         #[command(subcommand)]
         which: BenchCommand,
     },
+    /// Writes a checkpoint's weights alone (no optimiser state) as bf16, fp16 or fp32: a file
+    /// to ship, which predicts, evaluates and warm-starts training (`train --init`) as the
+    /// checkpoint does.
+    Export {
+        #[arg(long)]
+        checkpoint: PathBuf,
+        #[arg(long)]
+        out: PathBuf,
+        /// bf16, fp16 or fp32.
+        #[arg(long, default_value = "bf16")]
+        dtype: String,
+    },
     /// Synthesises a BOP training set: the object at random poses on backgrounds, alone
     /// ("render") or with occluding distractors ("paste").
     Synth {
@@ -199,6 +211,10 @@ pub enum Command {
         /// ImageNet weights of torchvision's resnet18 (.pth or .safetensors).
         #[arg(long)]
         backbone_weights: Option<PathBuf>,
+        /// Start from the whole network of a dpvl checkpoint or exported weights (a warm
+        /// start: the optimiser and the step count begin anew).
+        #[arg(long, conflicts_with = "backbone_weights")]
+        init: Option<PathBuf>,
         /// Train without augmentation.
         #[arg(long)]
         no_augment: bool,
@@ -652,6 +668,7 @@ pub fn run(cli: Cli) -> Result<()> {
             minutes,
             max_steps,
             backbone_weights,
+            init,
             no_augment,
             background_crops,
             balance,
@@ -688,6 +705,7 @@ pub fn run(cli: Cli) -> Result<()> {
                 minutes,
                 max_steps,
                 backbone_weights,
+                init,
                 val,
                 val_count,
             })
@@ -719,6 +737,27 @@ pub fn run(cli: Cli) -> Result<()> {
             out,
             overlays,
         } => crate::synth::render_gt(&dataset, out.as_deref(), overlays.as_deref()),
+        Command::Export {
+            checkpoint,
+            out,
+            dtype,
+        } => {
+            let kind = match dtype.as_str() {
+                "bf16" => tch::Kind::BFloat16,
+                "fp16" => tch::Kind::Half,
+                "fp32" => tch::Kind::Float,
+                other => bail!("--dtype '{other}': expected bf16, fp16 or fp32"),
+            };
+            let n = dpvl_net::checkpoint::export_weights(&checkpoint, &out, kind)?;
+            let mb = std::fs::metadata(&out)
+                .map(|m| m.len() as f64 / 1e6)
+                .unwrap_or(0.0);
+            println!(
+                "wrote {n} tensors as {dtype} to {} ({mb:.1} MB)",
+                out.display()
+            );
+            Ok(())
+        }
     }
 }
 

@@ -131,6 +131,8 @@ pub struct TrainArgs {
     pub minutes: Option<f64>,
     pub max_steps: Option<usize>,
     pub backbone_weights: Option<PathBuf>,
+    /// A checkpoint or exported weights to warm-start from.
+    pub init: Option<PathBuf>,
     /// Held-out datasets for a segmentation IoU after training.
     pub val: Vec<PathBuf>,
     pub val_count: usize,
@@ -162,6 +164,7 @@ pub fn run(a: TrainArgs) -> Result<()> {
         max_steps: a.max_steps,
         deadline: budget.map(|b| Instant::now() + b),
         backbone_weights: a.backbone_weights.clone(),
+        init_weights: a.init.clone(),
         // The held-out losses after every epoch, into val_log.csv.
         validation: val.as_ref().map(|v| dpvl_net::train::Validation {
             set: v.clone(),

@@ -539,3 +539,67 @@ fn careless_use_loses_no_file_and_makes_up_no_number() {
         "no ground-truth instance of object 99",
     );
 }
+
+/// `export` writes the weights alone in bf16, about a quarter of the checkpoint; they predict
+/// as the checkpoint does (to bf16's rounding) and warm-start a training with `--init`.
+#[test]
+fn exported_weights_predict_and_warm_start_training() {
+    let f = fixture();
+    let out = f.dir.join("weights.safetensors");
+    ok(&dpvl(&[
+        "export",
+        "--checkpoint",
+        s(&f.checkpoint),
+        "--out",
+        s(&out),
+    ]));
+    let (full, small) = (
+        std::fs::metadata(&f.checkpoint).unwrap().len(),
+        std::fs::metadata(&out).unwrap().len(),
+    );
+    assert!(small * 5 < full * 2, "{small} bytes against {full}");
+    fails_cleanly(
+        &dpvl(&[
+            "export",
+            "--checkpoint",
+            s(&f.checkpoint),
+            "--out",
+            s(&f.checkpoint),
+        ]),
+        "would overwrite",
+    );
+    let image = f.test.join("rgb/000000.png");
+    let predict = |c: &Path| {
+        json(&ok(&dpvl(&[
+            "predict",
+            "--checkpoint",
+            s(c),
+            "--image",
+            s(&image),
+            "--out",
+            s(&f.dir.join("export-overlay.png")),
+            "--precision",
+            "fp32",
+        ])))
+    };
+    let (a, b) = (predict(&f.checkpoint), predict(&out));
+    check_prediction(&b);
+    assert_eq!(a["obj_id"], b["obj_id"]);
+    ok(&dpvl(&[
+        "train",
+        "--data",
+        s(&f.dir.join("train")),
+        "--object",
+        "1",
+        "--out",
+        s(&f.dir.join("run-init")),
+        "--size",
+        "64x64",
+        "--batch",
+        "2",
+        "--max-steps",
+        "1",
+        "--init",
+        s(&out),
+    ]));
+}
