@@ -50,6 +50,34 @@ fn pnp_rejects_bad_input() {
     fails_cleanly(&dpvl(&["pnp"], &line), "collinear");
     let mismatch = format!("{{\"K\": {k}, \"points_3d\": [[0,0,0],[1,0,0],[0,1,0],[0,0,1]], \"points_2d\": [[1,1],[2,2],[3,1]]}}");
     fails_cleanly(&dpvl(&["pnp"], &mismatch), "2D points");
+    // A correspondence whose 3D point lies behind the camera (its 2D point is the pinhole
+    // formula's image through the camera centre) is refused, not solved around silently.
+    let mut example: serde_json::Value =
+        serde_json::from_str(include_str!("../../../assets/examples/pnp.json")).unwrap();
+    let r: Vec<f64> = serde_json::from_value(example["R_gt"].clone()).unwrap();
+    let t: Vec<f64> = serde_json::from_value(example["t_gt"].clone()).unwrap();
+    let kk: Vec<f64> = serde_json::from_value(example["K"].clone()).unwrap();
+    let cam = [30.0, 20.0, -100.0];
+    let model: Vec<f64> = (0..3)
+        .map(|i| (0..3).map(|j| r[3 * j + i] * (cam[j] - t[j])).sum())
+        .collect();
+    let uv = [
+        kk[0] * cam[0] / cam[2] + kk[2],
+        kk[4] * cam[1] / cam[2] + kk[5],
+    ];
+    example["points_3d"]
+        .as_array_mut()
+        .unwrap()
+        .push(serde_json::json!(model));
+    example["points_2d"]
+        .as_array_mut()
+        .unwrap()
+        .push(serde_json::json!(uv));
+    for flags in [&[][..], &["--no-refine"][..]] {
+        let mut args = vec!["pnp"];
+        args.extend_from_slice(flags);
+        fails_cleanly(&dpvl(&args, &example.to_string()), "in front of the camera");
+    }
     let bad_k = "{\"K\": [1, 2, 3], \"points_3d\": [], \"points_2d\": []}";
     fails_cleanly(&dpvl(&["pnp"], bad_k), "stdin is not");
 }
