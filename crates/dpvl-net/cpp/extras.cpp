@@ -1,8 +1,9 @@
 // What dpvl needs of libtorch that tch does not bind:
 //  - the autocast switches for one device type (tch binds them only for CUDA, and only with
 //    CUDA's default dtype, fp16); they only set thread-local flags and never throw;
-//  - leaky_relu with a slope other than 0.01 (tch binds only the default); PVNet's decoder
-//    uses 0.1, and max(y, 0.1 y) in its place cost 7x the time, backward included;
+//  - leaky_relu_ (in place) with a slope other than 0.01 (tch binds only the default);
+//    PVNet's decoder uses 0.1, and max(y, 0.1 y) in its place cost 7x the time, backward
+//    included;
 //  - Adam's fused kernel (torch.optim.Adam(fused=True)), one pass over each parameter instead
 //    of a dozen tensor operations with their temporaries.
 #include <ATen/autocast_mode.h>
@@ -18,6 +19,14 @@
 namespace {
 c10::DeviceType device_of(int device) {
   return device == 1 ? c10::DeviceType::CUDA : c10::DeviceType::CPU;
+}
+
+// The exception's message into the caller's buffer of `len` bytes, NUL-terminated.
+void copy_error(const std::exception& e, char* error, int len) {
+  if (len > 0) {
+    std::strncpy(error, e.what(), len - 1);
+    error[len - 1] = 0;
+  }
 }
 }  // namespace
 
@@ -45,29 +54,13 @@ int dpvl_autocast_dtype(int device) {
   return static_cast<int>(at::autocast::get_autocast_dtype(device_of(device)));
 }
 
-// leaky_relu(x, slope) as a new tensor, or null with the exception's message in `error`.
-at::Tensor* dpvl_leaky_relu(const at::Tensor* x, double slope, char* error, int error_len) {
-  try {
-    return new at::Tensor(at::leaky_relu(*x, slope));
-  } catch (const std::exception& e) {
-    if (error_len > 0) {
-      std::strncpy(error, e.what(), error_len - 1);
-      error[error_len - 1] = 0;
-    }
-    return nullptr;
-  }
-}
-
 // leaky_relu_(x, slope) in place; returns 0, or 1 with the exception's message in `error`.
 int dpvl_leaky_relu_(at::Tensor* x, double slope, char* error, int error_len) {
   try {
     at::leaky_relu_(*x, slope);
     return 0;
   } catch (const std::exception& e) {
-    if (error_len > 0) {
-      std::strncpy(error, e.what(), error_len - 1);
-      error[error_len - 1] = 0;
-    }
+    copy_error(e, error, error_len);
     return 1;
   }
 }
@@ -94,10 +87,7 @@ int dpvl_fused_adam(at::Tensor** params, at::Tensor** grads, at::Tensor** exp_av
     at::_fused_adam_(p, g, m, v, {}, steps, lr, beta1, beta2, 0.0, eps, false, false);
     return 0;
   } catch (const std::exception& e) {
-    if (error_len > 0) {
-      std::strncpy(error, e.what(), error_len - 1);
-      error[error_len - 1] = 0;
-    }
+    copy_error(e, error, error_len);
     return 1;
   }
 }

@@ -65,8 +65,10 @@ impl Adam {
         if status != 0 {
             // Only a programming error gets here (mismatched shapes or dtypes between a
             // parameter and its moments): say what libtorch said.
-            let msg = String::from_utf8_lossy(&error);
-            panic!("Adam's fused kernel failed: {}", msg.trim_end_matches('\0'));
+            panic!(
+                "Adam's fused kernel failed: {}",
+                crate::precision::shim_error(&error)
+            );
         }
     }
 }

@@ -106,36 +106,6 @@ impl Stage {
 }
 
 extern "C" {
-    fn dpvl_leaky_relu(
-        x: *const std::ffi::c_void,
-        slope: f64,
-        error: *mut std::ffi::c_char,
-        error_len: i32,
-    ) -> *mut std::ffi::c_void;
-}
-
-/// PyTorch's `leaky_relu(x, slope)`, differentiable (tch binds only slope 0.01).
-pub fn leaky_relu(x: &Tensor, slope: f64) -> Tensor {
-    let mut error = [0u8; 512];
-    // SAFETY: `x` is a live tensor; a non-null result is a new tensor that we own.
-    let ptr = unsafe {
-        dpvl_leaky_relu(
-            x.as_ptr() as *const std::ffi::c_void,
-            slope,
-            error.as_mut_ptr() as *mut std::ffi::c_char,
-            error.len() as i32,
-        )
-    };
-    if ptr.is_null() {
-        // leaky_relu fails only where any elementwise op would (e.g. an integer tensor).
-        let msg = String::from_utf8_lossy(&error);
-        panic!("leaky_relu: {}", msg.trim_end_matches('\0'));
-    }
-    // SAFETY: the shim returns a heap-allocated at::Tensor, which tch's Tensor frees on drop.
-    unsafe { Tensor::from_ptr(ptr as *mut _) }
-}
-
-extern "C" {
     fn dpvl_leaky_relu_(
         x: *mut std::ffi::c_void,
         slope: f64,
@@ -157,8 +127,8 @@ pub fn leaky_relu_(x: &mut Tensor, slope: f64) {
         )
     };
     if status != 0 {
-        let msg = String::from_utf8_lossy(&error);
-        panic!("leaky_relu_: {}", msg.trim_end_matches('\0'));
+        // leaky_relu_ fails only where any elementwise op would (e.g. an integer tensor).
+        panic!("leaky_relu_: {}", crate::precision::shim_error(&error));
     }
 }
 
@@ -455,7 +425,9 @@ mod tests {
     #[test]
     fn leaky_relu_has_the_slope_and_gradient_asked_for() {
         let x = Tensor::from_slice(&[-2.0f32, -0.5, 0.0, 1.5]).set_requires_grad(true);
-        let y = leaky_relu(&x, 0.1);
+        // In place on a non-leaf, as the decoder uses it.
+        let mut y = &x * 1.0;
+        leaky_relu_(&mut y, 0.1);
         let got = Vec::<f32>::try_from(&y).unwrap();
         assert_eq!(got, vec![-0.2, -0.05, 0.0, 1.5]);
         y.sum(Kind::Float).backward();

@@ -146,6 +146,12 @@ pub fn autocast_state(device: Device) -> (bool, bool) {
     unsafe { (dpvl_autocast_is_enabled(d), dpvl_autocast_dtype(d) == 15) }
 }
 
+/// The message a shim function left in its error buffer (NUL-terminated).
+pub(crate) fn shim_error(buf: &[u8]) -> String {
+    let end = buf.iter().position(|&b| b == 0).unwrap_or(buf.len());
+    String::from_utf8_lossy(&buf[..end]).into_owned()
+}
+
 mod torch_sys {
     //! The nesting counter and cast cache that tch's own autocast wrapper uses, exposed by
     //! torch-sys's C API.
