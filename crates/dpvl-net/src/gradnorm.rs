@@ -166,9 +166,21 @@ impl GradNorm {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use tch::{Device, Kind};
+    use rand::{Rng, SeedableRng};
+    use rand_chacha::ChaCha8Rng;
+    use tch::Kind;
 
-    const F64: (Kind, Device) = (Kind::Double, Device::Cpu);
+    /// Standard normal draws (Box-Muller) as a double tensor of the given shape.
+    fn gaussian(rng: &mut ChaCha8Rng, shape: [i64; 2]) -> Tensor {
+        let n = (shape[0] * shape[1]) as usize;
+        let v: Vec<f64> = (0..n)
+            .map(|_| {
+                let (u, w): (f64, f64) = (1.0 - rng.gen::<f64>(), rng.gen());
+                (-2.0 * u.ln()).sqrt() * (std::f64::consts::TAU * w).cos()
+            })
+            .collect();
+        Tensor::from_slice(&v).view(shape)
+    }
 
     /// Two regression tasks on a shared linear layer whose losses differ in scale by ~100x.
     struct TwoTasks {
@@ -180,17 +192,19 @@ mod tests {
 
     impl TwoTasks {
         fn new() -> TwoTasks {
-            tch::manual_seed(0);
-            let x = Tensor::randn([64, 8], F64);
+            // A private generator: libtorch's global one is shared with the tests running
+            // beside this one, which made the draws (and the 100x scale gap) vary run to run.
+            let mut rng = ChaCha8Rng::seed_from_u64(0);
+            let mut randn = |shape: [i64; 2]| gaussian(&mut rng, shape);
+            let x = randn([64, 8]);
             // Noisy targets: the losses level off above 0, as real ones do.
-            let y = |scale: f64| {
-                (x.matmul(&Tensor::randn([8, 1], F64)) + Tensor::randn([64, 1], F64) * 0.5) * scale
-            };
+            let mut y = |scale: f64| (x.matmul(&randn([8, 1])) + randn([64, 1]) * 0.5) * scale;
             let y = [y(1.0), y(10.0)];
-            let p = || (Tensor::randn([8, 1], F64) * 0.3).set_requires_grad(true);
+            let mut p = || (randn([8, 1]) * 0.3).set_requires_grad(true);
+            let heads = [p(), p()];
             TwoTasks {
-                shared: (Tensor::randn([8, 8], F64) * 0.3).set_requires_grad(true),
-                heads: [p(), p()],
+                shared: (randn([8, 8]) * 0.3).set_requires_grad(true),
+                heads,
                 x,
                 y,
             }
@@ -306,7 +320,7 @@ mod tests {
 
     #[test]
     fn rejects_a_wrong_task_count_and_non_finite_losses() {
-        let w = Tensor::ones([2], F64).set_requires_grad(true);
+        let w = Tensor::ones([2], (Kind::Double, tch::Device::Cpu)).set_requires_grad(true);
         let l = (&w * 2.0).sum(Kind::Double);
         let mut gn = GradNorm::new(2, 1.5, 0.01);
         assert!(gn.step(std::slice::from_ref(&l), &w).is_err());
