@@ -193,6 +193,22 @@ impl Predictor {
         camera: &Camera,
         opts: &PredictOptions,
     ) -> Result<Prediction> {
+        self.predict_with(image, camera, opts, |input, _| self.network(input))
+    }
+
+    /// The pipeline with `outputs` in the network's place: it is given each network input and
+    /// where that input lies in the image, and returns the mask and the vector field, as
+    /// [`Predictor::network`] does. The tests' oracle uses it to feed the truth.
+    pub fn predict_with<F>(
+        &self,
+        image: &RgbImage,
+        camera: &Camera,
+        opts: &PredictOptions,
+        outputs: F,
+    ) -> Result<Prediction>
+    where
+        F: Fn(&RgbImage, View) -> Result<NetworkOutputs>,
+    {
         let (w, h) = image.dimensions();
         if (w, h) != (camera.width, camera.height) {
             bail!(
@@ -204,7 +220,7 @@ impl Predictor {
         let mut timings = Timings::default();
         let t0 = Instant::now();
         if let (Some(rule), true) = (&self.zoom, opts.zoom) {
-            let Some(visible) = self.locate(image, rule)? else {
+            let Some(visible) = locate_with(image, rule, &outputs)? else {
                 timings.network_ms = ms(t0);
                 return Ok(Prediction {
                     estimate: Err("object not found: the locator sees no object".into()),
@@ -225,7 +241,7 @@ impl Predictor {
                 keypoints: vec![],
             };
             let patch = dpvl_data::augment::warp(&input, &crop.forward, n, n).image;
-            let (mask, field) = self.network(&patch)?;
+            let (mask, field) = outputs(&patch, View::Crop(&crop))?;
             timings.network_ms = ms(t0);
             let mut p = self.vote_and_solve(
                 mask,
@@ -240,7 +256,7 @@ impl Predictor {
             p.located = Some(visible);
             return Ok(p);
         }
-        let (mask, field) = self.network(image)?;
+        let (mask, field) = outputs(image, View::Whole)?;
         timings.network_ms = ms(t0);
         self.vote_and_solve(mask, &field, (w, h), None, (w, h), camera, opts, timings)
     }
@@ -248,17 +264,9 @@ impl Predictor {
     /// The object's visible box, found by the network on the image scaled by the rule's
     /// locator scale: the largest connected region of its mask, in full-image pixels.
     pub fn locate(&self, image: &RgbImage, rule: &CropRule) -> Result<Option<BoxPx>> {
-        let (w, h) = image.dimensions();
-        let s = rule.locator_scale;
-        let (lw, lh) = (
-            ((w as f64 * s).round() as u32).max(8),
-            ((h as f64 * s).round() as u32).max(8),
-        );
-        let small = image::imageops::resize(image, lw, lh, image::imageops::FilterType::Triangle);
-        let (mask, _) = self.network(&small)?;
-        let largest = keep_large_components(&mask, lw as usize, lh as usize, 1.0);
-        let (sx, sy) = (w as f64 / lw as f64, h as f64 / lh as f64);
-        Ok(mask_box(&largest, lw as usize).map(|b| [b[0] * sx, b[1] * sy, b[2] * sx, b[3] * sy]))
+        locate_with(image, rule, &|input: &RgbImage, _: View| {
+            self.network(input)
+        })
     }
 
     /// Voting and PnP on a network output of `size` (the image's, or a crop's whose keypoints,
@@ -338,6 +346,40 @@ impl Predictor {
         };
         Ok(prediction)
     }
+}
+
+/// A network's output on one input: the argmax mask (`H * W`, row-major) and the
+/// `18 x H x W` vector field.
+pub type NetworkOutputs = (Vec<bool>, Vec<f32>);
+
+/// Where a network input lies in the image being predicted on.
+#[derive(Clone, Copy, Debug)]
+pub enum View<'a> {
+    /// The image itself.
+    Whole,
+    /// The image resized so that input pixel (u, v) covers image point (u * sx, v * sy)
+    /// (pixel corners; the locator's view).
+    Scaled { sx: f64, sy: f64 },
+    /// A zoom-in window: `crop.forward` maps image points to input points.
+    Crop(&'a Crop),
+}
+
+/// [`Predictor::locate`] with `outputs` in the network's place.
+fn locate_with<F>(image: &RgbImage, rule: &CropRule, outputs: &F) -> Result<Option<BoxPx>>
+where
+    F: Fn(&RgbImage, View) -> Result<NetworkOutputs>,
+{
+    let (w, h) = image.dimensions();
+    let s = rule.locator_scale;
+    let (lw, lh) = (
+        ((w as f64 * s).round() as u32).max(8),
+        ((h as f64 * s).round() as u32).max(8),
+    );
+    let small = image::imageops::resize(image, lw, lh, image::imageops::FilterType::Triangle);
+    let (sx, sy) = (w as f64 / lw as f64, h as f64 / lh as f64);
+    let (mask, _) = outputs(&small, View::Scaled { sx, sy })?;
+    let largest = keep_large_components(&mask, lw as usize, lh as usize, 1.0);
+    Ok(mask_box(&largest, lw as usize).map(|b| [b[0] * sx, b[1] * sy, b[2] * sx, b[3] * sy]))
 }
 
 /// A crop's mask as a mask of the whole `size` image (nearest crop pixel; false outside it).

@@ -1,0 +1,178 @@
+//! The predictor on an oracle: the network's place is taken by the truth (the rendered mask
+//! and exact unit vectors towards the projected keypoints), so the pose that comes out must be
+//! the true one. It covers everything between the network and the pose: the keypoint order,
+//! the camera, the channel layout of the field, the locator's scaling, the zoom-in crop and
+//! its way back to the image, and the PnP glue.
+
+use anyhow::Result;
+use dpvl::predict::{NetworkOutputs, PnpMode, PredictOptions, Predictor, View};
+use dpvl_geometry::crop::{box_iou, mask_box};
+use dpvl_geometry::{Camera, Pose};
+use dpvl_net::precision::Precision;
+use image::RgbImage;
+use nalgebra::{Matrix3, Point2, Vector3};
+use std::path::PathBuf;
+use tch::Device;
+
+fn shipped_ape() -> Predictor {
+    let path = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../models/ape.safetensors");
+    Predictor::load(&path, Device::Cpu, Precision::Fp32).expect("the shipped ape model loads")
+}
+
+/// The truth in one image: the object's mask and its keypoints' projections.
+struct Truth {
+    mask: Vec<bool>,
+    width: u32,
+    height: u32,
+    keypoints: Vec<Point2<f64>>,
+}
+
+impl Truth {
+    fn new(predictor: &Predictor, camera: &Camera, pose: &Pose) -> Truth {
+        let mask = dpvl_render::raster::silhouette(camera, &dpvl::assets::ape_mesh(), pose).mask;
+        let keypoints = predictor
+            .keypoints_3d
+            .iter()
+            .map(|k| camera.project(&pose.transform(k)).unwrap())
+            .collect();
+        Truth {
+            mask,
+            width: camera.width,
+            height: camera.height,
+            keypoints,
+        }
+    }
+
+    /// Whether the image point `p` lies on the object.
+    fn on_object(&self, p: &Point2<f64>) -> bool {
+        let (i, j) = (p.x.floor(), p.y.floor());
+        i >= 0.0
+            && j >= 0.0
+            && (i as u32) < self.width
+            && (j as u32) < self.height
+            && self.mask[(j as u32 * self.width + i as u32) as usize]
+    }
+
+    /// What a perfect network gives for an input that lies in the image as `view` says:
+    /// input point -> image point, and image point -> input point.
+    fn outputs(&self, input: &RgbImage, view: View) -> Result<NetworkOutputs> {
+        let (w, h) = input.dimensions();
+        let to_input: Matrix3<f64> = match view {
+            View::Whole => Matrix3::identity(),
+            View::Scaled { sx, sy } => {
+                Matrix3::new(1.0 / sx, 0.0, 0.0, 0.0, 1.0 / sy, 0.0, 0.0, 0.0, 1.0)
+            }
+            // The matrix the image was warped with, not the crop's own mapping back: the
+            // pipeline's way back must be its inverse.
+            View::Crop(c) => c.forward,
+        };
+        let to_image = to_input.try_inverse().unwrap();
+        let apply = |m: &Matrix3<f64>, p: Point2<f64>| {
+            let v = m * Vector3::new(p.x, p.y, 1.0);
+            Point2::new(v.x / v.z, v.y / v.z)
+        };
+        let targets: Vec<Point2<f64>> = self
+            .keypoints
+            .iter()
+            .map(|k| apply(&to_input, *k))
+            .collect();
+        let hw = (w * h) as usize;
+        let mut mask = vec![false; hw];
+        let mut field = vec![0f32; 18 * hw];
+        for j in 0..h {
+            for i in 0..w {
+                let at = (j * w + i) as usize;
+                let q = Point2::new(i as f64 + 0.5, j as f64 + 0.5);
+                mask[at] = self.on_object(&apply(&to_image, q));
+                for (k, t) in targets.iter().enumerate() {
+                    let d = (t - q).normalize();
+                    field[2 * k * hw + at] = d.x as f32;
+                    field[(2 * k + 1) * hw + at] = d.y as f32;
+                }
+            }
+        }
+        Ok((mask, field))
+    }
+}
+
+fn poses() -> Vec<Pose> {
+    vec![
+        Pose::from_axis_angle(
+            &Vector3::new(2.2, 0.3, -0.4),
+            Vector3::new(40.0, -25.0, 700.0),
+        ),
+        Pose::from_axis_angle(
+            &Vector3::new(-0.5, 2.6, 0.9),
+            Vector3::new(-120.0, 60.0, 950.0),
+        ),
+        Pose::from_axis_angle(
+            &Vector3::new(1.0, -1.2, 2.0),
+            Vector3::new(10.0, 90.0, 520.0),
+        ),
+    ]
+}
+
+fn check(zoom: bool, pnp: PnpMode) {
+    let predictor = shipped_ape();
+    assert!(
+        predictor.zoom.is_some(),
+        "the shipped model is a zoom-in model"
+    );
+    let camera = predictor.training_camera().unwrap();
+    // The image content is never looked at: only the oracle answers.
+    let image = RgbImage::new(camera.width, camera.height);
+    let opts = PredictOptions {
+        zoom,
+        pnp,
+        ..Default::default()
+    };
+    for gt in poses() {
+        let truth = Truth::new(&predictor, &camera, &gt);
+        let p = predictor
+            .predict_with(&image, &camera, &opts, |input, view| {
+                truth.outputs(input, view)
+            })
+            .unwrap();
+        let est = p
+            .estimate
+            .as_ref()
+            .expect("the oracle's object is found")
+            .pose;
+        let (r, t) = (est.rotation_error_deg(&gt), est.translation_error(&gt));
+        assert!(
+            r < 1e-3 && t < 1e-3,
+            "zoom {zoom}, {pnp:?}: {r} deg, {t} mm from the truth"
+        );
+        if zoom {
+            let visible = mask_box(&truth.mask, camera.width as usize).unwrap();
+            let located = p.located.expect("the zoom-in path records the located box");
+            assert!(
+                box_iou(&visible, &located) > 0.8,
+                "{visible:?} vs {located:?}"
+            );
+        }
+        // The mask that comes back is the image's, wherever the network looked.
+        let agree = p
+            .mask
+            .iter()
+            .zip(&truth.mask)
+            .filter(|(a, b)| a == b)
+            .count();
+        assert!(agree as f64 > 0.995 * p.mask.len() as f64);
+    }
+}
+
+#[test]
+fn the_zoom_in_path_returns_the_true_pose() {
+    check(true, PnpMode::Plain);
+}
+
+#[test]
+fn the_whole_image_path_returns_the_true_pose() {
+    check(false, PnpMode::Plain);
+}
+
+#[test]
+fn uncertainty_driven_pnp_returns_the_true_pose() {
+    check(true, PnpMode::Uncertainty);
+}
