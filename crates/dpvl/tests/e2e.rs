@@ -275,8 +275,10 @@ fn the_demo_runs_end_to_end_and_writes_its_report() {
         "demo",
         "--out",
         s(&out),
+        // A step budget bounds the run; the minutes are only a generous guard, so that a
+        // loaded 2-core machine cannot fail the test.
         "--minutes",
-        "3",
+        "60",
         "--train-images",
         "6",
         "--test-images",
@@ -295,7 +297,7 @@ fn the_demo_runs_end_to_end_and_writes_its_report() {
         "--out",
         s(&out),
         "--minutes",
-        "3",
+        "60",
         "--train-images",
         "2",
         "--test-images",
