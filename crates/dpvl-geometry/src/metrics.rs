@@ -207,6 +207,84 @@ mod tests {
         assert!(!e.correct(1000.0, &Thresholds::default()).2);
     }
 
+    /// ADD-S by its definition: for each GT-posed point, the nearest estimated-pose point by
+    /// a full scan.
+    fn add_s_brute_force(model: &ModelPoints, est: &Pose, gt: &Pose) -> f64 {
+        let posed: Vec<Vector3<f64>> = model.points.iter().map(|x| est.transform(x)).collect();
+        let sum: f64 = model
+            .points
+            .iter()
+            .map(|x| {
+                let g = gt.transform(x);
+                posed
+                    .iter()
+                    .map(|e| (e - g).norm())
+                    .fold(f64::INFINITY, f64::min)
+            })
+            .sum();
+        sum / model.points.len() as f64
+    }
+
+    #[test]
+    fn add_s_through_the_kd_tree_equals_the_brute_force_definition() {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+        // An elongated, uneven cloud, so that the tree's splits matter.
+        let pts: Vec<Vector3<f64>> = (0..3000)
+            .map(|_| {
+                Vector3::new(
+                    rng.gen_range(-80.0..80.0),
+                    rng.gen_range(-30.0..30.0),
+                    rng.gen_range(-10.0f64..10.0).powi(3) / 20.0,
+                )
+            })
+            .collect();
+        let m = ModelPoints::new(pts).unwrap();
+        for i in 0..6 {
+            let s = i as f64 * 0.15;
+            let est = Pose::from_axis_angle(
+                &Vector3::new(0.3 * s, -0.5 * s, 0.2),
+                Vector3::new(4.0 * s, -2.0, 9.0 * s),
+            )
+            .compose(&gt());
+            let (tree, brute) = (add_s(&m, &est, &gt()), add_s_brute_force(&m, &est, &gt()));
+            assert!(
+                (tree - brute).abs() < 1e-9 * brute.max(1.0),
+                "kd-tree {tree} against brute force {brute}"
+            );
+            assert!(tree > 0.0);
+        }
+    }
+
+    #[test]
+    fn projection_2d_of_a_sideways_shift_is_the_pixel_shift() {
+        // A planar model facing the camera at depth Z: moving it by d along x moves every
+        // projected point by fx * d / Z pixels.
+        let plane = ModelPoints::new(
+            (0..100)
+                .map(|i| Vector3::new((i % 10) as f64 * 10.0 - 45.0, (i / 10) as f64 * 8.0, 0.0))
+                .collect(),
+        )
+        .unwrap();
+        let cam = Camera::LINEMOD;
+        let gt = Pose::new(
+            nalgebra::Matrix3::identity(),
+            Vector3::new(20.0, -10.0, 800.0),
+        );
+        for d in [0.5, 3.0, 12.0] {
+            let mut est = gt;
+            est.t.x += d;
+            let want = cam.fx * d / 800.0;
+            let got = projection_2d(&plane, &est, &gt, &cam);
+            assert!((got - want).abs() < 1e-9, "{got} px, want {want}");
+        }
+        // A shift in depth shrinks the projection towards the principal point instead: the
+        // error is no longer uniform, and grows with the distance from it.
+        let mut est = gt;
+        est.t.z += 80.0;
+        assert!(projection_2d(&plane, &est, &gt, &cam) > 1.0);
+    }
+
     #[test]
     fn empty_or_nan_models_are_rejected() {
         assert!(ModelPoints::new(vec![]).is_err());

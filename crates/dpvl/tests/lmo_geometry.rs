@@ -214,3 +214,86 @@ fn add_s_never_exceeds_add_and_forgives_the_eggbox_symmetry() {
     }
     assert!(eggboxes > 10);
 }
+
+/// The dataset with every object's symmetries removed from its models_info.json (the rest are
+/// links to the real files).
+fn without_symmetries(lmo: &std::path::Path, dir: &std::path::Path) -> std::path::PathBuf {
+    let out = dir.join("lmo_asymmetric");
+    std::fs::create_dir_all(&out).unwrap();
+    for entry in std::fs::read_dir(lmo).unwrap() {
+        let entry = entry.unwrap();
+        let name = entry.file_name();
+        if name == "models" || name == "models_eval" {
+            let models = out.join(&name);
+            std::fs::create_dir_all(&models).unwrap();
+            for f in std::fs::read_dir(entry.path()).unwrap() {
+                let f = f.unwrap();
+                if f.file_name() == "models_info.json" {
+                    let mut info: serde_json::Value =
+                        serde_json::from_slice(&std::fs::read(f.path()).unwrap()).unwrap();
+                    for o in info.as_object_mut().unwrap().values_mut() {
+                        let o = o.as_object_mut().unwrap();
+                        o.remove("symmetries_discrete");
+                        o.remove("symmetries_continuous");
+                    }
+                    std::fs::write(models.join("models_info.json"), info.to_string()).unwrap();
+                } else {
+                    std::os::unix::fs::symlink(f.path(), models.join(f.file_name())).unwrap();
+                }
+            }
+        } else {
+            std::os::unix::fs::symlink(entry.path(), out.join(&name)).unwrap();
+        }
+    }
+    out
+}
+
+/// The eggbox and the glue are symmetric in LM-O's models_info.json: estimates turned by one
+/// of their discrete symmetries score as correct by ADD-S, through `dpvl eval`, and as wrong
+/// once the symmetries are gone (so ADD applies).
+#[test]
+fn eval_scores_symmetry_flipped_eggbox_and_glue_correct_by_add_s_only() {
+    let Some(lmo) = lmo_dir() else { return };
+    let ds = BopDataset::open(&lmo).unwrap();
+    let dir = tmp("symmetric");
+    let csv = dir.join("flipped.csv");
+    let flipped = results_for(&ds, |id, p| {
+        Some(match ds.models_info[&id].symmetries_discrete.first() {
+            Some(sym) if id == 10 || id == 11 => p.compose(sym),
+            _ => *p,
+        })
+    });
+    let turned = flipped
+        .iter()
+        .filter(|r| r.obj_id == 10 || r.obj_id == 11)
+        .count();
+    assert!(turned > 20, "{turned} eggbox and glue instances");
+    write_results(&csv, &flipped).unwrap();
+    let score = |dataset: &std::path::Path, id: u64| {
+        let r = eval_json(&csv, dataset);
+        let o = r["objects"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .find(|o| o["obj_id"] == id)
+            .unwrap()
+            .clone();
+        (
+            o["symmetric"].as_bool().unwrap(),
+            o["add_s"].as_f64().unwrap(),
+        )
+    };
+    for id in [10, 11] {
+        assert_eq!(
+            score(&lmo, id),
+            (true, 100.0),
+            "obj {id} with its symmetries"
+        );
+    }
+    assert_eq!(score(&lmo, 1), (false, 100.0), "the ape is untouched");
+    let asymmetric = without_symmetries(&lmo, &dir);
+    for id in [10, 11] {
+        assert_eq!(score(&asymmetric, id), (false, 0.0), "obj {id} by ADD");
+    }
+    std::fs::remove_dir_all(&dir).unwrap();
+}
