@@ -68,6 +68,121 @@ fn a_short_run_checkpoints_logs_plots_and_resumes() {
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
+/// The data rows of a training log, without the speed column (the one that may differ).
+fn log_rows(run: &std::path::Path) -> Vec<String> {
+    let log = std::fs::read_to_string(run.join("log.csv")).unwrap_or_default();
+    let mut lines = log.lines();
+    let Some(header) = lines.next() else {
+        return vec![];
+    };
+    let speed = header.split(',').position(|c| c == "images_per_s").unwrap();
+    lines
+        .map(|l| {
+            let mut f: Vec<&str> = l.split(',').collect();
+            f.remove(speed);
+            f.join(",")
+        })
+        .collect()
+}
+
+/// A real crash: the process is killed (SIGKILL, by its PID) while its log already holds
+/// rows past its last checkpoint. Resumed, it must end with the weights and the log of a run
+/// that was never interrupted: the rows after the checkpoint are dropped and redone.
+#[test]
+fn a_run_killed_between_checkpoints_resumes_to_the_uninterrupted_result() {
+    let dir = tmp("kill");
+    let data = dir.join("data");
+    ok(&dpvl(&[
+        "synth",
+        "--model",
+        APE,
+        "--out",
+        data.to_str().unwrap(),
+        "--count",
+        "6",
+        "--seed",
+        "4",
+    ]));
+    let args = |run: &std::path::Path| -> Vec<String> {
+        [
+            "train",
+            "--data",
+            data.to_str().unwrap(),
+            "--object",
+            "1",
+            "--out",
+            run.to_str().unwrap(),
+            "--size",
+            "128x128",
+            "--batch",
+            "4",
+            "--checkpoint-every",
+            "3",
+            "--max-steps",
+            "7",
+            "--precision",
+            "fp32",
+            "--seed",
+            "5",
+        ]
+        .map(String::from)
+        .to_vec()
+    };
+    let straight = dir.join("straight");
+    ok(&std::process::Command::new(env!("CARGO_BIN_EXE_dpvl"))
+        .args(args(&straight))
+        .output()
+        .unwrap());
+    let killed = dir.join("killed");
+    let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_dpvl"))
+        .args(args(&killed))
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    // Steps 0-2 are logged and the checkpoint of step 3 written: kill during step 3 or 4,
+    // before the next checkpoint (step 6).
+    let start = std::time::Instant::now();
+    while log_rows(&killed).len() < 4 {
+        assert!(
+            start.elapsed().as_secs() < 600,
+            "the run never reached step 4"
+        );
+        assert!(
+            child.try_wait().unwrap().is_none(),
+            "the run ended before it was killed"
+        );
+        std::thread::sleep(std::time::Duration::from_millis(2));
+    }
+    child.kill().unwrap();
+    child.wait().unwrap();
+    let (meta, _) = dpvl_net::checkpoint::load(&killed.join("checkpoint.safetensors")).unwrap();
+    let logged = log_rows(&killed).len();
+    assert!(
+        meta.step == 3 && logged > meta.step,
+        "the kill came too late to test the case: checkpoint at step {}, {logged} rows",
+        meta.step
+    );
+    let mut resume = args(&killed);
+    resume.push("--resume".into());
+    ok(&std::process::Command::new(env!("CARGO_BIN_EXE_dpvl"))
+        .args(&resume)
+        .output()
+        .unwrap());
+    assert_eq!(log_rows(&killed), log_rows(&straight));
+    assert_eq!(log_rows(&killed).len(), 7);
+    let (_, a) = dpvl_net::checkpoint::load(&straight.join("checkpoint.safetensors")).unwrap();
+    let (_, b) = dpvl_net::checkpoint::load(&killed.join("checkpoint.safetensors")).unwrap();
+    assert_eq!(a.len(), b.len());
+    for (name, t) in &a {
+        assert!(
+            t.equal(&b[name]),
+            "{name} differs after the crash and resume"
+        );
+    }
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
 #[test]
 fn bad_train_settings_are_errors() {
     let dir = tmp("bad");
