@@ -611,4 +611,104 @@ mod tests {
             .iter()
             .all(|&v| v == 0.0));
     }
+
+    /// An image whose object (a disc) carries small Gaussian markers, bright on a black
+    /// background, exactly at its keypoints.
+    fn marked(markers: &[Point2<f64>], sigma: f64) -> LabelledImage {
+        let (w, h) = (640u32, 480u32);
+        let image = RgbImage::from_fn(w, h, |x, y| {
+            let p = Point2::new(x as f64 + 0.5, y as f64 + 0.5);
+            let v: f64 = markers
+                .iter()
+                .map(|m| 250.0 * (-(p - m).norm_squared() / (2.0 * sigma * sigma)).exp())
+                .sum();
+            let v = v.round().min(255.0) as u8;
+            image::Rgb([v, v / 2, 255 - v])
+        });
+        let mask = (0..w * h)
+            .map(|i| {
+                let p = Point2::new((i % w) as f64 + 0.5, (i / w) as f64 + 0.5);
+                (p - Point2::new(330.0, 250.0)).norm() < 70.0
+            })
+            .collect();
+        LabelledImage {
+            image,
+            mask,
+            keypoints: markers.to_vec(),
+        }
+    }
+
+    /// Where the marker near `at` lies in `img`: the centroid of its red channel over a
+    /// window of radius `r`, pixel centres at +0.5. `None` when the window leaves the image.
+    fn marker_centroid(img: &RgbImage, at: &Point2<f64>, r: f64) -> Option<Point2<f64>> {
+        let (w, h) = (img.width() as f64, img.height() as f64);
+        if at.x - r < 0.0 || at.y - r < 0.0 || at.x + r > w || at.y + r > h {
+            return None;
+        }
+        let (mut sum, mut sx, mut sy) = (0.0, 0.0, 0.0);
+        for y in (at.y - r).floor() as u32..(at.y + r).ceil().min(h) as u32 {
+            for x in (at.x - r).floor() as u32..(at.x + r).ceil().min(w) as u32 {
+                let p = Point2::new(x as f64 + 0.5, y as f64 + 0.5);
+                if (p - at).norm() <= r {
+                    let v = img.get_pixel(x, y).0[0] as f64;
+                    sum += v;
+                    sx += v * p.x;
+                    sy += v * p.y;
+                }
+            }
+        }
+        (sum > 0.0).then(|| Point2::new(sx / sum, sy / sum))
+    }
+
+    /// The image and the keypoints go through the same map: under rotation, zoom and crop,
+    /// each marker painted at a keypoint is found in the output within 0.1 px of the warped
+    /// keypoint (measured on the pixels, not through the targets). The worst is 0.02 px; a
+    /// half-pixel slip in the image's sampling moves it to 0.8 px.
+    #[test]
+    fn markers_at_the_keypoints_land_on_the_warped_keypoints() {
+        let markers = [
+            Point2::new(330.0, 250.0),
+            Point2::new(292.3, 221.7),
+            Point2::new(371.8, 268.2),
+            Point2::new(318.6, 301.1),
+        ];
+        let input = marked(&markers, 3.0);
+        // Geometry only: no blur or colour jitter, which move no pixel.
+        let cfg = AugmentConfig {
+            blur_probability: 0.0,
+            brightness: 0.0,
+            contrast: 0.0,
+            saturation: 0.0,
+            hue: 0.0,
+            ..Default::default()
+        };
+        let rule = CropRule {
+            input: 96,
+            ..Default::default()
+        };
+        let mut checked = 0;
+        for seed in 0..40 {
+            let mut rng = ChaCha8Rng::seed_from_u64(seed);
+            let outputs = [
+                augment(&mut rng, &input, 256, 192, &cfg),
+                augment_zoom(&mut rng, &input, &rule, Some(&cfg), 0.0),
+                augment_zoom(&mut rng, &input, &rule, None, 0.0),
+            ];
+            for out in &outputs {
+                // The markers' size in the output: sigma times the zoom, which the distance
+                // between two warped keypoints gives.
+                let zoom =
+                    (out.keypoints[1] - out.keypoints[2]).norm() / (markers[1] - markers[2]).norm();
+                let r = 4.0 * 3.0 * zoom.max(0.25);
+                for k in &out.keypoints {
+                    if let Some(c) = marker_centroid(&out.image, k, r) {
+                        let d = (c - k).norm();
+                        assert!(d < 0.1, "seed {seed}: marker {d} px from its keypoint");
+                        checked += 1;
+                    }
+                }
+            }
+        }
+        assert!(checked > 250, "only {checked} markers inside the windows");
+    }
 }
