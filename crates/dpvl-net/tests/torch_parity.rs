@@ -156,13 +156,13 @@ fn outputs_loss_gradients_and_statistics_match_pytorch() {
         "statistic",
     ] {
         assert!(
-            get(k) < 1e-4,
+            get(k) < 1e-5,
             "{k} differs from PyTorch's by {}: {r}",
             get(k)
         );
     }
     assert!(
-        get("gradient") < 1e-3,
+        get("gradient") < 1e-4,
         "gradients differ from PyTorch's: {r}"
     );
     assert_eq!(get("gradients") as usize, model.parameters().len());
