@@ -244,24 +244,29 @@ pub enum Command {
         #[arg(long, default_value_t = 50)]
         val_count: usize,
     },
-    /// The embedded default, end to end on the bundled LINEMOD ape: synthesise, train within
-    /// the time budget, evaluate on held-out synthetic images, write a report.
+    /// The embedded default, end to end on the bundled LINEMOD ape: the shipped model on
+    /// freshly synthesised held-out images (the paper's table, overlays), then a short training
+    /// run from scratch (curves), and a report of both.
     Demo {
         /// The report folder (cleared when a previous demo made it).
         #[arg(long, default_value = "dpvl-demo")]
         out: PathBuf,
-        /// The whole demo's budget, synthesis and evaluation included.
-        #[arg(long, default_value_t = 15.0)]
-        minutes: f64,
-        #[arg(long, default_value_t = 1000)]
+        /// The trained model to show.
+        #[arg(long, default_value = crate::demo::SHIPPED_APE)]
+        model: PathBuf,
+        /// The short training run's budget.
+        #[arg(long, default_value_t = 3.0)]
+        train_minutes: f64,
+        #[arg(long, default_value_t = 300)]
         train_images: usize,
-        #[arg(long, default_value_t = 50)]
+        #[arg(long, default_value_t = 100)]
         test_images: usize,
         #[arg(long, default_value_t = 0)]
         seed: u64,
         /// Stop training after this many steps.
         #[arg(long)]
         max_steps: Option<usize>,
+        /// The PnP mode of the headline numbers (the report gives both).
         #[arg(long, value_enum, default_value_t = crate::predict::PnpMode::Plain)]
         pnp: crate::predict::PnpMode,
         /// cpu or cuda.
@@ -616,7 +621,8 @@ pub fn run(cli: Cli) -> Result<()> {
         },
         Command::Demo {
             out,
-            minutes,
+            model,
+            train_minutes,
             train_images,
             test_images,
             seed,
@@ -629,7 +635,8 @@ pub fn run(cli: Cli) -> Result<()> {
             let precision = crate::train_cmd::resolve_precision(precision, device);
             let o = crate::demo::run(&crate::demo::DemoArgs {
                 out,
-                minutes,
+                model: model.clone(),
+                train_minutes,
                 train_images,
                 test_images,
                 seed,
@@ -640,13 +647,18 @@ pub fn run(cli: Cli) -> Result<()> {
             })?;
             print!("{}", eval::format_table(&o.eval.report));
             println!(
-                "dpvl demo: ape, {} steps in {:.1} min of training ({:.1} min in all); held-out synthetic ADD(-S) {:.1}%, 2D projection {:.1}% on {} images; report {}",
-                o.steps,
-                o.train_minutes,
-                o.total_minutes,
+                "dpvl demo: ape, the model {}: held-out synthetic ADD(-S) {:.1}%, 2D projection {:.1}% on {} images ({:?} PnP; {:?}: {:.1}%, {:.1}%); a run from scratch trained {} steps in {:.1} min ({:.1} min in all); report {}",
+                model.canonicalize().unwrap_or(model.clone()).display(),
                 o.eval.report.mean_add_s,
                 o.eval.report.mean_projection_2d,
                 o.eval.images,
+                o.eval.pnp,
+                o.eval_other.pnp,
+                o.eval_other.report.mean_add_s,
+                o.eval_other.report.mean_projection_2d,
+                o.steps,
+                o.train_minutes,
+                o.total_minutes,
                 o.report.display()
             );
             Ok(())

@@ -1,13 +1,14 @@
-//! `dpvl demo`: the whole method on the embedded LINEMOD ape, with nothing but the repo. It
-//! synthesises a training set and a held-out set (other seeds, so other poses, occluders and
-//! backgrounds), trains within a time budget, evaluates on the held-out images as the paper
-//! does, and writes a one-page report (table, loss curves, overlays).
+//! `dpvl demo`: the product on the embedded LINEMOD ape, with nothing but the repo. It first
+//! runs the shipped model (`models/ape.safetensors`) on freshly synthesised held-out images
+//! (procedural backgrounds, a seed no training saw) and scores it as the paper's tables do
+//! (Sec. 4.2), in both PnP modes; then it trains a short run from scratch with the same recipe
+//! to show training and its curves; and it writes a one-page report of both.
 
 use crate::assets::{ape_info, ape_mesh, APE_ID};
 use crate::eval_cmd::{evaluate_checkpoints, CheckpointEval, EvalArgs};
 use crate::predict::{PnpMode, PredictOptions};
 use anyhow::{bail, Context, Result};
-use dpvl_data::bop::read_rgb;
+use dpvl_geometry::crop::CropRule;
 use dpvl_geometry::object_keypoints;
 use dpvl_net::samples::{BatchSize, TrainingSet};
 use dpvl_net::train::{train, ObjectSpec, RunOptions, TrainConfig};
@@ -16,27 +17,36 @@ use dpvl_render::compose::{SceneObject, SynthConfig};
 use dpvl_render::dataset::{write_synthetic_dataset, SynthJob};
 use indicatif::{ProgressBar, ProgressStyle};
 use std::path::{Path, PathBuf};
-use std::time::{Duration, Instant};
+use std::time::Instant;
 
 /// Marks a folder as the demo's own, so that a rerun may clear it.
 const MARKER: &str = ".dpvl-demo";
 
+/// The shipped ape model of this clone (models/README.md is its model card).
+pub const SHIPPED_APE: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../../models/ape.safetensors");
+
 pub struct DemoArgs {
     pub out: PathBuf,
-    /// The whole demo's budget, synthesis and evaluation included.
-    pub minutes: f64,
+    /// The trained model to show (the shipped ape by default).
+    pub model: PathBuf,
+    /// The short training run's budget.
+    pub train_minutes: f64,
     pub train_images: usize,
     pub test_images: usize,
     pub seed: u64,
     pub device: tch::Device,
     pub precision: dpvl_net::precision::Precision,
+    /// The PnP mode of the headline numbers (the report gives both).
     pub pnp: PnpMode,
     /// Stop training after this many steps (for quick checks).
     pub max_steps: Option<usize>,
 }
 
 pub struct DemoOutcome {
+    /// The shipped model on the held-out images, with `pnp`.
     pub eval: CheckpointEval,
+    /// The same with the other PnP mode.
+    pub eval_other: CheckpointEval,
     pub steps: usize,
     pub train_minutes: f64,
     pub total_minutes: f64,
@@ -48,7 +58,15 @@ pub fn run(a: &DemoArgs) -> Result<DemoOutcome> {
     if a.train_images == 0 || a.test_images == 0 {
         bail!("--train-images and --test-images must be at least 1");
     }
-    let budget = crate::train_cmd::minutes_budget(a.minutes)?;
+    let budget = crate::train_cmd::minutes_budget(a.train_minutes)?;
+    if !a.model.is_file() {
+        bail!(
+            "the model {} is missing: a clone of the repository carries it in models/; pass another with --model",
+            a.model.display()
+        );
+    }
+    // For the report: the path without the build's `crates/dpvl/../..`.
+    let model_name = a.model.canonicalize().unwrap_or_else(|_| a.model.clone());
     prepare_folder(&a.out)?;
     let (train_dir, test_dir, run_dir) = (
         a.out.join("data/train"),
@@ -73,16 +91,42 @@ pub fn run(a: &DemoArgs) -> Result<DemoOutcome> {
         pb.finish_and_clear();
         Ok(())
     };
-    synth(&train_dir, a.train_images, a.seed, "train")?;
-    // Another seed: other poses, primitives, lights and procedural backgrounds.
-    synth(&test_dir, a.test_images, a.seed + 1_000_003, "test ")?;
+    // A seed far from any the shipped model or the short run trained on: other poses,
+    // occluders, lights and backgrounds.
+    synth(&test_dir, a.test_images, a.seed + 1_000_003, "held-out")?;
+
+    // Part 1: the shipped model.
+    let modes = match a.pnp {
+        PnpMode::Plain => [PnpMode::Plain, PnpMode::Uncertainty],
+        PnpMode::Uncertainty => [PnpMode::Uncertainty, PnpMode::Plain],
+    };
+    let evaluate = |pnp: PnpMode, out: &str, overlays: usize| {
+        evaluate_checkpoints(&EvalArgs {
+            checkpoints: std::slice::from_ref(&a.model),
+            dataset: &test_dir,
+            objects: None,
+            out: &a.out.join(out),
+            device: a.device,
+            precision: a.precision,
+            options: PredictOptions {
+                pnp,
+                ..Default::default()
+            },
+            overlays,
+            max_images: None,
+            progress: true,
+        })
+    };
+    let eval = evaluate(modes[0], "eval", 6)?;
+    let eval_other = evaluate(modes[1], "eval_other", 0)?;
+    let shipped_minutes = start.elapsed().as_secs_f64() / 60.0;
     eprintln!(
-        "synthesised {} training and {} held-out images in {:.0} s",
-        a.train_images,
-        a.test_images,
-        start.elapsed().as_secs_f64()
+        "the shipped model on {} held-out images: ADD(-S) {:.1}%, 2D projection {:.1}% ({:?} PnP), in {shipped_minutes:.1} min",
+        eval.images, eval.report.mean_add_s, eval.report.mean_projection_2d, eval.pnp
     );
 
+    // Part 2: a short run from scratch, with the shipped model's recipe.
+    synth(&train_dir, a.train_images, a.seed, "train")?;
     let mesh = ape_mesh();
     let kps = object_keypoints(&mesh.vertices_f64()).map_err(anyhow::Error::msg)?;
     let info = ape_info();
@@ -94,24 +138,16 @@ pub fn run(a: &DemoArgs) -> Result<DemoOutcome> {
     };
     let set = TrainingSet::open(std::slice::from_ref(&train_dir), APE_ID, kps)?;
     let cfg = TrainConfig {
-        size: BatchSize::Fixed(128, 128),
-        batch: 8,
+        size: BatchSize::Zoom(CropRule {
+            input: 96,
+            ..Default::default()
+        }),
+        batch: 16,
+        background_crops: 0.1,
         seed: a.seed,
         ..Default::default()
     };
-    // Leave time for the evaluation: one forward pass per held-out image, measured now.
-    let per_image = time_one_forward(&test_dir, a.device, a.precision)?;
-    let reserve = Duration::from_secs_f64(per_image * 1.3 * a.test_images as f64 + 5.0);
-    let deadline = (start + budget)
-        .checked_sub(reserve)
-        .filter(|d| *d > Instant::now() + Duration::from_secs(5))
-        .with_context(|| {
-            format!(
-                "--minutes {} leaves no time to train after synthesis and a {:.0} s evaluation",
-                a.minutes,
-                reserve.as_secs_f64()
-            )
-        })?;
+    let deadline = Instant::now() + budget;
     let train_start = Instant::now();
     let pb = bar(0, "train");
     let mut steps = 0;
@@ -151,39 +187,46 @@ pub fn run(a: &DemoArgs) -> Result<DemoOutcome> {
     )
     .ok();
 
-    let eval = evaluate_checkpoints(&EvalArgs {
-        checkpoints: &[dpvl_net::train::checkpoint_path(&run_dir)],
-        dataset: &test_dir,
-        objects: None,
-        out: &a.out.join("eval"),
-        device: a.device,
-        precision: a.precision,
-        options: PredictOptions {
-            pnp: a.pnp,
-            ..Default::default()
-        },
-        overlays: 6,
-        max_images: None,
-        progress: true,
-    })?;
     let total_minutes = start.elapsed().as_secs_f64() / 60.0;
     let report = a.out.join("report.md");
-    write_report(
-        &report,
-        a,
-        &eval,
+    let run = ShortRun {
         steps,
-        train_minutes,
-        total_minutes,
-        curves.is_some(),
-    )?;
+        minutes: train_minutes,
+        last: last_losses(&dpvl_net::train::log_path(&run_dir)),
+        curves: curves.is_some(),
+    };
+    let times = [shipped_minutes, total_minutes];
+    write_report(&report, a, &model_name, [&eval, &eval_other], &run, times)?;
     Ok(DemoOutcome {
         eval,
+        eval_other,
         steps,
         train_minutes,
         total_minutes,
         report,
     })
+}
+
+/// What the short training run did.
+struct ShortRun {
+    steps: usize,
+    minutes: f64,
+    /// The last logged (segmentation, vector) losses.
+    last: Option<(f64, f64)>,
+    curves: bool,
+}
+
+/// The last row's segmentation and vector losses of a training log.
+fn last_losses(log: &Path) -> Option<(f64, f64)> {
+    let text = std::fs::read_to_string(log).ok()?;
+    let mut lines = text.lines();
+    let header: Vec<&str> = lines.next()?.split(',').collect();
+    let row: Vec<&str> = lines.last()?.split(',').collect();
+    let col = |name: &str| -> Option<f64> {
+        let i = header.iter().position(|h| *h == name)?;
+        row.get(i)?.parse().ok()
+    };
+    Some((col("seg")?, col("vector")?))
 }
 
 /// A progress bar for a stage of a long job (the demo, the experiments): position, message,
@@ -212,7 +255,7 @@ fn prepare_folder(out: &Path) -> Result<()> {
                 out.display()
             );
         }
-        for sub in ["data", "run", "eval"] {
+        for sub in ["data", "run", "eval", "eval_other"] {
             let p = out.join(sub);
             if p.exists() {
                 std::fs::remove_dir_all(&p)
@@ -229,60 +272,45 @@ fn prepare_folder(out: &Path) -> Result<()> {
     Ok(())
 }
 
-/// Seconds for one pass of a fresh network over the first held-out image.
-fn time_one_forward(
-    test_dir: &Path,
-    device: tch::Device,
-    precision: dpvl_net::precision::Precision,
-) -> Result<f64> {
-    let ds = dpvl_data::BopDataset::open(test_dir)?;
-    let scene = ds.scenes.first().context("the held-out set has no scene")?;
-    let im = scene
-        .images
-        .keys()
-        .next()
-        .context("the held-out set has no image")?;
-    let img = read_rgb(&scene.rgb_path(*im)?)?;
-    let mut model = dpvl_net::train::Model::new(device, 0);
-    model.set_precision(precision, true);
-    let (w, h) = img.dimensions();
-    let x = tch::Tensor::zeros([1, 3, h as i64, w as i64], (tch::Kind::Float, device));
-    let t = Instant::now();
-    tch::no_grad(|| model.net.forward_t(&x, false))?;
-    Ok(t.elapsed().as_secs_f64())
-}
-
+/// `minutes`: the shipped model's part (synthesis and both evaluations), and the whole demo.
 fn write_report(
     path: &Path,
     a: &DemoArgs,
-    e: &CheckpointEval,
-    steps: usize,
-    train_minutes: f64,
-    total_minutes: f64,
-    curves: bool,
+    model: &Path,
+    evals: [&CheckpointEval; 2],
+    run: &ShortRun,
+    minutes: [f64; 2],
 ) -> Result<()> {
+    let e = evals[0];
     let mut s = String::new();
     s += "# dpvl demo report\n\n";
     s += &format!(
-        "The LINEMOD ape (embedded), {} synthetic training images (cut and paste on procedural \
-         backgrounds with random occluders), {} held-out images rendered with another seed. \
-         PVNet ResNet18-8s with DPVL (lambda 1e-3), trained from random initialisation on 128x128 \
-         crops, batch 8, for {steps} steps ({train_minutes:.1} min) on {:?}. The whole demo took \
-         {total_minutes:.1} min.\n\n",
-        a.train_images, a.test_images, a.device
+        "The LINEMOD ape (embedded). The whole demo took {:.1} min on {:?}: {:.1} min for the \
+         shipped model's part, {:.1} min of training.\n\n",
+        minutes[1], a.device, minutes[0], run.minutes
     );
-    s += "## Held-out accuracy\n\n";
-    s += "| object | instances | estimated | ADD(-S) 10% | 2D proj 5 px | 5 cm 5 deg |\n";
-    s += "| --- | --- | --- | --- | --- | --- |\n";
-    for o in &e.report.objects {
-        s += &format!(
-            "| {} | {} | {} | {:.1}% | {:.1}% | {:.1}% |\n",
-            o.name, o.instances, o.estimated, o.add_s, o.projection_2d, o.cm_degree
-        );
+    s += "## The shipped model on held-out images\n\n";
+    s += &format!(
+        "`{}` (models/README.md is its model card) on {} freshly synthesised images: cut and \
+         paste on procedural backgrounds with random occluders, at a seed no training saw. \
+         ADD(-S) counts a pose within 10% of the diameter, 2D projection within 5 px.\n\n",
+        model.display(),
+        a.test_images
+    );
+    s += "| object | PnP | instances | estimated | ADD(-S) 10% | 2D proj 5 px | 5 cm 5 deg |\n";
+    s += "| --- | --- | --- | --- | --- | --- | --- |\n";
+    for ev in evals {
+        for o in &ev.report.objects {
+            s += &format!(
+                "| {} | {:?} | {} | {} | {:.1}% | {:.1}% | {:.1}% |\n",
+                o.name, ev.pnp, o.instances, o.estimated, o.add_s, o.projection_2d, o.cm_degree
+            );
+        }
     }
     s += &format!(
-        "\n{} images, {} poses, {} not found. Mean time per image: network {:.0} ms, voting \
-         {:.1} ms, PnP ({:?}) {:.2} ms. Results in BOP format: `eval/results.csv`.\n\n",
+        "\n{} images, {} poses, {} not found. Mean time per image: network {:.0} ms (locating \
+         included), voting {:.1} ms, PnP ({:?}) {:.2} ms. Results in BOP format: \
+         `eval/results.csv`.\n\n",
         e.images,
         e.estimates,
         e.not_found,
@@ -291,12 +319,7 @@ fn write_report(
         e.pnp,
         e.mean_pnp_ms
     );
-    s += "A short CPU run is far from converged; these numbers are what this run reached, not \
-          what the method reaches. See docs/RESULTS.md for a longer training.\n\n";
-    if curves {
-        s += "## Training curves\n\n![curves](run/curves.png)\n\n";
-    }
-    s += "## Overlays\n\nPredicted 3D box in blue, ground truth in green, predicted mask tinted, \
+    s += "Overlays: predicted 3D box in blue, ground truth in green, predicted mask tinted, \
           voted keypoints in yellow.\n\n";
     let overlays = a.out.join("eval/overlays");
     let mut files: Vec<String> = std::fs::read_dir(&overlays)
@@ -309,6 +332,22 @@ fn write_report(
     files.sort();
     for f in files {
         s += &format!("![{f}](eval/overlays/{f})\n");
+    }
+    s += "\n## A short training run from scratch\n\n";
+    s += &format!(
+        "{} synthetic training images (procedural backgrounds, seed {}), the shipped model's \
+         recipe (zoom-in crops 96x96, batch 16, DPVL lambda 1e-3) from random weights: {} steps \
+         in {:.1} min",
+        a.train_images, a.seed, run.steps, run.minutes
+    );
+    if let Some((seg, vec)) = run.last {
+        s += &format!(", last losses: segmentation {seg:.3}, vectors {vec:.3}");
+    }
+    s += ". This shows training working; it is not a usable model. The vector loss starts on a \
+          plateau near 0.17 (vectors pointing at the middle) and the shipped model needed hours \
+          of CPU to leave it (models/README.md).\n\n";
+    if run.curves {
+        s += "![curves](run/curves.png)\n";
     }
     std::fs::write(path, s).with_context(|| format!("cannot write {}", path.display()))
 }

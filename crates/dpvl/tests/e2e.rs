@@ -277,7 +277,7 @@ fn the_demo_runs_end_to_end_and_writes_its_report() {
         s(&out),
         // A step budget bounds the run; the minutes are only a generous guard, so that a
         // loaded 2-core machine cannot fail the test.
-        "--minutes",
+        "--train-minutes",
         "60",
         "--train-images",
         "6",
@@ -288,7 +288,9 @@ fn the_demo_runs_end_to_end_and_writes_its_report() {
     ]));
     assert!(stdout.contains("held-out synthetic ADD(-S)"), "{stdout}");
     let report = std::fs::read_to_string(out.join("report.md")).unwrap();
-    assert!(report.contains("| ape | 2 |"), "{report}");
+    assert!(report.contains("| ape | Plain | 2 |"), "{report}");
+    assert!(report.contains("| ape | Uncertainty | 2 |"), "{report}");
+    assert!(stdout.contains("models/ape.safetensors"), "{stdout}");
     assert!(report.contains("run/curves.png") && out.join("run/curves.png").is_file());
     assert!(out.join("eval/results.csv").is_file());
     // A rerun clears its own folder; a foreign folder is refused.
@@ -296,7 +298,7 @@ fn the_demo_runs_end_to_end_and_writes_its_report() {
         "demo",
         "--out",
         s(&out),
-        "--minutes",
+        "--train-minutes",
         "60",
         "--train-images",
         "2",
@@ -308,10 +310,16 @@ fn the_demo_runs_end_to_end_and_writes_its_report() {
     let foreign = tmp("foreign");
     std::fs::write(foreign.join("keep.txt"), "mine").unwrap();
     fails_cleanly(
-        &dpvl(&["demo", "--out", s(&foreign), "--minutes", "3"]),
+        &dpvl(&["demo", "--out", s(&foreign), "--train-minutes", "3"]),
         "was not made by `dpvl demo`",
     );
     assert!(foreign.join("keep.txt").is_file());
+    // A model that is not there is named, before any work.
+    let gone = out.join("no-such-model.safetensors");
+    fails_cleanly(
+        &dpvl(&["demo", "--out", s(&out), "--model", s(&gone)]),
+        "no-such-model.safetensors is missing",
+    );
 }
 
 /// The ablation on a tiny budget: every run trains and is scored, the fairness check passes
