@@ -1,14 +1,16 @@
 //! dpvl: 6DoF object pose estimation from one RGB image with the differentiable proxy voting
 //! loss (Yu et al., "6DoF Object Pose Estimation via Differentiable Proxy Voting Loss").
 //!
-//! This crate is the top of the pipeline: evaluation in the paper's terms, benchmarks, the
-//! embedded default object, and the `dpvl` command line. The maths lives in `dpvl-geometry`
-//! and the file formats in `dpvl-data`; nothing here is needed by them.
+//! This crate is the top of the pipeline: the [`Estimator`] to embed in a program, evaluation
+//! in the paper's terms, benchmarks, the embedded default object, and the `dpvl` command line.
+//! The maths lives in `dpvl-geometry` and the file formats in `dpvl-data`; nothing here is
+//! needed by them.
 
 pub mod assets;
 pub mod bench;
 pub mod cli;
 pub mod demo;
+pub mod estimator;
 pub mod eval;
 pub mod eval_cmd;
 pub mod experiment;
@@ -18,3 +20,9 @@ pub mod predict;
 pub mod predict_cmd;
 pub mod synth;
 pub mod train_cmd;
+
+pub use dpvl_geometry::{Camera, Pose};
+pub use estimator::{Estimate, Estimator, EstimatorOptions};
+pub use image;
+pub use predict::PnpMode;
+pub use tch::Device;
