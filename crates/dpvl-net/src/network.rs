@@ -156,7 +156,7 @@ pub struct PvNet {
     /// What the convolutions compute in; the outputs are fp32 either way.
     pub precision: Precision,
     /// Whether images enter in channels-last (NHWC) memory layout, which oneDNN runs faster on
-    /// the CPU; the weights are converted by [`crate::train::Model::set_layout`].
+    /// the CPU; the weights are converted by [`crate::train::Model::set_precision`].
     pub channels_last: bool,
 }
 

@@ -23,7 +23,7 @@ fn run(args: Vec<String>) -> Result<()> {
     let mut args = args.into_iter();
     let model = args
         .next()
-        .unwrap_or_else(|| dpvl::demo::SHIPPED_APE.to_string());
+        .unwrap_or_else(|| dpvl::assets::SHIPPED_APE.to_string());
     let est = Estimator::load(&model, Device::Cpu)?;
     let (image, camera, truth) = match args.next() {
         Some(path) => {

@@ -23,6 +23,9 @@ pub fn ape_info() -> ModelInfo {
         .expect("the embedded models_info.json has the ape")
 }
 
+/// The shipped ape model of this clone (models/README.md is its model card).
+pub const SHIPPED_APE: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../../models/ape.safetensors");
+
 #[cfg(test)]
 mod tests {
     use super::*;

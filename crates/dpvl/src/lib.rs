@@ -8,18 +8,14 @@
 
 pub mod assets;
 pub mod bench;
-pub mod cli;
-pub mod demo;
+pub mod commands;
 pub mod estimator;
 pub mod eval;
-pub mod eval_cmd;
-pub mod experiment;
+pub mod evaluate;
 pub mod overlay;
 pub mod plot;
 pub mod predict;
-pub mod predict_cmd;
 pub mod synth;
-pub mod train_cmd;
 
 pub use dpvl_geometry::{Camera, Pose};
 pub use estimator::{Estimate, Estimator, EstimatorOptions};

@@ -17,8 +17,8 @@ fn main() {
             default_hook(info);
         }
     }));
-    let cli = dpvl::cli::Cli::parse();
-    if let Err(e) = dpvl::cli::run(cli) {
+    let cli = dpvl::commands::Cli::parse();
+    if let Err(e) = dpvl::commands::run(cli) {
         eprintln!("error: {e:#}");
         std::process::exit(1);
     }

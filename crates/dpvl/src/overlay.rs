@@ -1,9 +1,12 @@
 //! The paper's figures: the predicted 3D box in blue and the ground-truth one in green over
 //! the image, with the predicted mask tinted and the voted keypoints marked.
 
+use crate::predict::{Prediction, Predictor};
+use anyhow::{Context, Result};
 use dpvl_geometry::{Camera, Pose};
 use image::{Rgb, RgbImage};
 use nalgebra::{Point2, Vector3};
+use std::path::Path;
 
 pub const PREDICTED: [u8; 3] = [40, 90, 255];
 pub const GROUND_TRUTH: [u8; 3] = [40, 220, 60];
@@ -100,6 +103,38 @@ fn disc(img: &mut RgbImage, x: f64, y: f64, r: f64, c: [u8; 3]) {
             }
         }
     }
+}
+
+/// Writes the paper-style overlay of one prediction.
+pub fn write_overlay(
+    predictor: &Predictor,
+    image: &image::RgbImage,
+    camera: &Camera,
+    p: &Prediction,
+    gt: Option<&Pose>,
+    path: &Path,
+) -> Result<()> {
+    let est = p.estimate.as_ref().ok();
+    let kps: Vec<Point2<f64>> = est
+        .map(|e| e.keypoints.iter().map(|k| k.location).collect())
+        .unwrap_or_default();
+    let corners = predictor.box_corners();
+    let out = draw(
+        image,
+        camera,
+        &Overlay {
+            mask: Some(&p.mask),
+            predicted: est.map(|e| &e.pose),
+            ground_truth: gt,
+            keypoints: &kps,
+            corners: &corners,
+        },
+    );
+    if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+    }
+    out.save(path)
+        .with_context(|| format!("cannot write {}", path.display()))
 }
 
 #[cfg(test)]

@@ -1,7 +1,6 @@
 //! `dpvl synth` and `dpvl render-gt`: the command-line side of the synthetic data engine
 //! (`dpvl-render`), with progress bars and one-line summaries.
 
-use crate::cli::SynthMode;
 use anyhow::{bail, Context, Result};
 use dpvl_data::{BopDataset, Mesh};
 use dpvl_render::background::Backgrounds;
@@ -11,6 +10,13 @@ use dpvl_render::poses::PoseSampling;
 use indicatif::{ProgressBar, ProgressStyle};
 use std::path::Path;
 use std::time::Instant;
+
+/// Alone on a background, or cut and pasted with occluders.
+#[derive(Clone, Copy, Debug, clap::ValueEnum)]
+pub enum SynthMode {
+    Render,
+    Paste,
+}
 
 pub struct SynthOptions {
     pub count: usize,

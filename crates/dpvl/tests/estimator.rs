@@ -35,10 +35,10 @@ fn the_estimator_gives_what_the_predictor_gives() {
             precision: PrecisionChoice::Fixed(Precision::Fp32),
             ..Default::default()
         };
-        let est = Estimator::with_options(dpvl::demo::SHIPPED_APE, Device::Cpu, options).unwrap();
+        let est = Estimator::with_options(dpvl::assets::SHIPPED_APE, Device::Cpu, options).unwrap();
         assert_eq!((est.object_id(), est.precision), (1, Precision::Fp32));
         let predictor = Predictor::load(
-            std::path::Path::new(dpvl::demo::SHIPPED_APE),
+            std::path::Path::new(dpvl::assets::SHIPPED_APE),
             Device::Cpu,
             Precision::Fp32,
         )
@@ -64,7 +64,7 @@ fn the_estimator_gives_what_the_predictor_gives() {
 
 #[test]
 fn bad_input_is_an_error_and_a_missing_object_a_reason() {
-    let est = Estimator::load(dpvl::demo::SHIPPED_APE, Device::Cpu).unwrap();
+    let est = Estimator::load(dpvl::assets::SHIPPED_APE, Device::Cpu).unwrap();
     let camera = est.training_camera().unwrap();
     let small = dpvl::image::RgbImage::new(320, 240);
     let e = est.estimate(&small, &camera).unwrap_err().to_string();

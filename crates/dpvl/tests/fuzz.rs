@@ -239,8 +239,8 @@ fn the_pnp_json_reader_never_panics_or_hangs() {
         INPUTS_PER_TARGET,
         |b| {
             let text = String::from_utf8_lossy(b);
-            let _ = dpvl::cli::pnp_json(&text, true);
-            let _ = dpvl::cli::pnp_json(&text, false);
+            let _ = dpvl::commands::pnp::pnp_json(&text, true);
+            let _ = dpvl::commands::pnp::pnp_json(&text, false);
         },
     );
 }

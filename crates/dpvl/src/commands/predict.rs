@@ -1,12 +1,12 @@
 //! `dpvl predict`: one image (pose JSON on stdout and an overlay PNG), or a folder of images
 //! (one JSON per image, a summary, a progress bar).
 
-use crate::overlay::{self, Overlay};
-use crate::predict::{read_camera, read_pose, PredictOptions, Prediction, Predictor};
+use super::common::{bar, PredictFlags};
+use crate::overlay::write_overlay;
+use crate::predict::{read_camera, read_pose, Prediction, Predictor};
 use anyhow::{bail, Context, Result};
 use dpvl_data::bop::read_rgb;
 use dpvl_geometry::{Camera, Pose};
-use indicatif::{ProgressBar, ProgressStyle};
 use nalgebra::Point2;
 use serde::Serialize;
 use std::path::{Path, PathBuf};
@@ -110,38 +110,6 @@ pub fn to_json(
     }
 }
 
-/// Writes the paper-style overlay of one prediction.
-pub fn write_overlay(
-    predictor: &Predictor,
-    image: &image::RgbImage,
-    camera: &Camera,
-    p: &Prediction,
-    gt: Option<&Pose>,
-    path: &Path,
-) -> Result<()> {
-    let est = p.estimate.as_ref().ok();
-    let kps: Vec<Point2<f64>> = est
-        .map(|e| e.keypoints.iter().map(|k| k.location).collect())
-        .unwrap_or_default();
-    let corners = predictor.box_corners();
-    let out = overlay::draw(
-        image,
-        camera,
-        &Overlay {
-            mask: Some(&p.mask),
-            predicted: est.map(|e| &e.pose),
-            ground_truth: gt,
-            keypoints: &kps,
-            corners: &corners,
-        },
-    );
-    if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
-        std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
-    }
-    out.save(path)
-        .with_context(|| format!("cannot write {}", path.display()))
-}
-
 /// The camera of an image: `--camera`, or the training camera when the sizes agree.
 fn camera_for(predictor: &Predictor, camera: Option<&Path>, size: (u32, u32)) -> Result<Camera> {
     match camera {
@@ -162,28 +130,40 @@ fn camera_for(predictor: &Predictor, camera: Option<&Path>, size: (u32, u32)) ->
     }
 }
 
-pub struct PredictArgs {
+/// `dpvl predict`'s arguments.
+#[derive(clap::Args)]
+pub struct Args {
+    /// A checkpoint written by `dpvl train`.
+    #[arg(long)]
     pub checkpoint: PathBuf,
+    #[arg(long, conflicts_with = "images")]
     pub image: Option<PathBuf>,
+    #[arg(long)]
     pub images: Option<PathBuf>,
+    /// The camera: `{"cam_K": [9]}` or `{"fx","fy","cx","cy"}` (+ "width", "height").
+    /// Default: the checkpoint's training camera.
+    #[arg(long)]
     pub camera: Option<PathBuf>,
+    /// The true pose `{"cam_R_m2c": [9], "cam_t_m2c": [3]}`: drawn in green, errors reported.
+    #[arg(long)]
     pub gt: Option<PathBuf>,
+    /// The overlay PNG (--image; default I_dpvl.png next to it) or the output folder
+    /// (--images; default DIR/dpvl_predictions).
+    #[arg(long)]
     pub out: Option<PathBuf>,
-    pub device: String,
-    pub precision: dpvl_net::precision::PrecisionChoice,
-    pub options: PredictOptions,
+    #[command(flatten)]
+    pub flags: PredictFlags,
 }
 
-pub fn run(a: PredictArgs) -> Result<()> {
-    let device = crate::train_cmd::parse_device(&a.device)?;
-    let precision = crate::train_cmd::resolve_precision(a.precision, device);
+pub fn run(a: Args) -> Result<()> {
+    let (device, precision) = a.flags.run.resolve()?;
     match (&a.image, &a.images) {
         (Some(image), None) => {
             let predictor = Predictor::load(&a.checkpoint, device, precision)?;
             let gt = a.gt.as_deref().map(read_pose).transpose()?;
             let img = read_rgb(image)?;
             let camera = camera_for(&predictor, a.camera.as_deref(), img.dimensions())?;
-            let p = predictor.predict(&img, &camera, &a.options)?;
+            let p = predictor.predict(&img, &camera, &a.flags.options())?;
             let overlay_path = a.out.clone().unwrap_or_else(|| {
                 let stem = image.file_stem().unwrap_or_default().to_string_lossy();
                 image.with_file_name(format!("{stem}_dpvl.png"))
@@ -260,7 +240,7 @@ struct FolderSummary {
 }
 
 fn predict_folder(
-    a: &PredictArgs,
+    a: &Args,
     dir: &Path,
     device: tch::Device,
     precision: dpvl_net::precision::Precision,
@@ -284,13 +264,7 @@ fn predict_folder(
         .unwrap_or_else(|| dir.join("dpvl_predictions"));
     std::fs::create_dir_all(&out).with_context(|| format!("cannot create {}", out.display()))?;
     let predictor = Predictor::load(&a.checkpoint, device, precision)?;
-    let pb = ProgressBar::new(files.len() as u64);
-    pb.set_style(
-        ProgressStyle::with_template(
-            "predict {bar:30} {pos}/{len} {msg} [{elapsed_precise} < {eta_precise}]",
-        )
-        .expect("valid template"),
-    );
+    let pb = bar(files.len(), "predict");
     let mut summary = FolderSummary {
         images: files.len(),
         found: 0,
@@ -313,7 +287,7 @@ fn predict_folder(
         let one = || -> Result<PredictionJson> {
             let img = read_rgb(f)?;
             let camera = camera_for(&predictor, a.camera.as_deref(), img.dimensions())?;
-            let p = predictor.predict(&img, &camera, &a.options)?;
+            let p = predictor.predict(&img, &camera, &a.flags.options())?;
             let overlay_path = out.join(format!("{stem}_overlay.png"));
             write_overlay(&predictor, &img, &camera, &p, None, &overlay_path)?;
             let mut j = to_json(&predictor, f, &p, &camera, None);

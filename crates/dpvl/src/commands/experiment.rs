@@ -7,8 +7,8 @@
 //! writes a table, a figure and a JSON summary. Everything is resumable: finished data sets,
 //! runs and evaluations are kept, an interrupted run continues from its checkpoint.
 
-use crate::demo::bar;
-use crate::eval_cmd::{evaluate_checkpoints, EvalArgs, KeypointDiagnostics};
+use super::common::{bar, mesh_box, parse_device, parse_size, resolve_precision};
+use crate::evaluate::{evaluate_checkpoints, CheckpointEval, EvalArgs, KeypointDiagnostics};
 use crate::plot::{plot_panels, Series};
 use crate::predict::PredictOptions;
 use anyhow::{bail, Context, Result};
@@ -57,7 +57,7 @@ pub struct AblationArgs {
     pub steps: usize,
     #[arg(long, default_value_t = 8)]
     pub batch: usize,
-    #[arg(long, default_value = "128x128", value_parser = crate::train_cmd::parse_size)]
+    #[arg(long, default_value = "128x128", value_parser = parse_size)]
     pub size: BatchSize,
     #[arg(long, default_value_t = 1000)]
     pub train_images: usize,
@@ -82,7 +82,7 @@ pub struct AblationArgs {
     /// and the default schedule would stop training early.
     #[arg(long, default_value_t = 5)]
     pub lr_every_epochs: usize,
-    #[arg(long, default_value = "cpu", value_parser = crate::train_cmd::parse_device)]
+    #[arg(long, default_value = "cpu", value_parser = parse_device)]
     pub device: tch::Device,
     /// fp32, bf16 or auto (bf16 where the CPU has AMX-BF16 or AVX512-BF16, or on CUDA).
     #[arg(long, default_value = "auto")]
@@ -236,7 +236,7 @@ fn load_object(models: Option<&Path>, id: u32) -> Result<Object> {
         obj_id: id,
         diameter,
         symmetric,
-        model_box: crate::train_cmd::mesh_box(&mesh),
+        model_box: mesh_box(&mesh),
     };
     Ok(Object { id, mesh, spec })
 }
@@ -362,7 +362,7 @@ fn add_medians(s: &mut Scores, report: &Path) {
     s.median_projection_px = col("projection_px");
 }
 
-fn scores(e: &crate::eval_cmd::CheckpointEval) -> Scores {
+fn scores(e: &CheckpointEval) -> Scores {
     let inst = &e.report.instances;
     let KeypointDiagnostics {
         keypoint_error_px,
@@ -397,7 +397,7 @@ pub fn ablation(a: &AblationArgs) -> Result<Vec<RunSummary>> {
     {
         bail!("--steps, --batch, --train-images, --test-images and --lr-every-epochs must be at least 1");
     }
-    let precision = crate::train_cmd::resolve_precision(a.precision, a.device);
+    let precision = resolve_precision(a.precision, a.device);
     if variants(&a.lambdas, &a.seeds, false).is_empty() {
         bail!("no runs: give at least one lambda and one seed");
     }
@@ -843,5 +843,32 @@ mod tests {
         );
         assert!(per_epoch_train_distance(&dir.join("missing.csv")).is_err());
         std::fs::remove_dir_all(&dir).unwrap();
+    }
+}
+
+/// The experiments that test the paper's claims.
+#[derive(clap::Subcommand)]
+pub enum Experiment {
+    /// The lambda ablation (paper Table 4) and the proxy-voting distance per epoch (Fig. 4):
+    /// every lambda on the same data, seed and steps; lambda 0 and 1e-3 again per extra seed;
+    /// with --extras OBJ also GradNorm and DPVL alone for those objects. Resumable: rerun the same command.
+    Ablation(AblationArgs),
+}
+
+pub fn run(which: Experiment) -> Result<()> {
+    match which {
+        Experiment::Ablation(args) => {
+            let runs = ablation(&args)?;
+            print!(
+                "{}",
+                std::fs::read_to_string(args.out.join("ablation.md")).unwrap_or_default()
+            );
+            println!(
+                "{} runs; tables and figure in {}",
+                runs.len(),
+                args.out.display()
+            );
+            Ok(())
+        }
     }
 }

@@ -4,45 +4,54 @@
 //! (Sec. 4.2), in both PnP modes; then it trains a short run from scratch with the same recipe
 //! to show training and its curves; and it writes a one-page report of both.
 
-use crate::assets::{ape_info, ape_mesh, APE_ID};
-use crate::eval_cmd::{evaluate_checkpoints, CheckpointEval, EvalArgs};
+use super::common::{bar, mesh_box, minutes_budget, RunFlags};
+use crate::assets::{ape_info, ape_mesh, APE_ID, SHIPPED_APE};
+use crate::evaluate::{evaluate_checkpoints, CheckpointEval, EvalArgs};
 use crate::predict::{PnpMode, PredictOptions};
 use anyhow::{bail, Context, Result};
 use dpvl_geometry::crop::CropRule;
 use dpvl_geometry::object_keypoints;
+use dpvl_net::precision::Precision;
 use dpvl_net::samples::{BatchSize, TrainingSet};
 use dpvl_net::train::{train, ObjectSpec, RunOptions, TrainConfig};
 use dpvl_render::background::Backgrounds;
 use dpvl_render::compose::{SceneObject, SynthConfig};
 use dpvl_render::dataset::{write_synthetic_dataset, SynthJob};
-use indicatif::{ProgressBar, ProgressStyle};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 /// Marks a folder as the demo's own, so that a rerun may clear it.
 const MARKER: &str = ".dpvl-demo";
 
-/// The shipped ape model of this clone (models/README.md is its model card).
-pub const SHIPPED_APE: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../../models/ape.safetensors");
-
-pub struct DemoArgs {
+/// `dpvl demo`'s arguments.
+#[derive(clap::Args)]
+pub struct Args {
+    /// The report folder (cleared when a previous demo made it).
+    #[arg(long, default_value = "dpvl-demo")]
     pub out: PathBuf,
-    /// The trained model to show (the shipped ape by default).
+    /// The trained model to show.
+    #[arg(long, default_value = SHIPPED_APE)]
     pub model: PathBuf,
     /// The short training run's budget.
+    #[arg(long, default_value_t = 3.0)]
     pub train_minutes: f64,
+    #[arg(long, default_value_t = 300)]
     pub train_images: usize,
+    #[arg(long, default_value_t = 100)]
     pub test_images: usize,
+    #[arg(long, default_value_t = 0)]
     pub seed: u64,
-    pub device: tch::Device,
-    pub precision: dpvl_net::precision::Precision,
-    /// The PnP mode of the headline numbers (the report gives both).
-    pub pnp: PnpMode,
     /// Stop training after this many steps (for quick checks).
+    #[arg(long)]
     pub max_steps: Option<usize>,
+    /// The PnP mode of the headline numbers (the report gives both).
+    #[arg(long, value_enum, default_value_t = PnpMode::Plain)]
+    pub pnp: PnpMode,
+    #[command(flatten)]
+    pub run: RunFlags,
 }
 
-pub struct DemoOutcome {
+struct DemoOutcome {
     /// The shipped model on the held-out images, with `pnp`.
     pub eval: CheckpointEval,
     /// The same with the other PnP mode.
@@ -53,12 +62,35 @@ pub struct DemoOutcome {
     pub report: PathBuf,
 }
 
-pub fn run(a: &DemoArgs) -> Result<DemoOutcome> {
+pub fn run(a: Args) -> Result<()> {
+    let (device, precision) = a.run.resolve()?;
+    let o = demo(&a, device, precision)?;
+    print!("{}", crate::eval::format_table(&o.eval.report));
+    let model = a.model.canonicalize().unwrap_or(a.model.clone());
+    println!(
+        "dpvl demo: ape, the model {}: held-out synthetic ADD(-S) {:.1}%, 2D projection {:.1}% on {} images ({:?} PnP; {:?}: {:.1}%, {:.1}%); a run from scratch trained {} steps in {:.1} min ({:.1} min in all); report {}",
+        model.display(),
+        o.eval.report.mean_add_s,
+        o.eval.report.mean_projection_2d,
+        o.eval.images,
+        o.eval.pnp,
+        o.eval_other.pnp,
+        o.eval_other.report.mean_add_s,
+        o.eval_other.report.mean_projection_2d,
+        o.steps,
+        o.train_minutes,
+        o.total_minutes,
+        o.report.display()
+    );
+    Ok(())
+}
+
+fn demo(a: &Args, device: tch::Device, precision: Precision) -> Result<DemoOutcome> {
     let start = Instant::now();
     if a.train_images == 0 || a.test_images == 0 {
         bail!("--train-images and --test-images must be at least 1");
     }
-    let budget = crate::train_cmd::minutes_budget(a.train_minutes)?;
+    let budget = minutes_budget("--train-minutes", a.train_minutes)?;
     if !a.model.is_file() {
         bail!(
             "the model {} is missing: a clone of the repository carries it in models/; pass another with --model",
@@ -106,8 +138,8 @@ pub fn run(a: &DemoArgs) -> Result<DemoOutcome> {
             dataset: &test_dir,
             objects: None,
             out: &a.out.join(out),
-            device: a.device,
-            precision: a.precision,
+            device,
+            precision,
             options: PredictOptions {
                 pnp,
                 ..Default::default()
@@ -134,7 +166,7 @@ pub fn run(a: &DemoArgs) -> Result<DemoOutcome> {
         obj_id: APE_ID,
         diameter: info.diameter,
         symmetric: info.is_symmetric(),
-        model_box: crate::train_cmd::mesh_box(&mesh),
+        model_box: mesh_box(&mesh),
     };
     let set = TrainingSet::open(std::slice::from_ref(&train_dir), APE_ID, kps)?;
     let cfg = TrainConfig {
@@ -158,10 +190,10 @@ pub fn run(a: &DemoArgs) -> Result<DemoOutcome> {
         &run_dir,
         &RunOptions {
             resume: false,
-            device: a.device,
+            device,
             max_steps: a.max_steps,
             deadline: Some(deadline),
-            precision: a.precision,
+            precision,
             ..Default::default()
         },
         |r, total| {
@@ -229,19 +261,6 @@ fn last_losses(log: &Path) -> Option<(f64, f64)> {
     Some((col("seg")?, col("vector")?))
 }
 
-/// A progress bar for a stage of a long job (the demo, the experiments): position, message,
-/// elapsed time and ETA.
-pub(crate) fn bar(len: usize, what: &str) -> ProgressBar {
-    let pb = ProgressBar::new(len as u64);
-    pb.set_style(
-        ProgressStyle::with_template(&format!(
-            "{what} {{bar:30}} {{pos}}/{{len}} {{msg}} [{{elapsed_precise}} < {{eta_precise}}]"
-        ))
-        .expect("valid template"),
-    );
-    pb
-}
-
 /// Creates `out`, or clears it when an earlier demo made it; refuses any other folder.
 fn prepare_folder(out: &Path) -> Result<()> {
     if out.exists() {
@@ -275,7 +294,7 @@ fn prepare_folder(out: &Path) -> Result<()> {
 /// `minutes`: the shipped model's part (synthesis and both evaluations), and the whole demo.
 fn write_report(
     path: &Path,
-    a: &DemoArgs,
+    a: &Args,
     model: &Path,
     evals: [&CheckpointEval; 2],
     run: &ShortRun,
@@ -285,9 +304,9 @@ fn write_report(
     let mut s = String::new();
     s += "# dpvl demo report\n\n";
     s += &format!(
-        "The LINEMOD ape (embedded). The whole demo took {:.1} min on {:?}: {:.1} min for the \
+        "The LINEMOD ape (embedded). The whole demo took {:.1} min on {}: {:.1} min for the \
          shipped model's part, {:.1} min of training.\n\n",
-        minutes[1], a.device, minutes[0], run.minutes
+        minutes[1], a.run.device, minutes[0], run.minutes
     );
     s += "## The shipped model on held-out images\n\n";
     s += &format!(

@@ -1,73 +1,16 @@
 //! `dpvl train`: trains the network on BOP datasets, with a progress bar (losses, learning
 //! rate, images per second, ETA), a CSV log and checkpoints in the run folder.
 
+use super::common::{bar, mesh_box, minutes_budget, parse_device, parse_size, resolve_precision};
 use crate::synth::object_id_from_path;
 use anyhow::{bail, Context, Result};
 use dpvl_data::bop::read_models_info;
 use dpvl_data::{BopDataset, Mesh};
 use dpvl_geometry::object_keypoints;
-use dpvl_net::precision::{self, Precision, PrecisionChoice};
-use dpvl_net::samples::{BatchSize, TrainingSet};
+use dpvl_net::samples::TrainingSet;
 use dpvl_net::train::{train, ObjectSpec, RunOptions, TrainConfig};
-use indicatif::{ProgressBar, ProgressStyle};
 use std::path::PathBuf;
-use std::time::{Duration, Instant};
-use tch::Device;
-
-/// `HxW`, `random`, or `zoomN`: zoom-in windows (the default crop rule) at N x N.
-pub fn parse_size(s: &str) -> Result<BatchSize> {
-    if s == "random" {
-        return Ok(BatchSize::Random);
-    }
-    if let Some(n) = s.strip_prefix("zoom") {
-        let input: u32 = n
-            .parse()
-            .with_context(|| format!("--size '{s}': expected zoomN, e.g. zoom96"))?;
-        let rule = dpvl_geometry::CropRule {
-            input,
-            ..Default::default()
-        };
-        rule.validate()
-            .map_err(|e| anyhow::anyhow!("--size {s}: {e}"))?;
-        return Ok(BatchSize::Zoom(rule));
-    }
-    let (h, w) = s
-        .split_once('x')
-        .with_context(|| format!("--size '{s}': expected HxW (e.g. 256x256) or 'random'"))?;
-    let (h, w): (u32, u32) = (
-        h.parse().with_context(|| format!("--size '{s}'"))?,
-        w.parse().with_context(|| format!("--size '{s}'"))?,
-    );
-    if h == 0 || w == 0 || h % 8 != 0 || w % 8 != 0 {
-        bail!("--size {s}: both sides must be positive multiples of 8");
-    }
-    Ok(BatchSize::Fixed(h, w))
-}
-
-/// `--minutes` as a time budget: a positive, finite number, capped at a year so that adding
-/// it to a clock reading cannot overflow.
-pub fn minutes_budget(minutes: f64) -> Result<Duration> {
-    if !(minutes.is_finite() && minutes > 0.0) {
-        bail!("--minutes must be a positive number");
-    }
-    Ok(Duration::from_secs_f64((minutes * 60.0).min(3.15e7)))
-}
-
-/// The precision `choice` comes to on `device`, said on stderr with the reason.
-pub fn resolve_precision(choice: PrecisionChoice, device: Device) -> Precision {
-    let (p, why) = precision::resolve(choice, device, precision::cpu_has_bf16());
-    eprintln!("dpvl: precision {p} ({why})");
-    p
-}
-
-pub fn parse_device(s: &str) -> Result<Device> {
-    match s {
-        "cpu" => Ok(Device::Cpu),
-        "cuda" if tch::Cuda::is_available() => Ok(Device::Cuda(0)),
-        "cuda" => bail!("--device cuda: no CUDA device is available here (libtorch sees none); use --device cpu"),
-        other => bail!("--device '{other}': expected cpu or cuda"),
-    }
-}
+use std::time::Instant;
 
 /// The mesh, id, diameter and symmetry of `--object`: a model file, or an id looked up in the
 /// first dataset's `models/`.
@@ -108,43 +51,116 @@ pub fn resolve_object(object: &str, data: &[PathBuf]) -> Result<(Mesh, ObjectSpe
     ))
 }
 
-/// The mesh's axis-aligned box: min corner, then max corner.
-pub fn mesh_box(mesh: &Mesh) -> [[f64; 3]; 2] {
-    let mut b = [[f64::MAX; 3], [f64::MIN; 3]];
-    for v in &mesh.vertices {
-        for a in 0..3 {
-            b[0][a] = b[0][a].min(v[a] as f64);
-            b[1][a] = b[1][a].max(v[a] as f64);
-        }
-    }
-    b
-}
-
-pub struct TrainArgs {
+/// `dpvl train`'s arguments.
+#[derive(clap::Args)]
+pub struct Args {
+    /// BOP datasets (synthetic from `dpvl synth`, or real with masks from `dpvl render-gt`).
+    #[arg(long, num_args = 1.., required = true)]
     pub data: Vec<PathBuf>,
+    /// The object: an id in the first dataset's models/, or a model file (PLY).
+    #[arg(long)]
     pub object: String,
+    /// The run folder (checkpoint, log.csv, curves.png).
+    #[arg(long)]
     pub out: PathBuf,
-    pub config: TrainConfig,
-    pub device: String,
-    pub precision: PrecisionChoice,
+    /// DPVL's weight; 0 trains plain PVNet.
+    #[arg(long = "lambda", default_value_t = 1e-3)]
+    pub lambda: f64,
+    #[arg(long, default_value_t = 100)]
+    pub epochs: usize,
+    #[arg(long, default_value_t = 16)]
+    pub batch: usize,
+    /// Training crops: HxW at the image's scale (multiples of 8), "random" (clean-pvnet's
+    /// per-batch sizes), or zoomN: zoom-in windows on the visible box (side 1.2-1.6x the
+    /// box, shifted up to 10%, rotated up to 30 degrees), resized to N x N.
+    #[arg(long, default_value = "random")]
+    pub size: String,
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    #[arg(long, default_value_t = 1e-3)]
+    pub lr: f64,
+    /// Steps between checkpoints.
+    #[arg(long, default_value_t = 100)]
+    pub checkpoint_every: usize,
+    /// Continue the run in --out from its checkpoint.
+    #[arg(long)]
     pub resume: bool,
+    /// cpu or cuda.
+    #[arg(long, default_value = "cpu")]
+    pub device: String,
+    /// fp32, bf16 (autocast: convolutions in bfloat16, fp32 weights and losses), or auto:
+    /// bf16 on CUDA and on CPUs with AMX-BF16 or AVX512-BF16, fp32 elsewhere.
+    #[arg(long, default_value = "auto")]
+    pub precision: dpvl_net::precision::PrecisionChoice,
+    /// Stop (with a checkpoint) after this many minutes.
+    #[arg(long)]
     pub minutes: Option<f64>,
+    /// Stop (with a checkpoint) after this many steps in all.
+    #[arg(long)]
     pub max_steps: Option<usize>,
+    /// ImageNet weights of torchvision's resnet18 (.pth or .safetensors).
+    #[arg(long)]
     pub backbone_weights: Option<PathBuf>,
-    /// A checkpoint or exported weights to warm-start from.
+    /// Start from the whole network of a dpvl checkpoint or exported weights (a warm
+    /// start: the optimiser and the step count begin anew).
+    #[arg(long, conflicts_with = "backbone_weights")]
     pub init: Option<PathBuf>,
-    /// Held-out datasets for a segmentation IoU after training.
+    /// Train without augmentation.
+    #[arg(long)]
+    pub no_augment: bool,
+    /// The share of crops placed anywhere in the image instead of around the object, so
+    /// that the network learns to reject background (with zoomN: the negative windows).
+    #[arg(long, alias = "negatives", default_value_t = 0.25)]
+    pub background_crops: f64,
+    /// Task balancing between segmentation and the vector field (with DPVL): fixed
+    /// weights of 1, or GradNorm's learnable weights (paper Sec. 3.3).
+    #[arg(long, default_value = "fixed")]
+    pub balance: dpvl_net::train::Balance,
+    /// GradNorm's asymmetry alpha.
+    #[arg(long, default_value_t = 1.5)]
+    pub gradnorm_alpha: f64,
+    /// Epochs between learning-rate decays (x0.85, PVNet's schedule). On a small training
+    /// set an epoch is a few steps, so raise this there.
+    #[arg(long, default_value_t = 5)]
+    pub lr_every_epochs: usize,
+    /// Train segmentation + lambda * DPVL only, without the smooth-L1 vector loss (the
+    /// paper's Sec. 3.4 claim that this does not converge); pass a larger --lambda with it.
+    #[arg(long)]
+    pub no_vector_loss: bool,
+    /// Held-out BOP datasets: after training, the segmentation IoU on their whole images.
+    #[arg(long, num_args = 1..)]
     pub val: Vec<PathBuf>,
+    /// How many held-out images to score.
+    #[arg(long, default_value_t = 50)]
     pub val_count: usize,
 }
 
-pub fn run(a: TrainArgs) -> Result<()> {
+pub fn run(a: Args) -> Result<()> {
+    let config = TrainConfig {
+        lambda: a.lambda,
+        epochs: a.epochs,
+        batch: a.batch,
+        size: parse_size(&a.size)?,
+        lr: a.lr,
+        seed: a.seed,
+        checkpoint_every: a.checkpoint_every,
+        augment: !a.no_augment,
+        background_crops: a.background_crops,
+        balance: a.balance,
+        gradnorm_alpha: a.gradnorm_alpha,
+        lr_every_epochs: a.lr_every_epochs,
+        vector_loss: !a.no_vector_loss,
+        ..Default::default()
+    };
     let device = parse_device(&a.device)?;
     if !a.val.is_empty() && a.val_count == 0 {
         bail!("--val-count must be at least 1 when --val is given");
     }
     let precision = resolve_precision(a.precision, device);
-    let budget = a.minutes.map(minutes_budget).transpose()?;
+    let budget = a
+        .minutes
+        .map(|m| minutes_budget("--minutes", m))
+        .transpose()?;
     let (mesh, object) = resolve_object(&a.object, &a.data)?;
     let kps = object_keypoints(&mesh.vertices_f64()).map_err(anyhow::Error::msg)?;
     let set = TrainingSet::open(&a.data, object.obj_id, kps)?;
@@ -190,19 +206,13 @@ pub fn run(a: TrainArgs) -> Result<()> {
         },
         device
     );
-    let pb = ProgressBar::new(0);
-    pb.set_style(
-        ProgressStyle::with_template(
-            "train {bar:30} {pos}/{len} {msg} [{elapsed_precise} < {eta_precise}]",
-        )
-        .expect("valid template"),
-    );
+    let pb = bar(0, "train");
     let start = Instant::now();
     let mut last = None;
-    let model = train(&set, &object, &a.config, &a.out, &opts, |r, total| {
+    let model = train(&set, &object, &config, &a.out, &opts, |r, total| {
         pb.set_length(total as u64);
         pb.set_position(r.step as u64 + 1);
-        let weights = if a.config.balance == dpvl_net::train::Balance::GradNorm {
+        let weights = if config.balance == dpvl_net::train::Balance::GradNorm {
             format!(" w {:.2}/{:.2}", r.weight_seg, r.weight_vector)
         } else {
             String::new()
@@ -218,11 +228,11 @@ pub fn run(a: TrainArgs) -> Result<()> {
         let iou = dpvl_net::train::segmentation_iou(&model, val, a.val_count)?;
         let n = a.val_count.min(val.samples.len());
         // And on crops like the training ones, when training used one fixed size.
-        let crops = match a.config.size.fixed() {
+        let crops = match config.size.fixed() {
             Some((h, w)) => Some((
                 h,
                 w,
-                dpvl_net::train::segmentation_iou_crops(&model, val, a.val_count, a.config.size)?,
+                dpvl_net::train::segmentation_iou_crops(&model, val, a.val_count, config.size)?,
             )),
             None => None,
         };
@@ -264,25 +274,4 @@ pub fn run(a: TrainArgs) -> Result<()> {
         None => println!("nothing to do: {} is already trained to its last step", a.out.display()),
     }
     Ok(())
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    /// `train` and `demo` both take their budget from here.
-    #[test]
-    fn a_minutes_budget_is_positive_finite_and_bounded() {
-        assert_eq!(minutes_budget(1.5).unwrap(), Duration::from_secs(90));
-        for bad in [0.0, -1.0, f64::NAN, f64::INFINITY] {
-            let e = minutes_budget(bad).unwrap_err().to_string();
-            assert!(
-                e.contains("--minutes must be a positive number"),
-                "{bad}: {e}"
-            );
-        }
-        // An absurd budget still leaves a clock reading it can be added to.
-        let b = minutes_budget(1e300).unwrap();
-        assert!(Instant::now().checked_add(b).is_some());
-    }
 }

@@ -1,10 +1,11 @@
-//! `dpvl eval --checkpoint`: runs the pipeline over a BOP test set, writes the BOP-challenge
-//! results CSV, scores it with [`crate::eval::evaluate`] (the same code `dpvl eval --results`
-//! runs on that CSV), and writes the table, a JSON report and a sample of overlays.
+//! Running checkpoints over a BOP test set (`dpvl eval --checkpoint`, `dpvl demo`): the
+//! pipeline on every image, the BOP-challenge
+//! results CSV, its score by [`crate::eval::evaluate`] (the same code `dpvl eval --results`
+//! runs on that CSV), the table, a JSON report and a sample of overlays.
 
 use crate::eval::{evaluate, format_table, EvalReport};
+use crate::overlay::write_overlay;
 use crate::predict::{PredictOptions, Predictor};
-use crate::predict_cmd::write_overlay;
 use anyhow::{bail, Context, Result};
 use dpvl_data::bop::read_rgb;
 use dpvl_data::{BopDataset, BopResult};

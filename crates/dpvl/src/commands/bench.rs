@@ -1,0 +1,181 @@
+//! `dpvl bench`: speed benchmarks, each printed with the reference it is measured against (the
+//! measuring is in [`crate::bench`]).
+
+use super::common::{parse_size, resolve_precision};
+use anyhow::{bail, Result};
+use clap::Subcommand;
+use std::path::PathBuf;
+
+#[derive(Subcommand)]
+pub enum Bench {
+    /// EPnP (+ refinement) on the OpenCV fixture's cases.
+    Pnp {
+        #[arg(
+            long,
+            default_value = "crates/dpvl-geometry/tests/fixtures/epnp_opencv.json"
+        )]
+        cases: PathBuf,
+        /// Passes over all cases; the fastest pass counts (this VM's timings are noisy).
+        #[arg(long, default_value_t = 20)]
+        repeats: usize,
+        #[arg(long)]
+        json: bool,
+    },
+    /// One training step (forward, losses, backward, Adam) on synthetic tensors.
+    Train {
+        #[arg(long, default_value_t = 4)]
+        batch: usize,
+        #[arg(long, default_value = "128x128")]
+        size: String,
+        #[arg(long, default_value_t = 10)]
+        steps: usize,
+        #[arg(long, default_value_t = 3)]
+        warmup: usize,
+        /// fp32, bf16 (autocast: convolutions in bfloat16, fp32 weights and losses), or auto:
+        /// bf16 on CUDA and on CPUs with AMX-BF16 or AVX512-BF16, fp32 elsewhere.
+        #[arg(long, default_value = "auto")]
+        precision: dpvl_net::precision::PrecisionChoice,
+        /// Keep the NCHW memory layout instead of channels-last.
+        #[arg(long)]
+        nchw: bool,
+        #[arg(long)]
+        json: bool,
+    },
+    /// Latency of predict's stages (network, voting, PnP) on the CPU; with --checkpoint and
+    /// --image on a real image, else with random weights at 640x480.
+    Predict {
+        #[arg(long, requires = "image")]
+        checkpoint: Option<PathBuf>,
+        #[arg(long, requires = "checkpoint")]
+        image: Option<PathBuf>,
+        #[arg(long, default_value_t = 10)]
+        runs: usize,
+        #[arg(long, default_value_t = 2)]
+        warmup: usize,
+        /// With a zoom-in checkpoint: time the whole-image path instead of locate-and-zoom.
+        #[arg(long)]
+        no_zoom: bool,
+        /// fp32, bf16 (autocast: convolutions in bfloat16, fp32 weights and losses), or auto:
+        /// bf16 on CUDA and on CPUs with AMX-BF16 or AVX512-BF16, fp32 elsewhere.
+        #[arg(long, default_value = "auto")]
+        precision: dpvl_net::precision::PrecisionChoice,
+        /// Keep the NCHW memory layout instead of channels-last.
+        #[arg(long)]
+        nchw: bool,
+        #[arg(long)]
+        json: bool,
+    },
+    /// RANSAC voting, 9 keypoints, 3,000 foreground pixels.
+    Voting {
+        #[arg(long, default_value_t = 31)]
+        runs: usize,
+        #[arg(long)]
+        json: bool,
+    },
+}
+
+pub fn run(which: Bench) -> Result<()> {
+    match which {
+        Bench::Pnp {
+            cases,
+            repeats,
+            json,
+        } => {
+            let b = crate::bench::bench_pnp(&cases, repeats)?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&b)?);
+            } else {
+                println!("PnP on {} cases (9 points, 1 px noise):", b.cases);
+                for (name, s) in [("EPnP", &b.epnp), ("EPnP + LM", &b.epnp_refined)] {
+                    println!("  {name:<10} {:7.2} us/call, rotation error median {:.3} deg, p95 {:.3} deg", s.us_per_call, s.median_deg, s.p95_deg);
+                }
+                println!("  OpenCV's stored answers: median {:.3} deg, p95 {:.3} deg (time it with bench/epnp_opencv.py --compare)", b.opencv_answers.median_deg, b.opencv_answers.p95_deg);
+            }
+            Ok(())
+        }
+        Bench::Train {
+            batch,
+            size,
+            steps,
+            warmup,
+            precision,
+            nchw,
+            json,
+        } => {
+            let dpvl_net::samples::BatchSize::Fixed(h, w) = parse_size(&size)? else {
+                bail!("--size must be HxW here");
+            };
+            let precision = resolve_precision(precision, tch::Device::Cpu);
+            let b = crate::bench::bench_train(
+                batch,
+                h as i64,
+                w as i64,
+                steps.max(1),
+                warmup,
+                precision,
+                !nchw,
+            )?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&b)?);
+            } else {
+                println!(
+                    "training step, batch {} at {}x{}: {:.0} ms (median of {steps}, {} threads)",
+                    b.batch, b.height, b.width, b.ms_per_step, b.threads
+                );
+            }
+            Ok(())
+        }
+        Bench::Predict {
+            checkpoint,
+            image,
+            runs,
+            warmup,
+            no_zoom,
+            precision,
+            nchw,
+            json,
+        } => {
+            let precision = resolve_precision(precision, tch::Device::Cpu);
+            let b = crate::bench::bench_predict(
+                checkpoint.as_deref(),
+                image.as_deref(),
+                runs,
+                warmup,
+                precision,
+                !nchw,
+                !no_zoom,
+            )?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&b)?);
+            } else {
+                println!(
+                    "predict at {}x{} ({}{}, {} object pixels), median of {} on {} threads: network {:.1} ms, voting {:.2} ms, PnP {:.3} ms, total {:.1} ms",
+                    b.width,
+                    b.height,
+                    if b.trained { "trained checkpoint" } else { "random weights" },
+                    if b.zoom { ", locate then zoom" } else { "" },
+                    b.foreground_pixels,
+                    b.runs,
+                    b.threads,
+                    b.network_ms,
+                    b.voting_ms,
+                    b.pnp_ms,
+                    b.total_ms
+                );
+            }
+            Ok(())
+        }
+        Bench::Voting { runs, json } => {
+            let b = crate::bench::bench_voting(runs)?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&b)?);
+            } else {
+                println!(
+                    "voting, {} keypoints x {} pixels: {:.2} ms on {} threads, {:.2} ms on 1 ({:.2}x); {:.2}x the {} ms target",
+                    b.keypoints, b.foreground_pixels, b.ms_all_threads, b.threads, b.ms_one_thread, b.speedup, b.ratio_to_target, b.target_ms
+                );
+            }
+            Ok(())
+        }
+    }
+}

@@ -1,0 +1,167 @@
+//! What every command may use: progress bars, time budgets, device, precision and size
+//! parsing, and the inference flags that `predict`, `eval` and `demo` share. No command module
+//! imports another; they meet here.
+
+use anyhow::{bail, Context, Result};
+use dpvl_data::Mesh;
+use dpvl_net::precision::{self, Precision, PrecisionChoice};
+use dpvl_net::samples::BatchSize;
+use indicatif::{ProgressBar, ProgressStyle};
+use std::time::Duration;
+use tch::Device;
+
+/// `HxW`, `random`, or `zoomN`: zoom-in windows (the default crop rule) at N x N.
+pub fn parse_size(s: &str) -> Result<BatchSize> {
+    if s == "random" {
+        return Ok(BatchSize::Random);
+    }
+    if let Some(n) = s.strip_prefix("zoom") {
+        let input: u32 = n
+            .parse()
+            .with_context(|| format!("--size '{s}': expected zoomN, e.g. zoom96"))?;
+        let rule = dpvl_geometry::CropRule {
+            input,
+            ..Default::default()
+        };
+        rule.validate()
+            .map_err(|e| anyhow::anyhow!("--size {s}: {e}"))?;
+        return Ok(BatchSize::Zoom(rule));
+    }
+    let (h, w) = s
+        .split_once('x')
+        .with_context(|| format!("--size '{s}': expected HxW (e.g. 256x256) or 'random'"))?;
+    let (h, w): (u32, u32) = (
+        h.parse().with_context(|| format!("--size '{s}'"))?,
+        w.parse().with_context(|| format!("--size '{s}'"))?,
+    );
+    if h == 0 || w == 0 || h % 8 != 0 || w % 8 != 0 {
+        bail!("--size {s}: both sides must be positive multiples of 8");
+    }
+    Ok(BatchSize::Fixed(h, w))
+}
+
+/// A minutes flag (`flag`, for the message) as a time budget: a positive, finite number, capped at a year so that adding
+/// it to a clock reading cannot overflow.
+pub fn minutes_budget(flag: &str, minutes: f64) -> Result<Duration> {
+    if !(minutes.is_finite() && minutes > 0.0) {
+        bail!("{flag} must be a positive number");
+    }
+    Ok(Duration::from_secs_f64((minutes * 60.0).min(3.15e7)))
+}
+
+/// The precision `choice` comes to on `device`, said on stderr with the reason.
+pub fn resolve_precision(choice: PrecisionChoice, device: Device) -> Precision {
+    let (p, why) = precision::resolve(choice, device, precision::cpu_has_bf16());
+    eprintln!("dpvl: precision {p} ({why})");
+    p
+}
+
+pub fn parse_device(s: &str) -> Result<Device> {
+    match s {
+        "cpu" => Ok(Device::Cpu),
+        "cuda" if tch::Cuda::is_available() => Ok(Device::Cuda(0)),
+        "cuda" => bail!("--device cuda: no CUDA device is available here (libtorch sees none); use --device cpu"),
+        other => bail!("--device '{other}': expected cpu or cuda"),
+    }
+}
+
+/// The mesh's axis-aligned box: min corner, then max corner.
+pub fn mesh_box(mesh: &Mesh) -> [[f64; 3]; 2] {
+    let mut b = [[f64::MAX; 3], [f64::MIN; 3]];
+    for v in &mesh.vertices {
+        for a in 0..3 {
+            b[0][a] = b[0][a].min(v[a] as f64);
+            b[1][a] = b[1][a].max(v[a] as f64);
+        }
+    }
+    b
+}
+
+/// A progress bar for a stage of a long job: position, message, elapsed time and ETA.
+pub fn bar(len: usize, what: &str) -> ProgressBar {
+    let pb = ProgressBar::new(len as u64);
+    pb.set_style(
+        ProgressStyle::with_template(&format!(
+            "{what} {{bar:30}} {{pos}}/{{len}} {{msg}} [{{elapsed_precise}} < {{eta_precise}}]"
+        ))
+        .expect("valid template"),
+    );
+    pb
+}
+
+/// The inference settings shared by `predict`, `eval` and `demo`.
+#[derive(clap::Args, Clone, Debug)]
+pub struct PredictFlags {
+    /// plain: EPnP + refinement; uncertainty: refinement weighted by the voting covariances.
+    #[arg(long, value_enum, default_value_t = crate::predict::PnpMode::Plain)]
+    pub pnp: crate::predict::PnpMode,
+    /// Fewer predicted object pixels than this: "not found".
+    #[arg(long, default_value_t = 30)]
+    pub min_foreground: usize,
+    /// Keep only mask regions with at least this share of the largest region's pixels (0 keeps all).
+    #[arg(long, default_value_t = 0.0)]
+    pub min_component_share: f64,
+    /// For a checkpoint trained on zoom-in crops: run the network on the whole image instead
+    /// of locating the object and zooming in (for comparison).
+    #[arg(long)]
+    pub no_zoom: bool,
+    #[command(flatten)]
+    pub run: RunFlags,
+}
+
+impl PredictFlags {
+    pub fn options(&self) -> crate::predict::PredictOptions {
+        crate::predict::PredictOptions {
+            pnp: self.pnp,
+            min_foreground: self.min_foreground,
+            min_component_share: self.min_component_share,
+            zoom: !self.no_zoom,
+            ..Default::default()
+        }
+    }
+}
+
+/// Where and in what precision the network runs.
+#[derive(clap::Args, Clone, Debug)]
+pub struct RunFlags {
+    /// cpu or cuda.
+    #[arg(long, default_value = "cpu")]
+    pub device: String,
+    /// fp32, bf16 (autocast: convolutions in bfloat16, fp32 weights and losses), or auto:
+    /// bf16 on CUDA and on CPUs with AMX-BF16 or AVX512-BF16, fp32 elsewhere.
+    #[arg(long, default_value = "auto")]
+    pub precision: PrecisionChoice,
+}
+
+impl RunFlags {
+    /// The device, and the precision chosen for it (said on stderr).
+    pub fn resolve(&self) -> Result<(Device, Precision)> {
+        let device = parse_device(&self.device)?;
+        Ok((device, resolve_precision(self.precision, device)))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::time::Instant;
+
+    /// `train` and `demo` both take their budget from here.
+    #[test]
+    fn a_minutes_budget_is_positive_finite_and_bounded() {
+        assert_eq!(
+            minutes_budget("--minutes", 1.5).unwrap(),
+            Duration::from_secs(90)
+        );
+        for bad in [0.0, -1.0, f64::NAN, f64::INFINITY] {
+            let e = minutes_budget("--minutes", bad).unwrap_err().to_string();
+            assert!(
+                e.contains("--minutes must be a positive number"),
+                "{bad}: {e}"
+            );
+        }
+        // An absurd budget still leaves a clock reading it can be added to.
+        let b = minutes_budget("--minutes", 1e300).unwrap();
+        assert!(Instant::now().checked_add(b).is_some());
+    }
+}

@@ -1,0 +1,155 @@
+//! `dpvl eval`: the paper's tables (Sec. 4.2: ADD(-S), 2D projection, 5 cm 5 deg) three ways:
+//! from a BOP results CSV (`--results`), by running checkpoints over a dataset
+//! (`--checkpoint`), or for the ceiling of GT keypoints with noise (`--oracle-noise`).
+
+use super::common::PredictFlags;
+use crate::eval;
+use crate::evaluate::{evaluate_checkpoints, oracle_results, EvalArgs};
+use anyhow::{bail, Result};
+use dpvl_data::BopDataset;
+use dpvl_geometry::metrics::Thresholds;
+use std::path::{Path, PathBuf};
+
+/// `dpvl eval`'s arguments.
+#[derive(clap::Args)]
+pub struct Args {
+    /// BOP-challenge results (scene_id,im_id,obj_id,score,R,t,time).
+    #[arg(long, conflicts_with = "checkpoint")]
+    pub results: Option<PathBuf>,
+    /// The ceiling instead of a model: GT keypoints with this much Gaussian noise (px),
+    /// through the same PnP.
+    #[arg(long, conflicts_with_all = ["checkpoint", "results"])]
+    pub oracle_noise: Option<f64>,
+    /// Checkpoints to run (one per object).
+    #[arg(long, num_args = 1..)]
+    pub checkpoint: Vec<PathBuf>,
+    /// The BOP dataset (its root, a split folder, or a scene folder).
+    #[arg(long)]
+    pub dataset: PathBuf,
+    /// Only these object ids (comma separated).
+    #[arg(long, value_delimiter = ',')]
+    pub objects: Option<Vec<u32>>,
+    /// With --checkpoint: where to write results.csv, report.json, table.txt, overlays/.
+    #[arg(long, default_value = "dpvl-eval")]
+    pub out: PathBuf,
+    /// With --checkpoint: how many overlay images to write.
+    #[arg(long, default_value_t = 12)]
+    pub overlays: usize,
+    /// With --checkpoint: only the first N images per object.
+    #[arg(long)]
+    pub max_images: Option<usize>,
+    #[command(flatten)]
+    pub flags: PredictFlags,
+    /// Print JSON instead of the table.
+    #[arg(long)]
+    pub json: bool,
+}
+
+pub fn run(a: Args) -> Result<()> {
+    match (&a.results, a.oracle_noise) {
+        (Some(results), _) => eval_results(results, &a.dataset, a.objects.as_deref(), a.json),
+        (None, Some(sigma)) => eval_oracle(&a, sigma),
+        (None, None) if a.checkpoint.is_empty() => bail!("give --results R.csv or --checkpoint C"),
+        (None, None) => eval_checkpoints(&a),
+    }
+}
+
+/// GT keypoints with `sigma` px of Gaussian noise, through the same PnP.
+fn eval_oracle(a: &Args, sigma: f64) -> Result<()> {
+    let ds = BopDataset::open(&a.dataset)?;
+    let objects = a.objects.as_deref();
+    let res = oracle_results(&ds, objects, sigma, 0)?;
+    let report = eval::evaluate(&ds, &res, objects, &Thresholds::default())?;
+    if a.json {
+        println!("{}", serde_json::to_string_pretty(&report)?);
+    } else {
+        print!("{}", eval::format_table(&report));
+        println!(
+            "oracle: GT keypoints with {sigma} px Gaussian noise, {} instances",
+            report.instances.len()
+        );
+    }
+    Ok(())
+}
+
+/// The checkpoints run over the dataset: results CSV, report, table, overlays.
+fn eval_checkpoints(a: &Args) -> Result<()> {
+    let (device, precision) = a.flags.run.resolve()?;
+    let e = evaluate_checkpoints(&EvalArgs {
+        checkpoints: &a.checkpoint,
+        dataset: &a.dataset,
+        objects: a.objects.as_deref(),
+        out: &a.out,
+        device,
+        precision,
+        options: a.flags.options(),
+        overlays: a.overlays,
+        max_images: a.max_images,
+        progress: !a.json,
+    })?;
+    if a.json {
+        println!("{}", serde_json::to_string_pretty(&e)?);
+        return Ok(());
+    }
+    print!("{}", eval::format_table(&e.report));
+    println!(
+        "{} images, {} estimates ({} not found), mean network {:.0} ms, voting {:.1} ms, PnP {:.2} ms; results {}, report {}",
+        e.images,
+        e.estimates,
+        e.not_found,
+        e.mean_network_ms,
+        e.mean_voting_ms,
+        e.mean_pnp_ms,
+        e.results_csv.display(),
+        a.out.join("report.json").display()
+    );
+    let d = &e.diagnostics;
+    let f = |v: Option<f64>, digits: usize| v.map_or("-".into(), |v| format!("{v:.digits$}"));
+    println!(
+        "keypoint error {} px, hypothesis spread {} px, vector consistency {}, vectors within 10 deg {}",
+        f(d.keypoint_error_px, 2),
+        f(d.hypothesis_spread_px, 2),
+        f(d.vector_consistency, 3),
+        f(d.vectors_within_10deg, 3)
+    );
+    if d.locator_recall.is_some() {
+        println!(
+            "locator: recall {} (box IoU >= 0.5), {} false positives per image",
+            f(d.locator_recall, 3),
+            f(d.locator_false_positives_per_image, 3)
+        );
+    }
+    Ok(())
+}
+
+fn eval_results(results: &Path, dataset: &Path, objects: Option<&[u32]>, json: bool) -> Result<()> {
+    let ds = BopDataset::open(dataset)?;
+    let res = dpvl_data::results::read_results(results)?;
+    let report = eval::evaluate(&ds, &res, objects, &Thresholds::default())?;
+    if report.unmatched_estimates > 0 {
+        eprintln!(
+            "warning: {} of the {} estimates are for a scene, image and object that {} does not annotate{}",
+            report.unmatched_estimates,
+            res.len(),
+            dataset.display(),
+            if report.unmatched_estimates == res.len() {
+                ": is it the results of another dataset?"
+            } else {
+                ""
+            }
+        );
+    }
+    if json {
+        println!("{}", serde_json::to_string_pretty(&report)?);
+    } else {
+        print!("{}", eval::format_table(&report));
+        println!(
+            "{} GT instances, {} estimates: mean ADD(-S) {:.2}%, 2D projection {:.2}%",
+            report.instances.len(),
+            res.len(),
+            report.mean_add_s,
+            report.mean_projection_2d
+        );
+    }
+    Ok(())
+}

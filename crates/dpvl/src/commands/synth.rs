@@ -1,0 +1,56 @@
+//! `dpvl synth`: a synthetic BOP training set of the object (rendered alone, or cut and pasted
+//! with occluders on backgrounds; the training data of the paper's Sec. 4.1, made here).
+
+use anyhow::Result;
+use std::path::PathBuf;
+
+/// `dpvl synth`'s arguments.
+#[derive(clap::Args)]
+pub struct Args {
+    /// The object's CAD model (PLY, mm). Its id is taken from a name like obj_000001.ply.
+    #[arg(long)]
+    pub model: PathBuf,
+    /// The output dataset folder: new or empty, unless --overwrite.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Replace the dataset an earlier `dpvl synth` wrote in --out (refused when the folder
+    /// holds anything else).
+    #[arg(long)]
+    pub overwrite: bool,
+    #[arg(long, default_value_t = 100)]
+    pub count: usize,
+    #[arg(long, value_enum, default_value_t = crate::synth::SynthMode::Paste)]
+    pub mode: crate::synth::SynthMode,
+    /// Other meshes to paste as distractors (and annotate).
+    #[arg(long, num_args = 1..)]
+    pub distractors: Vec<PathBuf>,
+    /// A folder of photos to use as backgrounds (default: procedural backgrounds).
+    #[arg(long)]
+    pub backgrounds: Option<PathBuf>,
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Only viewpoints from the model's upper hemisphere (+z).
+    #[arg(long)]
+    pub upper_hemisphere: bool,
+    /// How far the object may leave the image, as a fraction of its radius (0: fully in view).
+    #[arg(long, default_value_t = 0.0)]
+    pub truncation: f64,
+}
+
+pub fn run(a: Args) -> Result<()> {
+    let opts = crate::synth::SynthOptions {
+        count: a.count,
+        mode: a.mode,
+        seed: a.seed,
+        upper_hemisphere: a.upper_hemisphere,
+        truncation: a.truncation,
+        overwrite: a.overwrite,
+    };
+    crate::synth::synth(
+        &a.model,
+        &a.out,
+        &a.distractors,
+        a.backgrounds.as_deref(),
+        &opts,
+    )
+}
