@@ -3,10 +3,15 @@
 
 The test writes one safetensors file: dpvl's weights (`model.*`), an input batch with its
 targets, and what dpvl computed from them: the outputs in eval and in train mode, the loss of
-one training step, every parameter's gradient (`grad.*`) and the BN statistics after that step
-(`after.*`). This script loads the weights by name into `bench/pvnet_torch.py`'s network, does
-the same, and prints one JSON object: for each quantity, the largest absolute difference over
-the largest absolute value of PyTorch's result. The Rust test decides what passes.
+one training step's forward pass, every parameter's gradient from its backward pass (`grad.*`)
+and the BN running statistics that forward pass left (`after.*`). This script loads the
+weights by name into `bench/pvnet_torch.py`'s network, does the same, and prints one JSON
+object: for each quantity, the largest absolute difference over the largest absolute value of
+PyTorch's result. The Rust test decides what passes.
+
+The reference is `pvnet_torch.py`, the project's own port of PVNet (network and losses with
+clean-pvnet's normalisation). It checks that dpvl computes what that port computes: a
+misreading of PVNet shared by both would pass.
 
 Reads safetensors by hand (the header and raw little-endian data), so it needs torch alone.
 """
@@ -48,6 +53,9 @@ def torch_name(dpvl_name):
 
 
 def rel(ours, theirs):
+    # Same shape, not merely broadcastable: a [1] against a [] or a missing batch would hide.
+    if tuple(ours.shape) != tuple(theirs.shape):
+        raise SystemExit(f"shapes differ: dpvl {tuple(ours.shape)}, PyTorch {tuple(theirs.shape)}")
     scale = theirs.abs().max().item()
     return (ours.double() - theirs.double()).abs().max().item() / max(scale, 1e-30)
 

@@ -1,8 +1,8 @@
 //! The network against PyTorch's: dpvl's weights, loaded by name into the reference network
 //! of `bench/pvnet_torch.py`, must give the same outputs in eval and in train mode (batch
 //! norm on batch statistics), the same loss, the same gradient for every parameter and the
-//! same BN running statistics after one training step. Shapes and parameter counts cannot
-//! see a wrong dilation, stride, activation or skip connection; this can.
+//! same BN running statistics after one training step's forward pass. Shapes and parameter
+//! counts cannot see a wrong dilation, stride, activation or skip connection; this can.
 //!
 //! PyTorch's side is `bench/torch_parity.py`, run from the project's `.venv` (which
 //! `scripts/setup.sh` makes, and which the network links against anyway).
@@ -100,8 +100,8 @@ fn outputs_loss_gradients_and_statistics_match_pytorch() {
             named.push((format!("after.{n}"), v.copy()));
         }
     }
-    // The train-mode outputs again, from the weights before the step: the forward pass
-    // above updated the BN statistics, which train mode does not read.
+    // The train-mode outputs again (the weights are unchanged: no optimiser step): the
+    // forward pass above updated the BN statistics, which train mode does not read.
     let train = tch::no_grad(|| model.net.forward_t(&b.images, true)).unwrap();
     named.extend([
         ("input".to_string(), b.images.shallow_clone()),

@@ -38,6 +38,9 @@ pub struct EstimatorOptions {
     pub zoom: bool,
     /// Fewer object pixels than this: not found.
     pub min_foreground: usize,
+    /// Keep only mask regions with at least this share of the largest one's pixels (0 keeps
+    /// all), so that stray detections elsewhere in the image do not join the vote.
+    pub min_component_share: f64,
 }
 
 impl Default for EstimatorOptions {
@@ -49,6 +52,7 @@ impl Default for EstimatorOptions {
             precision: PrecisionChoice::Auto,
             zoom: p.zoom,
             min_foreground: p.min_foreground,
+            min_component_share: p.min_component_share,
         }
     }
 }
@@ -71,8 +75,7 @@ pub struct Estimate {
 pub struct Estimator {
     predictor: Predictor,
     options: PredictOptions,
-    /// The precision the network runs in.
-    pub precision: Precision,
+    precision: Precision,
 }
 
 impl Estimator {
@@ -95,14 +98,19 @@ impl Estimator {
             pnp: options.pnp,
             vote: options.vote,
             min_foreground: options.min_foreground,
+            min_component_share: options.min_component_share,
             zoom: options.zoom,
-            ..Default::default()
         };
         Ok(Estimator {
             predictor,
             options,
             precision,
         })
+    }
+
+    /// The precision the network runs in (what `EstimatorOptions::precision` came to here).
+    pub fn precision(&self) -> Precision {
+        self.precision
     }
 
     /// The object's id in its dataset (BOP `obj_id`).

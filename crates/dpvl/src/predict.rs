@@ -31,6 +31,16 @@ pub enum PnpMode {
     Uncertainty,
 }
 
+/// As the command line spells it.
+impl std::fmt::Display for PnpMode {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            PnpMode::Plain => "plain",
+            PnpMode::Uncertainty => "uncertainty",
+        })
+    }
+}
+
 #[derive(Clone, Debug)]
 pub struct PredictOptions {
     pub pnp: PnpMode,
@@ -241,7 +251,7 @@ impl Predictor {
                 keypoints: vec![],
             };
             let patch = dpvl_data::augment::warp(&input, &crop.forward, n, n).image;
-            let (mask, field) = outputs(&patch, View::Crop(&crop))?;
+            let (mask, field) = checked(outputs(&patch, View::Crop(&crop))?, (n, n))?;
             timings.network_ms = ms(t0);
             let mut p = self.vote_and_solve(
                 mask,
@@ -256,7 +266,7 @@ impl Predictor {
             p.located = Some(visible);
             return Ok(p);
         }
-        let (mask, field) = outputs(image, View::Whole)?;
+        let (mask, field) = checked(outputs(image, View::Whole)?, (w, h))?;
         timings.network_ms = ms(t0);
         self.vote_and_solve(mask, &field, (w, h), None, (w, h), camera, opts, timings)
     }
@@ -364,6 +374,23 @@ pub enum View<'a> {
     Crop(&'a Crop),
 }
 
+/// The outputs, if they have the sizes a `size` input gives: a stand-in for the network may
+/// return anything.
+fn checked(outputs: NetworkOutputs, size: (u32, u32)) -> Result<NetworkOutputs> {
+    let hw = (size.0 * size.1) as usize;
+    if outputs.0.len() != hw || outputs.1.len() != 18 * hw {
+        bail!(
+            "network outputs of {} mask and {} field values for a {}x{} input (expected {hw} and {})",
+            outputs.0.len(),
+            outputs.1.len(),
+            size.0,
+            size.1,
+            18 * hw
+        );
+    }
+    Ok(outputs)
+}
+
 /// [`Predictor::locate`] with `outputs` in the network's place.
 fn locate_with<F>(image: &RgbImage, rule: &CropRule, outputs: &F) -> Result<Option<BoxPx>>
 where
@@ -377,7 +404,7 @@ where
     );
     let small = image::imageops::resize(image, lw, lh, image::imageops::FilterType::Triangle);
     let (sx, sy) = (w as f64 / lw as f64, h as f64 / lh as f64);
-    let (mask, _) = outputs(&small, View::Scaled { sx, sy })?;
+    let (mask, _) = checked(outputs(&small, View::Scaled { sx, sy })?, (lw, lh))?;
     let largest = keep_large_components(&mask, lw as usize, lh as usize, 1.0);
     Ok(mask_box(&largest, lw as usize).map(|b| [b[0] * sx, b[1] * sy, b[2] * sx, b[3] * sy]))
 }

@@ -288,8 +288,8 @@ fn the_demo_runs_end_to_end_and_writes_its_report() {
     ]));
     assert!(stdout.contains("held-out synthetic ADD(-S)"), "{stdout}");
     let report = std::fs::read_to_string(out.join("report.md")).unwrap();
-    assert!(report.contains("| ape | Plain | 2 |"), "{report}");
-    assert!(report.contains("| ape | Uncertainty | 2 |"), "{report}");
+    assert!(report.contains("| ape | plain | 2 |"), "{report}");
+    assert!(report.contains("| ape | uncertainty | 2 |"), "{report}");
     assert!(stdout.contains("models/ape.safetensors"), "{stdout}");
     assert!(report.contains("run/curves.png") && out.join("run/curves.png").is_file());
     assert!(out.join("eval/results.csv").is_file());

@@ -36,7 +36,7 @@ fn the_estimator_gives_what_the_predictor_gives() {
             ..Default::default()
         };
         let est = Estimator::with_options(dpvl::assets::SHIPPED_APE, Device::Cpu, options).unwrap();
-        assert_eq!((est.object_id(), est.precision), (1, Precision::Fp32));
+        assert_eq!((est.object_id(), est.precision()), (1, Precision::Fp32));
         let predictor = Predictor::load(
             std::path::Path::new(dpvl::assets::SHIPPED_APE),
             Device::Cpu,
@@ -47,18 +47,15 @@ fn the_estimator_gives_what_the_predictor_gives() {
             pnp,
             ..Default::default()
         };
+        // The image is one the shipped model finds the ape in, so that the poses (and the
+        // PnP mode behind them) are compared, not only two reasons.
         let want = predictor.predict(&image, &camera, &opts).unwrap().estimate;
-        let got = est.explain(&image, &camera).unwrap();
-        match (want, got) {
-            (Ok(w), Ok(g)) => {
-                assert_eq!(w.pose, g.pose, "{pnp:?}");
-                assert_eq!(g.keypoints.len(), 9);
-                assert!(g.timings.network_ms > 0.0);
-                assert!(est.estimate(&image, &camera).unwrap().is_some());
-            }
-            (Err(w), Err(g)) => assert_eq!(w, g),
-            (w, g) => panic!("{pnp:?}: the predictor gave {w:?}, the estimator {g:?}"),
-        }
+        let want = want.expect("the shipped model finds the ape in this image");
+        let got = est.explain(&image, &camera).unwrap().unwrap();
+        assert_eq!(want.pose, got.pose, "{pnp:?}");
+        assert_eq!(got.keypoints.len(), 9);
+        assert!(got.timings.network_ms > 0.0);
+        assert!(est.estimate(&image, &camera).unwrap().is_some());
     }
 }
 

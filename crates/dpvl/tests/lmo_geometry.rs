@@ -20,6 +20,8 @@ fn gaussian(rng: &mut ChaCha8Rng) -> f64 {
 
 fn tmp(name: &str) -> std::path::PathBuf {
     let d = std::env::temp_dir().join(format!("dpvl-{name}-{}", std::process::id()));
+    // A crashed earlier run with the same process id leaves its files (and links) behind.
+    let _ = std::fs::remove_dir_all(&d);
     std::fs::create_dir_all(&d).unwrap();
     d
 }
@@ -265,9 +267,10 @@ fn eval_scores_symmetry_flipped_eggbox_and_glue_correct_by_add_s_only() {
     });
     let turned = flipped
         .iter()
-        .filter(|r| r.obj_id == 10 || r.obj_id == 11)
+        .zip(results_for(&ds, |_, p| Some(*p)))
+        .filter(|(f, g)| f.pose != g.pose)
         .count();
-    assert!(turned > 20, "{turned} eggbox and glue instances");
+    assert!(turned > 20, "{turned} eggbox and glue instances turned");
     write_results(&csv, &flipped).unwrap();
     let score = |dataset: &std::path::Path, id: u64| {
         let r = eval_json(&csv, dataset);

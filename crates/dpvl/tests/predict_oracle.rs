@@ -151,14 +151,22 @@ fn check(zoom: bool, pnp: PnpMode) {
                 "{visible:?} vs {located:?}"
             );
         }
-        // The mask that comes back is the image's, wherever the network looked.
-        let agree = p
+        // The mask that comes back is the image's, wherever the network looked (the crop's
+        // nearest-pixel resampling blurs only the outline).
+        let both = p
             .mask
             .iter()
             .zip(&truth.mask)
-            .filter(|(a, b)| a == b)
+            .filter(|(a, b)| **a && **b)
             .count();
-        assert!(agree as f64 > 0.995 * p.mask.len() as f64);
+        let either = p
+            .mask
+            .iter()
+            .zip(&truth.mask)
+            .filter(|(a, b)| **a || **b)
+            .count();
+        let iou = both as f64 / either as f64;
+        assert!(iou > 0.9, "zoom {zoom}: mask IoU {iou}");
     }
 }
 
@@ -175,4 +183,25 @@ fn the_whole_image_path_returns_the_true_pose() {
 #[test]
 fn uncertainty_driven_pnp_returns_the_true_pose() {
     check(true, PnpMode::Uncertainty);
+}
+
+/// A stand-in that returns outputs of the wrong size is an error, not a panic.
+#[test]
+fn wrongly_sized_outputs_are_an_error() {
+    let predictor = shipped_ape();
+    let camera = predictor.training_camera().unwrap();
+    let image = RgbImage::new(camera.width, camera.height);
+    for zoom in [true, false] {
+        let opts = PredictOptions {
+            zoom,
+            ..Default::default()
+        };
+        let e = predictor
+            .predict_with(&image, &camera, &opts, |_, _| {
+                Ok((vec![true; 10], vec![0.0; 180]))
+            })
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("network outputs of 10 mask"), "{e}");
+    }
 }

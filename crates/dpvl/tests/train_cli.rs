@@ -75,8 +75,15 @@ fn log_rows(run: &std::path::Path) -> Vec<String> {
     let Some(header) = lines.next() else {
         return vec![];
     };
+    let columns = header.split(',').count();
     let speed = header.split(',').position(|c| c == "images_per_s").unwrap();
-    lines
+    // A row is written in several pieces: one read while it is being written sees half of it.
+    let complete = log.ends_with('\n');
+    let rows: Vec<&str> = lines.collect();
+    let n = rows.len() - usize::from(!complete && !rows.is_empty());
+    rows[..n]
+        .iter()
+        .filter(|l| l.split(',').count() == columns)
         .map(|l| {
             let mut f: Vec<&str> = l.split(',').collect();
             f.remove(speed);
@@ -134,12 +141,22 @@ fn a_run_killed_between_checkpoints_resumes_to_the_uninterrupted_result() {
         .output()
         .unwrap());
     let killed = dir.join("killed");
-    let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_dpvl"))
-        .args(args(&killed))
-        .stdout(std::process::Stdio::null())
-        .stderr(std::process::Stdio::null())
-        .spawn()
-        .unwrap();
+    /// Kills the run however the test ends, so that a failed assertion leaves no process.
+    struct KillOnDrop(std::process::Child);
+    impl Drop for KillOnDrop {
+        fn drop(&mut self) {
+            let _ = self.0.kill();
+            let _ = self.0.wait();
+        }
+    }
+    let mut child = KillOnDrop(
+        std::process::Command::new(env!("CARGO_BIN_EXE_dpvl"))
+            .args(args(&killed))
+            .stdout(std::process::Stdio::null())
+            .stderr(std::process::Stdio::null())
+            .spawn()
+            .unwrap(),
+    );
     // Steps 0-2 are logged and the checkpoint of step 3 written: kill during step 3 or 4,
     // before the next checkpoint (step 6).
     let start = std::time::Instant::now();
@@ -149,13 +166,14 @@ fn a_run_killed_between_checkpoints_resumes_to_the_uninterrupted_result() {
             "the run never reached step 4"
         );
         assert!(
-            child.try_wait().unwrap().is_none(),
+            child.0.try_wait().unwrap().is_none(),
             "the run ended before it was killed"
         );
         std::thread::sleep(std::time::Duration::from_millis(2));
     }
-    child.kill().unwrap();
-    child.wait().unwrap();
+    // SIGKILL, by its PID: no handler runs, nothing is flushed or checkpointed.
+    child.0.kill().unwrap();
+    child.0.wait().unwrap();
     let (meta, _) = dpvl_net::checkpoint::load(&killed.join("checkpoint.safetensors")).unwrap();
     let logged = log_rows(&killed).len();
     assert!(

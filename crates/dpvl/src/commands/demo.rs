@@ -49,6 +49,9 @@ pub struct Args {
     pub pnp: PnpMode,
     #[command(flatten)]
     pub run: RunFlags,
+    /// Replaced by --train-minutes (which bounds the training only): refused with a hint.
+    #[arg(long, hide = true)]
+    pub minutes: Option<f64>,
 }
 
 struct DemoOutcome {
@@ -63,12 +66,16 @@ struct DemoOutcome {
 }
 
 pub fn run(a: Args) -> Result<()> {
+    if a.minutes.is_some() {
+        bail!("--minutes is gone: the demo now shows the shipped model, and --train-minutes M bounds its short training run (3 by default)");
+    }
     let (device, precision) = a.run.resolve()?;
-    let o = demo(&a, device, precision)?;
-    print!("{}", crate::eval::format_table(&o.eval.report));
+    // For the report and the summary: the path without the build's `crates/dpvl/../..`.
     let model = a.model.canonicalize().unwrap_or(a.model.clone());
+    let o = demo(&a, &model, device, precision)?;
+    print!("{}", crate::eval::format_table(&o.eval.report));
     println!(
-        "dpvl demo: ape, the model {}: held-out synthetic ADD(-S) {:.1}%, 2D projection {:.1}% on {} images ({:?} PnP; {:?}: {:.1}%, {:.1}%); a run from scratch trained {} steps in {:.1} min ({:.1} min in all); report {}",
+        "dpvl demo: ape, the model {}: held-out synthetic ADD(-S) {:.1}%, 2D projection {:.1}% on {} images ({} PnP; {}: {:.1}%, {:.1}%); a run from scratch trained {} steps in {:.1} min ({:.1} min in all); report {}",
         model.display(),
         o.eval.report.mean_add_s,
         o.eval.report.mean_projection_2d,
@@ -85,7 +92,12 @@ pub fn run(a: Args) -> Result<()> {
     Ok(())
 }
 
-fn demo(a: &Args, device: tch::Device, precision: Precision) -> Result<DemoOutcome> {
+fn demo(
+    a: &Args,
+    model_name: &Path,
+    device: tch::Device,
+    precision: Precision,
+) -> Result<DemoOutcome> {
     let start = Instant::now();
     if a.train_images == 0 || a.test_images == 0 {
         bail!("--train-images and --test-images must be at least 1");
@@ -97,8 +109,6 @@ fn demo(a: &Args, device: tch::Device, precision: Precision) -> Result<DemoOutco
             a.model.display()
         );
     }
-    // For the report: the path without the build's `crates/dpvl/../..`.
-    let model_name = a.model.canonicalize().unwrap_or_else(|_| a.model.clone());
     prepare_folder(&a.out)?;
     let (train_dir, test_dir, run_dir) = (
         a.out.join("data/train"),
@@ -127,7 +137,7 @@ fn demo(a: &Args, device: tch::Device, precision: Precision) -> Result<DemoOutco
     // occluders, lights and backgrounds.
     synth(&test_dir, a.test_images, a.seed + 1_000_003, "held-out")?;
 
-    // Part 1: the shipped model.
+    // The trained model first: it is what a user came for; the short run only shows training.
     let modes = match a.pnp {
         PnpMode::Plain => [PnpMode::Plain, PnpMode::Uncertainty],
         PnpMode::Uncertainty => [PnpMode::Uncertainty, PnpMode::Plain],
@@ -153,11 +163,11 @@ fn demo(a: &Args, device: tch::Device, precision: Precision) -> Result<DemoOutco
     let eval_other = evaluate(modes[1], "eval_other", 0)?;
     let shipped_minutes = start.elapsed().as_secs_f64() / 60.0;
     eprintln!(
-        "the shipped model on {} held-out images: ADD(-S) {:.1}%, 2D projection {:.1}% ({:?} PnP), in {shipped_minutes:.1} min",
+        "the shipped model on {} held-out images: ADD(-S) {:.1}%, 2D projection {:.1}% ({} PnP), in {shipped_minutes:.1} min",
         eval.images, eval.report.mean_add_s, eval.report.mean_projection_2d, eval.pnp
     );
 
-    // Part 2: a short run from scratch, with the shipped model's recipe.
+    // A short run from scratch with the same recipe, for the curves.
     synth(&train_dir, a.train_images, a.seed, "train")?;
     let mesh = ape_mesh();
     let kps = object_keypoints(&mesh.vertices_f64()).map_err(anyhow::Error::msg)?;
@@ -228,7 +238,7 @@ fn demo(a: &Args, device: tch::Device, precision: Precision) -> Result<DemoOutco
         curves: curves.is_some(),
     };
     let times = [shipped_minutes, total_minutes];
-    write_report(&report, a, &model_name, [&eval, &eval_other], &run, times)?;
+    write_report(&report, a, model_name, [&eval, &eval_other], &run, times)?;
     Ok(DemoOutcome {
         eval,
         eval_other,
@@ -312,7 +322,9 @@ fn write_report(
     s += &format!(
         "`{}` (models/README.md is its model card) on {} freshly synthesised images: cut and \
          paste on procedural backgrounds with random occluders, at a seed no training saw. \
-         ADD(-S) counts a pose within 10% of the diameter, 2D projection within 5 px.\n\n",
+         ADD(-S) counts a pose within 10% of the diameter, 2D projection within 5 px. The model \
+         card's held-out numbers are on other images (photos, LM-O objects as occluders), so \
+         the two differ.\n\n",
         model.display(),
         a.test_images
     );
@@ -321,14 +333,14 @@ fn write_report(
     for ev in evals {
         for o in &ev.report.objects {
             s += &format!(
-                "| {} | {:?} | {} | {} | {:.1}% | {:.1}% | {:.1}% |\n",
+                "| {} | {} | {} | {} | {:.1}% | {:.1}% | {:.1}% |\n",
                 o.name, ev.pnp, o.instances, o.estimated, o.add_s, o.projection_2d, o.cm_degree
             );
         }
     }
     s += &format!(
         "\n{} images, {} poses, {} not found. Mean time per image: network {:.0} ms (locating \
-         included), voting {:.1} ms, PnP ({:?}) {:.2} ms. Results in BOP format: \
+         included), voting {:.1} ms, PnP ({}) {:.2} ms. Results in BOP format: \
          `eval/results.csv`.\n\n",
         e.images,
         e.estimates,

@@ -738,6 +738,33 @@ fn write_outputs(a: &AblationArgs, summaries: &[RunSummary]) -> Result<()> {
     Ok(())
 }
 
+/// The experiments that test the paper's claims.
+#[derive(clap::Subcommand)]
+pub enum Experiment {
+    /// The lambda ablation (paper Table 4) and the proxy-voting distance per epoch (Fig. 4):
+    /// every lambda on the same data, seed and steps; lambda 0 and 1e-3 again per extra seed;
+    /// with --extras OBJ also GradNorm and DPVL alone for those objects. Resumable: rerun the same command.
+    Ablation(AblationArgs),
+}
+
+pub fn run(which: Experiment) -> Result<()> {
+    match which {
+        Experiment::Ablation(args) => {
+            let runs = ablation(&args)?;
+            print!(
+                "{}",
+                std::fs::read_to_string(args.out.join("ablation.md")).unwrap_or_default()
+            );
+            println!(
+                "{} runs; tables and figure in {}",
+                runs.len(),
+                args.out.display()
+            );
+            Ok(())
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -843,32 +870,5 @@ mod tests {
         );
         assert!(per_epoch_train_distance(&dir.join("missing.csv")).is_err());
         std::fs::remove_dir_all(&dir).unwrap();
-    }
-}
-
-/// The experiments that test the paper's claims.
-#[derive(clap::Subcommand)]
-pub enum Experiment {
-    /// The lambda ablation (paper Table 4) and the proxy-voting distance per epoch (Fig. 4):
-    /// every lambda on the same data, seed and steps; lambda 0 and 1e-3 again per extra seed;
-    /// with --extras OBJ also GradNorm and DPVL alone for those objects. Resumable: rerun the same command.
-    Ablation(AblationArgs),
-}
-
-pub fn run(which: Experiment) -> Result<()> {
-    match which {
-        Experiment::Ablation(args) => {
-            let runs = ablation(&args)?;
-            print!(
-                "{}",
-                std::fs::read_to_string(args.out.join("ablation.md")).unwrap_or_default()
-            );
-            println!(
-                "{} runs; tables and figure in {}",
-                runs.len(),
-                args.out.display()
-            );
-            Ok(())
-        }
     }
 }

@@ -1,7 +1,7 @@
 //! `dpvl train`: trains the network on BOP datasets, with a progress bar (losses, learning
 //! rate, images per second, ETA), a CSV log and checkpoints in the run folder.
 
-use super::common::{bar, mesh_box, minutes_budget, parse_device, parse_size, resolve_precision};
+use super::common::{bar, mesh_box, minutes_budget, parse_size, RunFlags};
 use crate::synth::object_id_from_path;
 use anyhow::{bail, Context, Result};
 use dpvl_data::bop::read_models_info;
@@ -85,13 +85,8 @@ pub struct Args {
     /// Continue the run in --out from its checkpoint.
     #[arg(long)]
     pub resume: bool,
-    /// cpu or cuda.
-    #[arg(long, default_value = "cpu")]
-    pub device: String,
-    /// fp32, bf16 (autocast: convolutions in bfloat16, fp32 weights and losses), or auto:
-    /// bf16 on CUDA and on CPUs with AMX-BF16 or AVX512-BF16, fp32 elsewhere.
-    #[arg(long, default_value = "auto")]
-    pub precision: dpvl_net::precision::PrecisionChoice,
+    #[command(flatten)]
+    pub run: RunFlags,
     /// Stop (with a checkpoint) after this many minutes.
     #[arg(long)]
     pub minutes: Option<f64>,
@@ -152,11 +147,10 @@ pub fn run(a: Args) -> Result<()> {
         vector_loss: !a.no_vector_loss,
         ..Default::default()
     };
-    let device = parse_device(&a.device)?;
     if !a.val.is_empty() && a.val_count == 0 {
         bail!("--val-count must be at least 1 when --val is given");
     }
-    let precision = resolve_precision(a.precision, device);
+    let (device, precision) = a.run.resolve()?;
     let budget = a
         .minutes
         .map(|m| minutes_budget("--minutes", m))

@@ -1,0 +1,49 @@
+//! The shipped ape model (`models/ape.safetensors`) as a user meets it: on freshly synthesised
+//! held-out images (procedural backgrounds, as `dpvl demo` makes them, at a seed no training
+//! saw) it must find the ape and place it. A regression guard for the whole chain from the
+//! file on disk to the pose: weights, precision, locator, crop, voting, PnP.
+
+use dpvl::{Device, Estimator};
+use dpvl_geometry::metrics::projection_2d;
+use dpvl_geometry::{Camera, ModelPoints};
+
+#[test]
+fn the_shipped_ape_model_places_the_ape_on_held_out_images() {
+    let dir = std::env::temp_dir().join(format!("dpvl-shipped-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let mesh = dpvl::assets::ape_mesh();
+    let target = dpvl_render::compose::SceneObject::new(1, mesh.clone()).unwrap();
+    let job = dpvl_render::dataset::SynthJob {
+        cfg: Default::default(),
+        count: 10,
+        seed: 4_000_037,
+        target: &target,
+        distractors: &[],
+        backgrounds: &dpvl_render::background::Backgrounds::Procedural,
+    };
+    dpvl_render::dataset::write_synthetic_dataset(&dir, &job, |_| {}).unwrap();
+    let ds = dpvl_data::BopDataset::open(&dir).unwrap();
+    let est = Estimator::load(dpvl::assets::SHIPPED_APE, Device::Cpu).unwrap();
+    let points = ModelPoints::new(mesh.vertices_f64()).unwrap();
+    let mut errors = vec![];
+    for (scene, im, _, gt) in ds.instances() {
+        let image = dpvl_data::bop::read_rgb(&scene.rgb_path(im.im_id).unwrap()).unwrap();
+        let camera = Camera::from_k(&im.cam_k, image.width(), image.height()).unwrap();
+        let e = match est.estimate(&image, &camera).unwrap() {
+            Some(found) => projection_2d(&points, &found.pose, &gt.pose, &camera),
+            None => f64::INFINITY,
+        };
+        errors.push(e);
+    }
+    std::fs::remove_dir_all(&dir).unwrap();
+    errors.sort_by(f64::total_cmp);
+    eprintln!("2D projection errors (px): {errors:.1?}");
+    let within = |px: f64| errors.iter().filter(|&&e| e < px).count();
+    assert_eq!(errors.len(), 10);
+    panic!(
+        "{} within 5 px, {} within 10, {} within 20",
+        within(5.0),
+        within(10.0),
+        within(20.0)
+    );
+}
