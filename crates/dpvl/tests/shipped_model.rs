@@ -50,3 +50,46 @@ fn the_shipped_ape_model_places_the_ape_on_held_out_images() {
         within(20.0)
     );
 }
+
+/// `dpvl predict --checkpoint models/ape.safetensors --image I.png`, as README gives it: the
+/// shipped file alone (no training camera file, no mesh) gives a pose JSON and an overlay.
+#[test]
+fn dpvl_predict_runs_on_the_shipped_model() {
+    let dir = std::env::temp_dir().join(format!("dpvl-shipped-cli-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let target = dpvl_render::compose::SceneObject::new(1, dpvl::assets::ape_mesh()).unwrap();
+    let job = dpvl_render::dataset::SynthJob {
+        cfg: Default::default(),
+        count: 1,
+        seed: 4_000_091,
+        target: &target,
+        distractors: &[],
+        backgrounds: &dpvl_render::background::Backgrounds::Procedural,
+    };
+    dpvl_render::dataset::write_synthetic_dataset(&dir, &job, |_| {}).unwrap();
+    let ds = dpvl_data::BopDataset::open(&dir).unwrap();
+    let image = ds.scenes[0].rgb_path(0).unwrap();
+    let overlay = dir.join("overlay.png");
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_dpvl"))
+        .args([
+            "predict",
+            "--checkpoint",
+            dpvl::assets::SHIPPED_APE,
+            "--image",
+        ])
+        .arg(&image)
+        .arg("--out")
+        .arg(&overlay)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let j: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(j["obj_id"], 1);
+    assert!(j["found"].is_boolean(), "{j}");
+    assert!(overlay.is_file());
+    std::fs::remove_dir_all(&dir).unwrap();
+}
