@@ -1,6 +1,8 @@
 //! The library API: `Estimator` gives what the CLI's predictor gives, passes its options on,
 //! and answers unusable input with an error and a missing object with a reason.
 
+mod common;
+
 use dpvl::predict::{PredictOptions, Predictor};
 use dpvl::{Camera, Device, Estimator, EstimatorOptions, PnpMode};
 use dpvl_net::precision::{Precision, PrecisionChoice};
@@ -8,17 +10,7 @@ use dpvl_net::precision::{Precision, PrecisionChoice};
 fn synthetic() -> (dpvl::image::RgbImage, Camera) {
     let dir = std::env::temp_dir().join(format!("dpvl-estimator-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
-    let target = dpvl_render::compose::SceneObject::new(1, dpvl::assets::ape_mesh()).unwrap();
-    let job = dpvl_render::dataset::SynthJob {
-        cfg: Default::default(),
-        count: 1,
-        seed: 77,
-        target: &target,
-        distractors: &[],
-        backgrounds: &dpvl_render::background::Backgrounds::Procedural,
-    };
-    dpvl_render::dataset::write_synthetic_dataset(&dir, &job, |_| {}).unwrap();
-    let ds = dpvl_data::BopDataset::open(&dir).unwrap();
+    let ds = common::procedural_ape_images(&dir, 1, 77);
     let (scene, im, _, _) = ds.instances().next().unwrap();
     let image = dpvl_data::bop::read_rgb(&scene.rgb_path(im.im_id).unwrap()).unwrap();
     let camera = Camera::from_k(&im.cam_k, image.width(), image.height()).unwrap();

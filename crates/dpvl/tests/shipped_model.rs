@@ -3,6 +3,8 @@
 //! saw) it must find the ape and place it. A regression guard for the whole chain from the
 //! file on disk to the pose: weights, precision, locator, crop, voting, PnP.
 
+mod common;
+
 use dpvl::{Device, Estimator};
 use dpvl_geometry::metrics::projection_2d;
 use dpvl_geometry::{Camera, ModelPoints};
@@ -12,17 +14,7 @@ fn the_shipped_ape_model_places_the_ape_on_held_out_images() {
     let dir = std::env::temp_dir().join(format!("dpvl-shipped-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
     let mesh = dpvl::assets::ape_mesh();
-    let target = dpvl_render::compose::SceneObject::new(1, mesh.clone()).unwrap();
-    let job = dpvl_render::dataset::SynthJob {
-        cfg: Default::default(),
-        count: 10,
-        seed: 4_000_037,
-        target: &target,
-        distractors: &[],
-        backgrounds: &dpvl_render::background::Backgrounds::Procedural,
-    };
-    dpvl_render::dataset::write_synthetic_dataset(&dir, &job, |_| {}).unwrap();
-    let ds = dpvl_data::BopDataset::open(&dir).unwrap();
+    let ds = common::procedural_ape_images(&dir, 10, 4_000_037);
     let est = Estimator::load(dpvl::assets::SHIPPED_APE, Device::Cpu).unwrap();
     let points = ModelPoints::new(mesh.vertices_f64()).unwrap();
     let mut errors = vec![];
@@ -58,17 +50,7 @@ fn the_shipped_ape_model_places_the_ape_on_held_out_images() {
 fn dpvl_predict_runs_on_the_shipped_model() {
     let dir = std::env::temp_dir().join(format!("dpvl-shipped-cli-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
-    let target = dpvl_render::compose::SceneObject::new(1, dpvl::assets::ape_mesh()).unwrap();
-    let job = dpvl_render::dataset::SynthJob {
-        cfg: Default::default(),
-        count: 1,
-        seed: 4_000_091,
-        target: &target,
-        distractors: &[],
-        backgrounds: &dpvl_render::background::Backgrounds::Procedural,
-    };
-    dpvl_render::dataset::write_synthetic_dataset(&dir, &job, |_| {}).unwrap();
-    let ds = dpvl_data::BopDataset::open(&dir).unwrap();
+    let ds = common::procedural_ape_images(&dir, 1, 4_000_091);
     let image = ds.scenes[0].rgb_path(0).unwrap();
     let overlay = dir.join("overlay.png");
     let out = std::process::Command::new(env!("CARGO_BIN_EXE_dpvl"))

@@ -54,3 +54,23 @@ pub const APE: &str = concat!(
     env!("CARGO_MANIFEST_DIR"),
     "/../../assets/models/obj_000001.ply"
 );
+
+/// `count` synthetic images of the embedded ape on procedural backgrounds (as `dpvl demo`
+/// makes its held-out set) at `seed`, written into `dir` (which must not exist) and opened.
+pub fn procedural_ape_images(
+    dir: &std::path::Path,
+    count: usize,
+    seed: u64,
+) -> dpvl_data::BopDataset {
+    let target = dpvl_render::compose::SceneObject::new(1, dpvl::assets::ape_mesh()).unwrap();
+    let job = dpvl_render::dataset::SynthJob {
+        cfg: Default::default(),
+        count,
+        seed,
+        target: &target,
+        distractors: &[],
+        backgrounds: &dpvl_render::background::Backgrounds::Procedural,
+    };
+    dpvl_render::dataset::write_synthetic_dataset(dir, &job, |_| {}).unwrap();
+    dpvl_data::BopDataset::open(dir).unwrap()
+}
