@@ -41,6 +41,13 @@ pub struct EstimatorOptions {
     /// Keep only mask regions with at least this share of the largest one's pixels (0 keeps
     /// all), so that stray detections elsewhere in the image do not join the vote.
     pub min_component_share: f64,
+    /// For zoom-in models: how many of the locator's mask regions to zoom in on (the one
+    /// whose zoomed mask shows the most object is kept).
+    pub locator_candidates: usize,
+    /// For zoom-in models: how many times the window may be redrawn on the zoomed mask's box.
+    pub zoom_refinements: usize,
+    /// For zoom-in models: the image scales the locator looks at (empty: the model's own).
+    pub locator_scales: Vec<f64>,
 }
 
 impl Default for EstimatorOptions {
@@ -53,6 +60,9 @@ impl Default for EstimatorOptions {
             zoom: p.zoom,
             min_foreground: p.min_foreground,
             min_component_share: p.min_component_share,
+            locator_candidates: p.locator_candidates,
+            zoom_refinements: p.zoom_refinements,
+            locator_scales: p.locator_scales,
         }
     }
 }
@@ -100,6 +110,9 @@ impl Estimator {
             min_foreground: options.min_foreground,
             min_component_share: options.min_component_share,
             zoom: options.zoom,
+            locator_candidates: options.locator_candidates,
+            zoom_refinements: options.zoom_refinements,
+            locator_scales: options.locator_scales,
         };
         Ok(Estimator {
             predictor,

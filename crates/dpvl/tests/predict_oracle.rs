@@ -205,3 +205,114 @@ fn wrongly_sized_outputs_are_an_error() {
         assert!(e.contains("network outputs of 10 mask"), "{e}");
     }
 }
+
+/// A square of clutter, 150 px across, away from every test pose's ape.
+const CLUTTER: [f64; 4] = [470.0, 320.0, 620.0, 470.0];
+
+fn in_clutter(p: &Point2<f64>) -> bool {
+    p.x >= CLUTTER[0] && p.x < CLUTTER[2] && p.y >= CLUTTER[1] && p.y < CLUTTER[3]
+}
+
+/// The oracle with a larger region of clutter that the network takes for the object at every
+/// scale, with vectors that point every which way (a fixed scramble of the pixel position).
+fn with_clutter(truth: &Truth, input: &RgbImage, view: View) -> Result<NetworkOutputs> {
+    let (mut mask, mut field) = truth.outputs(input, view)?;
+    let (w, h) = input.dimensions();
+    let hw = (w * h) as usize;
+    for j in 0..h {
+        for i in 0..w {
+            let q = Point2::new(i as f64 + 0.5, j as f64 + 0.5);
+            let p = match view {
+                View::Whole => q,
+                View::Scaled { sx, sy } => Point2::new(q.x * sx, q.y * sy),
+                View::Crop(c) => c.to_image(&q),
+            };
+            if in_clutter(&p) {
+                let at = (j * w + i) as usize;
+                mask[at] = true;
+                for k in 0..9 {
+                    let a = ((at * 7919 + k * 104_729) % 6283) as f32 / 1000.0;
+                    field[2 * k * hw + at] = a.cos();
+                    field[(2 * k + 1) * hw + at] = a.sin();
+                }
+            }
+        }
+    }
+    Ok((mask, field))
+}
+
+/// The locator's candidates are judged by how well their zoomed-in vectors agree: a larger
+/// region of clutter loses to the object. With the largest region alone it wins.
+#[test]
+fn clutter_larger_than_the_object_loses_to_the_object_s_agreeing_votes() {
+    let predictor = shipped_ape();
+    let camera = predictor.training_camera().unwrap();
+    let image = RgbImage::new(camera.width, camera.height);
+    for gt in poses() {
+        let truth = Truth::new(&predictor, &camera, &gt);
+        let visible = mask_box(&truth.mask, camera.width as usize).unwrap();
+        assert_eq!(
+            box_iou(&visible, &CLUTTER),
+            0.0,
+            "the clutter must not touch the object"
+        );
+        let predict = |candidates| {
+            let opts = PredictOptions {
+                locator_candidates: candidates,
+                ..Default::default()
+            };
+            predictor
+                .predict_with(&image, &camera, &opts, |input, view| {
+                    with_clutter(&truth, input, view)
+                })
+                .unwrap()
+        };
+        let p = predict(3);
+        let est = p.estimate.as_ref().expect("the object is found").pose;
+        let (r, t) = (est.rotation_error_deg(&gt), est.translation_error(&gt));
+        assert!(r < 1e-3 && t < 1e-3, "{r} deg, {t} mm from the truth");
+        assert!(box_iou(&visible, &p.located.unwrap()) > 0.8);
+        let only_largest = predict(1);
+        assert!(
+            box_iou(&CLUTTER, &only_largest.located.unwrap()) > 0.5,
+            "the clutter is the largest region"
+        );
+    }
+}
+
+/// When the locator sees only a piece of the object (here its left third), the window is
+/// redrawn on the zoomed mask's box until it holds the whole object.
+#[test]
+fn a_window_on_a_piece_of_the_object_is_redrawn_on_the_whole_of_it() {
+    let predictor = shipped_ape();
+    let camera = predictor.training_camera().unwrap();
+    let image = RgbImage::new(camera.width, camera.height);
+    for gt in poses() {
+        let truth = Truth::new(&predictor, &camera, &gt);
+        let visible = mask_box(&truth.mask, camera.width as usize).unwrap();
+        let cut = visible[0] + (visible[2] - visible[0]) / 3.0;
+        let piece = |input: &RgbImage, view: View| -> Result<NetworkOutputs> {
+            let (mut mask, field) = truth.outputs(input, view)?;
+            if let View::Scaled { sx, .. } = view {
+                let w = input.width() as usize;
+                for (at, m) in mask.iter_mut().enumerate() {
+                    *m &= ((at % w) as f64 + 0.5) * sx < cut;
+                }
+            }
+            Ok((mask, field))
+        };
+        let located = |refinements| {
+            let opts = PredictOptions {
+                zoom_refinements: refinements,
+                ..Default::default()
+            };
+            let p = predictor
+                .predict_with(&image, &camera, &opts, piece)
+                .unwrap();
+            box_iou(&visible, &p.located.unwrap())
+        };
+        let (once, refined) = (located(0), located(2));
+        assert!(once < 0.6, "the piece's box: IoU {once}");
+        assert!(refined > 0.8, "refined: IoU {refined} (from {once})");
+    }
+}

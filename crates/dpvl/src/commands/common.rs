@@ -105,6 +105,18 @@ pub struct PredictFlags {
     /// of locating the object and zooming in (for comparison).
     #[arg(long)]
     pub no_zoom: bool,
+    /// Zoom-in: how many of the locator's mask regions (largest first) to zoom in on; the one
+    /// whose zoomed mask shows the most object is kept.
+    #[arg(long, default_value_t = 3, value_parser = clap::value_parser!(u16).range(1..=64))]
+    pub locator_candidates: u16,
+    /// Zoom-in: how many times the window may be redrawn on the zoomed mask's own box (0: the
+    /// locator's box only).
+    #[arg(long, default_value_t = 2, value_parser = clap::value_parser!(u16).range(0..=8))]
+    pub zoom_refinements: u16,
+    /// Zoom-in: the image scales the locator looks at, comma-separated (default: the one the
+    /// checkpoint was trained with).
+    #[arg(long, value_delimiter = ',')]
+    pub locator_scales: Vec<f64>,
     #[command(flatten)]
     pub run: RunFlags,
 }
@@ -116,6 +128,9 @@ impl PredictFlags {
             min_foreground: self.min_foreground,
             min_component_share: self.min_component_share,
             zoom: !self.no_zoom,
+            locator_candidates: self.locator_candidates as usize,
+            zoom_refinements: self.zoom_refinements as usize,
+            locator_scales: self.locator_scales.clone(),
             ..Default::default()
         }
     }
