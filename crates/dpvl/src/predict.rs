@@ -59,6 +59,9 @@ pub struct PredictOptions {
     pub zoom_refinements: usize,
     /// Zoom-in: the scales of the image the locator looks at (none: the checkpoint's own).
     pub locator_scales: Vec<f64>,
+    /// Zoom-in: how many more windows on the found object, at other scales and rotations,
+    /// join the vote (test-time augmentation; 0: the one window).
+    pub test_time_windows: usize,
 }
 
 impl Default for PredictOptions {
@@ -72,6 +75,7 @@ impl Default for PredictOptions {
             locator_candidates: 3,
             zoom_refinements: 2,
             locator_scales: Vec::new(),
+            test_time_windows: 0,
         }
     }
 }
@@ -257,13 +261,13 @@ impl Predictor {
             // fooled the half-scale view rarely gives a consistent field at full detail.
             // Measured on 100 held-out images (shipped ape): locator recall 0.81 with the
             // largest region alone, 0.88 judged by the zoomed mask's size, 0.89 by the votes.
-            let mut best: Option<((f64, usize), Prediction)> = None;
+            let mut best: Option<((f64, usize), Prediction, Zoomed)> = None;
             for visible in candidates {
                 let z = zoom_in(image, rule, &outputs, visible, opts)?;
                 let n = z.crop.size;
                 let pixels = z.object_pixels;
                 let mut p = self.vote_and_solve(
-                    z.mask,
+                    z.mask.clone(),
                     &z.field,
                     (n, n),
                     Some(&z.crop),
@@ -277,10 +281,10 @@ impl Predictor {
                 // for its reason and its mask.
                 let key = (p.estimate.as_ref().map_or(-1.0, |e| e.score), pixels);
                 if best.as_ref().is_none_or(|b| key > b.0) {
-                    best = Some((key, p));
+                    best = Some((key, p, z));
                 }
             }
-            let Some((_, mut p)) = best else {
+            let Some((_, mut p, z)) = best else {
                 timings.network_ms = ms(t0);
                 return Ok(Prediction {
                     estimate: Err("object not found: the locator sees no object".into()),
@@ -291,6 +295,34 @@ impl Predictor {
                     located: None,
                 });
             };
+            if opts.test_time_windows > 0 && p.estimate.is_ok() {
+                let mut windows = vec![Window {
+                    mask: z.mask,
+                    field: z.field,
+                    crop: z.crop,
+                }];
+                let input = LabelledImage {
+                    image: image.clone(),
+                    mask: vec![false; (w * h) as usize],
+                    keypoints: vec![],
+                };
+                for &(scale, deg) in TEST_TIME_WINDOWS.iter().take(opts.test_time_windows) {
+                    let crop =
+                        Crop::around(&z.located, scale, (0.0, 0.0), deg.to_radians(), rule.input)
+                            .context("the located box makes no window")?;
+                    let n = crop.size;
+                    let patch = dpvl_data::augment::warp(&input, &crop.forward, n, n).image;
+                    let (mask, field) = checked(outputs(&patch, View::Crop(&crop))?, (n, n))?;
+                    windows.push(Window { mask, field, crop });
+                }
+                let network_ms = ms(t0);
+                let mut q = self.vote_in_windows(windows, (w, h), camera, opts, p.timings)?;
+                if q.estimate.is_ok() {
+                    q.located = p.located;
+                    q.timings.network_ms = network_ms;
+                    return Ok(q);
+                }
+            }
             p.timings.network_ms = ms(t0);
             return Ok(p);
         }
@@ -368,7 +400,91 @@ impl Predictor {
                 k.covariance = c.covariance_to_image(&k.covariance);
             }
         }
+        self.solve(&mut prediction, keypoints, camera, opts);
+        Ok(prediction)
+    }
 
+    /// Voting and PnP on several windows of the image at once: each window's foreground goes
+    /// to the image plane (its vectors through the window's linear part), and all of them
+    /// vote together there.
+    fn vote_in_windows(
+        &self,
+        windows: Vec<Window>,
+        image_size: (u32, u32),
+        camera: &Camera,
+        opts: &PredictOptions,
+        timings: Timings,
+    ) -> Result<Prediction> {
+        let t1 = Instant::now();
+        let (w, h) = image_size;
+        let mut image_mask = vec![false; (w * h) as usize];
+        let mut per_keypoint: Vec<Vec<[f32; 2]>> = vec![Vec::new(); 9];
+        let mut pixels = Vec::new();
+        for win in &windows {
+            let n = win.crop.size as usize;
+            let mask = keep_large_components(&win.mask, n, n, opts.min_component_share);
+            for (m, o) in mask_to_image(&mask, &win.crop, image_size)
+                .iter()
+                .zip(&mut image_mask)
+            {
+                *o |= m;
+            }
+            let f =
+                VectorField::from_dense(&mask, &win.field, n, n, 9).map_err(anyhow::Error::msg)?;
+            let f = field_to_image(&f, &win.crop);
+            let count = f.pixels.len();
+            pixels.extend_from_slice(&f.pixels);
+            for (k, list) in per_keypoint.iter_mut().enumerate() {
+                // The window's map scales every vector alike; voting wants unit vectors.
+                list.extend(f.vectors[k * count..(k + 1) * count].iter().map(|v| {
+                    let l = (v[0] * v[0] + v[1] * v[1]).sqrt().max(1e-12);
+                    [v[0] / l, v[1] / l]
+                }));
+            }
+        }
+        let foreground_pixels = pixels.len();
+        let field = VectorField {
+            pixels,
+            vectors: per_keypoint.concat(),
+            keypoints: 9,
+        };
+        let mut prediction = Prediction {
+            estimate: Err(String::new()),
+            mask: image_mask,
+            foreground_pixels,
+            field: None,
+            timings,
+            located: None,
+        };
+        if foreground_pixels < opts.min_foreground.max(2) {
+            prediction.estimate = Err(format!(
+                "object not found: {foreground_pixels} foreground pixels (at least {} needed)",
+                opts.min_foreground
+            ));
+            prediction.timings.voting_ms = ms(t1);
+            return Ok(prediction);
+        }
+        let voted = vote_keypoints(&field, &opts.vote);
+        prediction.timings.voting_ms = ms(t1);
+        prediction.field = Some(field);
+        match voted.into_iter().collect::<Option<Vec<VotedKeypoint>>>() {
+            Some(keypoints) => self.solve(&mut prediction, keypoints, camera, opts),
+            None => {
+                prediction.estimate =
+                    Err("object not found: the vectors do not agree on every keypoint".into())
+            }
+        }
+        Ok(prediction)
+    }
+
+    /// EPnP + refinement on image-plane keypoints, into `prediction`.
+    fn solve(
+        &self,
+        prediction: &mut Prediction,
+        keypoints: Vec<VotedKeypoint>,
+        camera: &Camera,
+        opts: &PredictOptions,
+    ) {
         let t2 = Instant::now();
         let points_2d: Vec<Point2<f64>> = keypoints.iter().map(|k| k.location).collect();
         let weights: Option<Vec<Matrix2<f64>>> = match opts.pnp {
@@ -386,8 +502,25 @@ impl Predictor {
             Ok(_) => Err("object not found: PnP put the object behind the camera".into()),
             Err(e) => Err(format!("object not found: PnP failed ({e})")),
         };
-        Ok(prediction)
     }
+}
+
+/// The extra windows of test-time augmentation, in order: (side as a multiple of the box,
+/// rotation in degrees), all within the training windows' jitter.
+const TEST_TIME_WINDOWS: [(f64, f64); 6] = [
+    (1.3, 0.0),
+    (1.5, 0.0),
+    (1.4, 20.0),
+    (1.4, -20.0),
+    (1.25, -10.0),
+    (1.55, 10.0),
+];
+
+/// A network output on one window of the image.
+struct Window {
+    mask: Vec<bool>,
+    field: Vec<f32>,
+    crop: Crop,
 }
 
 /// A network's output on one input: the argmax mask (`H * W`, row-major) and the

@@ -113,6 +113,10 @@ fn poses() -> Vec<Pose> {
 }
 
 fn check(zoom: bool, pnp: PnpMode) {
+    check_with(zoom, pnp, 0)
+}
+
+fn check_with(zoom: bool, pnp: PnpMode, test_time_windows: usize) {
     let predictor = shipped_ape();
     assert!(
         predictor.zoom.is_some(),
@@ -124,6 +128,7 @@ fn check(zoom: bool, pnp: PnpMode) {
     let opts = PredictOptions {
         zoom,
         pnp,
+        test_time_windows,
         ..Default::default()
     };
     for gt in poses() {
@@ -183,6 +188,14 @@ fn the_whole_image_path_returns_the_true_pose() {
 #[test]
 fn uncertainty_driven_pnp_returns_the_true_pose() {
     check(true, PnpMode::Uncertainty);
+}
+
+/// Windows at other scales and rotations vote together in the image plane.
+#[test]
+fn test_time_windows_return_the_true_pose() {
+    for pnp in [PnpMode::Plain, PnpMode::Uncertainty] {
+        check_with(true, pnp, 6);
+    }
 }
 
 /// A stand-in that returns outputs of the wrong size is an error, not a panic.

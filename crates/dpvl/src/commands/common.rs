@@ -117,6 +117,10 @@ pub struct PredictFlags {
     /// checkpoint was trained with).
     #[arg(long, value_delimiter = ',')]
     pub locator_scales: Vec<f64>,
+    /// Zoom-in: how many more windows on the found object (other scales and rotations) join
+    /// the vote, 0 to 6 (test-time augmentation).
+    #[arg(long, default_value_t = 0, value_parser = clap::value_parser!(u8).range(0..=6))]
+    pub test_time_windows: u8,
     #[command(flatten)]
     pub run: RunFlags,
 }
@@ -131,6 +135,7 @@ impl PredictFlags {
             locator_candidates: self.locator_candidates as usize,
             zoom_refinements: self.zoom_refinements as usize,
             locator_scales: self.locator_scales.clone(),
+            test_time_windows: self.test_time_windows as usize,
             ..Default::default()
         }
     }
