@@ -95,6 +95,16 @@ pub fn learning_rate(lr0: f64, decay: f64, every_epochs: usize, min: f64, epoch:
     (lr0 * decay.powi((epoch / every_epochs.max(1)) as i32)).max(min)
 }
 
+/// A linear warm-up over the first `warmup` steps (Goyal et al.'s remedy for the larger
+/// learning rate a larger batch takes): `lr * (step + 1) / warmup`, then `lr`.
+pub fn warmed_up(lr: f64, step: usize, warmup: usize) -> f64 {
+    if step < warmup {
+        lr * (step + 1) as f64 / warmup as f64
+    } else {
+        lr
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -160,5 +170,10 @@ mod tests {
         assert_eq!(learning_rate(1e-3, 0.85, 5, 1e-5, 4), 1e-3);
         assert!((learning_rate(1e-3, 0.85, 5, 1e-5, 5) - 0.85e-3).abs() < 1e-15);
         assert_eq!(learning_rate(1e-3, 0.85, 5, 1e-5, 10_000), 1e-5);
+        assert_eq!(warmed_up(1e-3, 0, 0), 1e-3);
+        assert!((warmed_up(1e-3, 0, 4) - 0.25e-3).abs() < 1e-18);
+        assert!((warmed_up(1e-3, 2, 4) - 0.75e-3).abs() < 1e-18);
+        assert_eq!(warmed_up(1e-3, 3, 4), 1e-3);
+        assert_eq!(warmed_up(1e-3, 400, 4), 1e-3);
     }
 }

@@ -3,7 +3,7 @@
 //! voting distance too, even at lambda = 0, as the paper's Fig. 4), and atomic checkpoints that
 //! a killed run resumes from exactly.
 
-use crate::adam::{learning_rate, Adam};
+use crate::adam::{learning_rate, warmed_up, Adam};
 use crate::checkpoint::{self, Meta};
 use crate::gradnorm::GradNorm;
 use crate::loss::{proxy_voting_loss, segmentation_loss, vector_loss};
@@ -50,6 +50,9 @@ pub struct TrainConfig {
     /// DPVL alone (the paper's Sec. 3.4 reports that this does not converge).
     #[serde(default = "default_true")]
     pub vector_loss: bool,
+    /// Steps over which the learning rate rises linearly to its value (0: none).
+    #[serde(default)]
+    pub warmup_steps: usize,
 }
 
 fn default_gradnorm_alpha() -> f64 {
@@ -108,6 +111,7 @@ impl Default for TrainConfig {
             gradnorm_alpha: default_gradnorm_alpha(),
             gradnorm_lr: default_gradnorm_lr(),
             vector_loss: true,
+            warmup_steps: 0,
         }
     }
 }
@@ -686,7 +690,11 @@ pub fn train(
                 .context("the batch producer stopped")??
                 .to_device(device);
             let epoch = step / per_epoch;
-            let lr = learning_rate(cfg.lr, cfg.lr_decay, cfg.lr_every_epochs, cfg.lr_min, epoch);
+            let lr = warmed_up(
+                learning_rate(cfg.lr, cfg.lr_decay, cfg.lr_every_epochs, cfg.lr_min, epoch),
+                step,
+                cfg.warmup_steps,
+            );
             for p in &params {
                 let mut g = p.grad();
                 if g.defined() {

@@ -133,6 +133,35 @@ fn a_resumed_gradnorm_run_equals_an_uninterrupted_one() {
     );
 }
 
+/// With a warm-up the logged learning rate climbs linearly to its value, and a resumed run
+/// carries on the same climb.
+#[test]
+fn the_learning_rate_warms_up_linearly_and_resumes_on_the_same_line() {
+    let dir = tmp("warmup");
+    let data = dataset(&dir, 6, Mode::Paste);
+    let set = training_set(&data, 1).unwrap();
+    let cfg = TrainConfig {
+        warmup_steps: 4,
+        lr: 1e-3,
+        ..small_config()
+    };
+    run_steps(&set, &cfg, &dir.join("run"), false, 2).unwrap();
+    run_steps(&set, &cfg, &dir.join("run"), true, 5).unwrap();
+    let log = std::fs::read_to_string(dir.join("run").join("log.csv")).unwrap();
+    let header: Vec<&str> = log.lines().next().unwrap().split(',').collect();
+    let col = header.iter().position(|c| *c == "lr").unwrap();
+    let lrs: Vec<f64> = log
+        .lines()
+        .skip(1)
+        .map(|l| l.split(',').nth(col).unwrap().parse().unwrap())
+        .collect();
+    let want = [0.25e-3, 0.5e-3, 0.75e-3, 1e-3, 1e-3];
+    assert_eq!(lrs.len(), want.len(), "{log}");
+    for (got, want) in lrs.iter().zip(want) {
+        assert!((got - want).abs() < 1e-12, "{lrs:?}");
+    }
+}
+
 /// A checkpoint whose optimiser state or GradNorm weights were damaged is refused on resume
 /// with an error naming it, instead of a panic inside libtorch or an index out of bounds.
 #[test]

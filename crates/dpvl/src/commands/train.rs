@@ -118,6 +118,10 @@ pub struct Args {
     /// set an epoch is a few steps, so raise this there.
     #[arg(long, default_value_t = 5)]
     pub lr_every_epochs: usize,
+    /// Steps over which the learning rate rises linearly from lr/N to lr, for large batches
+    /// with a scaled learning rate (0: none).
+    #[arg(long, default_value_t = 0)]
+    pub warmup_steps: usize,
     /// Train segmentation + lambda * DPVL only, without the smooth-L1 vector loss (the
     /// paper's Sec. 3.4 claim that this does not converge); pass a larger --lambda with it.
     #[arg(long)]
@@ -145,6 +149,7 @@ pub fn run(a: Args) -> Result<()> {
         gradnorm_alpha: a.gradnorm_alpha,
         lr_every_epochs: a.lr_every_epochs,
         vector_loss: !a.no_vector_loss,
+        warmup_steps: a.warmup_steps,
         ..Default::default()
     };
     if !a.val.is_empty() && a.val_count == 0 {
