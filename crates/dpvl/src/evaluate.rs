@@ -37,6 +37,9 @@ pub struct KeypointDiagnostics {
     /// Mean distance (px) of the voted keypoints from the GT keypoints' projections, over the
     /// images with an estimate.
     pub keypoint_error_px: Option<f64>,
+    /// The median over images of that mean distance, an image without an estimate counting as
+    /// infinitely far (none when half of them have none): the zoom-in study's measure.
+    pub median_keypoint_error_px: Option<f64>,
     /// Mean of sqrt(trace(covariance)) of the voting hypotheses around each keypoint (px).
     pub hypothesis_spread_px: Option<f64>,
     /// The share of predicted-foreground (pixel, keypoint) pairs whose vector points towards
@@ -57,6 +60,8 @@ struct DiagnosticSums {
     spread: (f64, usize),
     consistency: (f64, usize),
     within_10deg: (f64, usize),
+    /// Each image's mean keypoint error (infinite without an estimate).
+    errors: Vec<f64>,
     /// Visible instances found by the locator, of those it was asked for.
     located: (usize, usize),
     /// Images with a located box that overlaps no visible instance, of the images.
@@ -88,8 +93,11 @@ impl DiagnosticSums {
                 .sum();
             self.error.0 += err / n;
             self.error.1 += 1;
+            self.errors.push(err / n);
             self.spread.0 += spread / n;
             self.spread.1 += 1;
+        } else {
+            self.errors.push(f64::INFINITY);
         }
     }
 
@@ -125,8 +133,16 @@ impl DiagnosticSums {
     fn finish(&self) -> KeypointDiagnostics {
         let mean = |(s, n): (f64, usize)| (n > 0).then(|| s / n as f64);
         let share = |(k, n): (usize, usize)| (n > 0).then(|| k as f64 / n as f64);
+        let mut errors = self.errors.clone();
+        errors.sort_by(f64::total_cmp);
+        let median = match errors.len() {
+            0 => None,
+            n if n % 2 == 1 => Some(errors[n / 2]),
+            n => Some(0.5 * (errors[n / 2 - 1] + errors[n / 2])),
+        };
         KeypointDiagnostics {
             keypoint_error_px: mean(self.error),
+            median_keypoint_error_px: median.filter(|m| m.is_finite()),
             hypothesis_spread_px: mean(self.spread),
             vector_consistency: mean(self.consistency),
             vectors_within_10deg: mean(self.within_10deg),
@@ -382,4 +398,58 @@ pub fn oracle_results(
         }
     }
     Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::predict::{Estimate, Prediction};
+    use dpvl_geometry::voting::VotedKeypoint;
+    use dpvl_geometry::Pose;
+    use nalgebra::{Matrix2, Point2, Vector3};
+
+    /// A prediction whose 9 keypoints all lie `off` px to the right of `truth`, or none.
+    fn prediction(truth: &[Point2<f64>], off: Option<f64>) -> Prediction {
+        let estimate = match off {
+            Some(d) => Ok(Estimate {
+                pose: Pose::from_axis_angle(&Vector3::zeros(), Vector3::new(0.0, 0.0, 500.0)),
+                keypoints: truth
+                    .iter()
+                    .map(|t| VotedKeypoint {
+                        location: Point2::new(t.x + d, t.y),
+                        inlier_ratio: 1.0,
+                        covariance: Matrix2::identity(),
+                        hypotheses: 1,
+                    })
+                    .collect(),
+                score: 1.0,
+            }),
+            None => Err("object not found".into()),
+        };
+        Prediction {
+            estimate,
+            mask: vec![],
+            foreground_pixels: 0,
+            field: None,
+            timings: Default::default(),
+            located: None,
+        }
+    }
+
+    #[test]
+    fn the_median_keypoint_error_counts_an_image_without_a_pose_as_infinitely_far() {
+        let truth: Vec<Point2<f64>> = (0..9).map(|k| Point2::new(k as f64, 2.0)).collect();
+        let mut sums = DiagnosticSums::default();
+        for off in [Some(1.0), Some(3.0), None, Some(2.0)] {
+            sums.add(&prediction(&truth, off), &truth);
+        }
+        let d = sums.finish();
+        // [1, 2, 3, inf]: the median is 2.5; the mean is over the estimates only.
+        assert!((d.median_keypoint_error_px.unwrap() - 2.5).abs() < 1e-12);
+        assert!((d.keypoint_error_px.unwrap() - 2.0).abs() < 1e-12);
+        sums.add(&prediction(&truth, None), &truth);
+        sums.add(&prediction(&truth, None), &truth);
+        // [1, 2, 3, inf, inf, inf]: half the images have no pose.
+        assert_eq!(sums.finish().median_keypoint_error_px, None);
+    }
 }

@@ -106,8 +106,9 @@ fn eval_checkpoints(a: &Args) -> Result<()> {
     let d = &e.diagnostics;
     let f = |v: Option<f64>, digits: usize| v.map_or("-".into(), |v| format!("{v:.digits$}"));
     println!(
-        "keypoint error {} px, hypothesis spread {} px, vector consistency {}, vectors within 10 deg {}",
+        "keypoint error {} px (median over images {} px), hypothesis spread {} px, vector consistency {}, vectors within 10 deg {}",
         f(d.keypoint_error_px, 2),
+        f(d.median_keypoint_error_px, 2),
         f(d.hypothesis_spread_px, 2),
         f(d.vector_consistency, 3),
         f(d.vectors_within_10deg, 3)
