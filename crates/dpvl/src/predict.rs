@@ -243,6 +243,13 @@ impl Predictor {
         let mut timings = Timings::default();
         let t0 = Instant::now();
         if let (Some(rule), true) = (&self.zoom, opts.zoom) {
+            if let Some(bad) = opts
+                .locator_scales
+                .iter()
+                .find(|s| !(s.is_finite() && **s > 0.0 && **s <= 2.0))
+            {
+                bail!("locator scale {bad}: expected a number above 0 and at most 2");
+            }
             let scales = match opts.locator_scales.is_empty() {
                 true => vec![rule.locator_scale],
                 false => opts.locator_scales.clone(),
@@ -591,7 +598,7 @@ struct Zoomed {
 
 /// The network on the rule's window around `visible`. While the zoomed mask's own box
 /// differs from the one the window was drawn on (IoU under 0.8), the window is drawn again
-/// on it, up to `opts.zoom_refinements` times: the locator's half-scale mask is coarse, and
+/// on it, up to `opts.zoom_refinements` times (at most 8): the locator's half-scale mask is coarse, and
 /// a large object it saw in pieces would otherwise be cut by its window.
 fn zoom_in<F>(
     image: &RgbImage,
@@ -622,7 +629,9 @@ where
         let object_pixels = largest.iter().filter(|&&m| m).count();
         let refined = mask_box(&largest, n as usize).map(|b| crop_box_to_image(&b, &crop));
         match refined {
-            Some(r) if refinements < opts.zoom_refinements && box_iou(&r, &located) < 0.8 => {
+            Some(r)
+                if refinements < opts.zoom_refinements.min(8) && box_iou(&r, &located) < 0.8 =>
+            {
                 located = r;
                 refinements += 1;
             }

@@ -329,3 +329,22 @@ fn a_window_on_a_piece_of_the_object_is_redrawn_on_the_whole_of_it() {
         assert!(refined > 0.8, "refined: IoU {refined} (from {once})");
     }
 }
+
+/// An absurd locator scale is refused before any image is resized to it.
+#[test]
+fn absurd_locator_scales_are_an_error() {
+    let predictor = shipped_ape();
+    let camera = predictor.training_camera().unwrap();
+    let image = RgbImage::new(camera.width, camera.height);
+    for bad in [0.0, -0.5, f64::NAN, 1e9] {
+        let opts = PredictOptions {
+            locator_scales: vec![0.5, bad],
+            ..Default::default()
+        };
+        let e = predictor
+            .predict_with(&image, &camera, &opts, |_, _| unreachable!("never run"))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("locator scale"), "{bad}: {e}");
+    }
+}
