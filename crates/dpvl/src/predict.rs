@@ -267,7 +267,8 @@ impl Predictor {
             // vectors agree best (the mean inlier ratio of the votes) wins: clutter that
             // fooled the half-scale view rarely gives a consistent field at full detail.
             // Measured on 100 held-out images (shipped ape): locator recall 0.81 with the
-            // largest region alone, 0.88 judged by the zoomed mask's size, 0.89 by the votes.
+            // largest region alone, 0.88 judged by the zoomed mask's size, 0.89 by the votes,
+            // 0.92 with the refinements below (docs/EXPERIMENTS.md).
             let mut best: Option<((f64, usize), Prediction, Zoomed)> = None;
             for visible in candidates {
                 let z = zoom_in(image, rule, &outputs, visible, opts)?;
@@ -598,8 +599,8 @@ struct Zoomed {
 
 /// The network on the rule's window around `visible`. While the zoomed mask's own box
 /// differs from the one the window was drawn on (IoU under 0.8), the window is drawn again
-/// on it, up to `opts.zoom_refinements` times (at most 8): the locator's half-scale mask is coarse, and
-/// a large object it saw in pieces would otherwise be cut by its window.
+/// on it, up to `opts.zoom_refinements` times (at most 8): the locator's half-scale mask is
+/// coarse, and a large object it saw in pieces would otherwise be cut by its window.
 fn zoom_in<F>(
     image: &RgbImage,
     rule: &CropRule,
