@@ -332,9 +332,9 @@ pub fn bench_predict(
     warmup: usize,
     precision: Precision,
     channels_last: bool,
-    zoom: bool,
+    opts: &crate::predict::PredictOptions,
 ) -> Result<PredictBench> {
-    use crate::predict::{PredictOptions, Predictor};
+    use crate::predict::Predictor;
     let runs = runs.max(1);
     let (mut net, mut vote, mut pnp) = (vec![], vec![], vec![]);
     let (w, h, fg, trained);
@@ -350,14 +350,10 @@ pub fn bench_predict(
                 height: img.height(),
                 ..cam
             };
-            let opts = PredictOptions {
-                zoom,
-                ..Default::default()
-            };
-            zoomed = zoom && p.zoom.is_some();
+            zoomed = opts.zoom && p.zoom.is_some();
             let mut last = 0;
             for r in 0..warmup + runs {
-                let out = p.predict(&img, &cam, &opts)?;
+                let out = p.predict(&img, &cam, opts)?;
                 last = out.foreground_pixels;
                 if r >= warmup {
                     net.push(out.timings.network_ms);

@@ -55,6 +55,12 @@ pub enum Bench {
         /// With a zoom-in checkpoint: time the whole-image path instead of locate-and-zoom.
         #[arg(long)]
         no_zoom: bool,
+        /// Zoom-in: how many of the locator's regions are zoomed in on (as `predict`).
+        #[arg(long, default_value_t = 3, value_parser = clap::value_parser!(u16).range(1..=64))]
+        locator_candidates: u16,
+        /// Zoom-in: how many times the window may be redrawn (as `predict`).
+        #[arg(long, default_value_t = 2, value_parser = clap::value_parser!(u16).range(0..=8))]
+        zoom_refinements: u16,
         /// fp32, bf16 (autocast: convolutions in bfloat16, fp32 weights and losses), or auto:
         /// bf16 on CUDA and on CPUs with AMX-BF16 or AVX512-BF16, fp32 elsewhere.
         #[arg(long, default_value = "auto")]
@@ -131,11 +137,19 @@ pub fn run(which: Bench) -> Result<()> {
             runs,
             warmup,
             no_zoom,
+            locator_candidates,
+            zoom_refinements,
             precision,
             nchw,
             json,
         } => {
             let precision = resolve_precision(precision, tch::Device::Cpu);
+            let opts = crate::predict::PredictOptions {
+                zoom: !no_zoom,
+                locator_candidates: locator_candidates as usize,
+                zoom_refinements: zoom_refinements as usize,
+                ..Default::default()
+            };
             let b = crate::bench::bench_predict(
                 checkpoint.as_deref(),
                 image.as_deref(),
@@ -143,7 +157,7 @@ pub fn run(which: Bench) -> Result<()> {
                 warmup,
                 precision,
                 !nchw,
-                !no_zoom,
+                &opts,
             )?;
             if json {
                 println!("{}", serde_json::to_string_pretty(&b)?);
