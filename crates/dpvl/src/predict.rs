@@ -269,16 +269,22 @@ impl Predictor {
             // Measured on 100 held-out images (shipped ape): locator recall 0.81 with the
             // largest region alone, 0.88 judged by the zoomed mask's size, 0.89 by the votes,
             // 0.92 with the refinements below (docs/EXPERIMENTS.md).
+            // Every window is warped from this (the mask is warp's, unused here).
+            let input = LabelledImage {
+                image: image.clone(),
+                mask: vec![false; (w * h) as usize],
+                keypoints: vec![],
+            };
             let mut best: Option<((f64, usize), Prediction, Zoomed)> = None;
             for visible in candidates {
-                let z = zoom_in(image, rule, &outputs, visible, opts)?;
-                let n = z.crop.size;
+                let z = zoom_in(&input, rule, &outputs, visible, opts)?;
+                let n = z.window.crop.size;
                 let pixels = z.object_pixels;
                 let mut p = self.vote_and_solve(
-                    z.mask.clone(),
-                    &z.field,
+                    z.window.mask.clone(),
+                    &z.window.field,
                     (n, n),
-                    Some(&z.crop),
+                    Some(&z.window.crop),
                     (w, h),
                     camera,
                     opts,
@@ -304,24 +310,12 @@ impl Predictor {
                 });
             };
             if opts.test_time_windows > 0 && p.estimate.is_ok() {
-                let mut windows = vec![Window {
-                    mask: z.mask,
-                    field: z.field,
-                    crop: z.crop,
-                }];
-                let input = LabelledImage {
-                    image: image.clone(),
-                    mask: vec![false; (w * h) as usize],
-                    keypoints: vec![],
-                };
+                let mut windows = vec![z.window];
                 for &(scale, deg) in TEST_TIME_WINDOWS.iter().take(opts.test_time_windows) {
                     let crop =
                         Crop::around(&z.located, scale, (0.0, 0.0), deg.to_radians(), rule.input)
                             .context("the located box makes no window")?;
-                    let n = crop.size;
-                    let patch = dpvl_data::augment::warp(&input, &crop.forward, n, n).image;
-                    let (mask, field) = checked(outputs(&patch, View::Crop(&crop))?, (n, n))?;
-                    windows.push(Window { mask, field, crop });
+                    windows.push(Window::run(&input, crop, &outputs)?);
                 }
                 let network_ms = ms(t0);
                 let mut q = self.vote_in_windows(windows, (w, h), camera, opts, p.timings)?;
@@ -373,9 +367,31 @@ impl Predictor {
             Some(c) => mask_to_image(&mask, c, image_size),
             None => mask.clone(),
         };
+        let field = VectorField::from_dense(&mask, field, w as usize, h as usize, 9)
+            .map_err(anyhow::Error::msg)?;
+        let voted = Voted {
+            field,
+            back: crop,
+            mask: image_mask,
+            foreground_pixels,
+        };
+        Ok(self.vote_and_pose(voted, camera, opts, timings, t1))
+    }
+
+    /// RANSAC voting on `v.field`, then PnP; the keypoints, their covariances and the field
+    /// go back to the image through `v.back`, when they are in a window's plane.
+    fn vote_and_pose(
+        &self,
+        v: Voted,
+        camera: &Camera,
+        opts: &PredictOptions,
+        timings: Timings,
+        t1: Instant,
+    ) -> Prediction {
+        let foreground_pixels = v.foreground_pixels;
         let mut prediction = Prediction {
             estimate: Err(String::new()),
-            mask: image_mask,
+            mask: v.mask,
             foreground_pixels,
             field: None,
             timings,
@@ -387,29 +403,27 @@ impl Predictor {
                 opts.min_foreground
             ));
             prediction.timings.voting_ms = ms(t1);
-            return Ok(prediction);
+            return prediction;
         }
-        let field = VectorField::from_dense(&mask, field, w as usize, h as usize, 9)
-            .map_err(anyhow::Error::msg)?;
-        let voted = vote_keypoints(&field, &opts.vote);
+        let voted = vote_keypoints(&v.field, &opts.vote);
         prediction.timings.voting_ms = ms(t1);
-        prediction.field = Some(match crop {
-            Some(c) => field_to_image(&field, c),
-            None => field,
+        prediction.field = Some(match v.back {
+            Some(c) => field_to_image(&v.field, c),
+            None => v.field,
         });
         let Some(mut keypoints) = voted.into_iter().collect::<Option<Vec<VotedKeypoint>>>() else {
             prediction.estimate =
                 Err("object not found: the vectors do not agree on every keypoint".into());
-            return Ok(prediction);
+            return prediction;
         };
-        if let Some(c) = crop {
+        if let Some(c) = v.back {
             for k in &mut keypoints {
                 k.location = c.to_image(&k.location);
                 k.covariance = c.covariance_to_image(&k.covariance);
             }
         }
         self.solve(&mut prediction, keypoints, camera, opts);
-        Ok(prediction)
+        prediction
     }
 
     /// Voting and PnP on several windows of the image at once: each window's foreground goes
@@ -450,39 +464,17 @@ impl Predictor {
                 }));
             }
         }
-        let foreground_pixels = pixels.len();
-        let field = VectorField {
-            pixels,
-            vectors: per_keypoint.concat(),
-            keypoints: 9,
-        };
-        let mut prediction = Prediction {
-            estimate: Err(String::new()),
+        let voted = Voted {
+            foreground_pixels: pixels.len(),
+            field: VectorField {
+                pixels,
+                vectors: per_keypoint.concat(),
+                keypoints: 9,
+            },
+            back: None,
             mask: image_mask,
-            foreground_pixels,
-            field: None,
-            timings,
-            located: None,
         };
-        if foreground_pixels < opts.min_foreground.max(2) {
-            prediction.estimate = Err(format!(
-                "object not found: {foreground_pixels} foreground pixels (at least {} needed)",
-                opts.min_foreground
-            ));
-            prediction.timings.voting_ms = ms(t1);
-            return Ok(prediction);
-        }
-        let voted = vote_keypoints(&field, &opts.vote);
-        prediction.timings.voting_ms = ms(t1);
-        prediction.field = Some(field);
-        match voted.into_iter().collect::<Option<Vec<VotedKeypoint>>>() {
-            Some(keypoints) => self.solve(&mut prediction, keypoints, camera, opts),
-            None => {
-                prediction.estimate =
-                    Err("object not found: the vectors do not agree on every keypoint".into())
-            }
-        }
-        Ok(prediction)
+        Ok(self.vote_and_pose(voted, camera, opts, timings, t1))
     }
 
     /// EPnP + refinement on image-plane keypoints, into `prediction`.
@@ -529,6 +521,28 @@ struct Window {
     mask: Vec<bool>,
     field: Vec<f32>,
     crop: Crop,
+}
+
+impl Window {
+    /// `outputs` on the window `crop` of `input`.
+    fn run<F>(input: &LabelledImage, crop: Crop, outputs: &F) -> Result<Window>
+    where
+        F: Fn(&RgbImage, View) -> Result<NetworkOutputs>,
+    {
+        let n = crop.size;
+        let patch = dpvl_data::augment::warp(input, &crop.forward, n, n).image;
+        let (mask, field) = checked(outputs(&patch, View::Crop(&crop))?, (n, n))?;
+        Ok(Window { mask, field, crop })
+    }
+}
+
+/// What the vote gets: the foreground's vectors (in the plane of `back`, a window, or the
+/// image's own without it) and the image's mask to report.
+struct Voted<'a> {
+    field: VectorField,
+    back: Option<&'a Crop>,
+    mask: Vec<bool>,
+    foreground_pixels: usize,
 }
 
 /// A network's output on one input: the argmax mask (`H * W`, row-major) and the
@@ -588,11 +602,9 @@ where
 
 /// One located candidate, zoomed in on.
 struct Zoomed {
-    crop: Crop,
+    window: Window,
     /// The box the window was drawn on: the locator's, or the zoomed mask's after refinement.
     located: BoxPx,
-    mask: Vec<bool>,
-    field: Vec<f32>,
     /// The zoomed mask's largest region, in crop pixels: how much object the window shows.
     object_pixels: usize,
 }
@@ -602,7 +614,7 @@ struct Zoomed {
 /// on it, up to `opts.zoom_refinements` times (at most 8): the locator's half-scale mask is
 /// coarse, and a large object it saw in pieces would otherwise be cut by its window.
 fn zoom_in<F>(
-    image: &RgbImage,
+    input: &LabelledImage,
     rule: &CropRule,
     outputs: &F,
     visible: BoxPx,
@@ -611,24 +623,17 @@ fn zoom_in<F>(
 where
     F: Fn(&RgbImage, View) -> Result<NetworkOutputs>,
 {
-    let (w, h) = image.dimensions();
-    let input = LabelledImage {
-        image: image.clone(),
-        mask: vec![false; (w * h) as usize],
-        keypoints: vec![],
-    };
     let mut located = visible;
     let mut refinements = 0;
     loop {
         let crop = rule
             .at_inference(&located)
             .context("the located box makes no window")?;
-        let n = crop.size;
-        let patch = dpvl_data::augment::warp(&input, &crop.forward, n, n).image;
-        let (mask, field) = checked(outputs(&patch, View::Crop(&crop))?, (n, n))?;
-        let largest = keep_large_components(&mask, n as usize, n as usize, 1.0);
+        let window = Window::run(input, crop, outputs)?;
+        let n = window.crop.size as usize;
+        let largest = keep_large_components(&window.mask, n, n, 1.0);
         let object_pixels = largest.iter().filter(|&&m| m).count();
-        let refined = mask_box(&largest, n as usize).map(|b| crop_box_to_image(&b, &crop));
+        let refined = mask_box(&largest, n).map(|b| crop_box_to_image(&b, &window.crop));
         match refined {
             Some(r)
                 if refinements < opts.zoom_refinements.min(8) && box_iou(&r, &located) < 0.8 =>
@@ -638,10 +643,8 @@ where
             }
             _ => {
                 return Ok(Zoomed {
-                    crop,
+                    window,
                     located,
-                    mask,
-                    field,
                     object_pixels,
                 })
             }
