@@ -108,16 +108,9 @@ fn a_resumed_gradnorm_run_equals_an_uninterrupted_one() {
         ..small_config()
     };
     let log = check_resume("resume-gradnorm", cfg);
-    let header: Vec<&str> = log.lines().next().unwrap().split(',').collect();
-    let col = |name: &str| header.iter().position(|c| *c == name).unwrap();
-    let (ws, wv) = (col("weight_seg"), col("weight_vector"));
-    let rows: Vec<(f64, f64)> = log
-        .lines()
-        .skip(1)
-        .map(|l| {
-            let f: Vec<&str> = l.split(',').collect();
-            (f[ws].parse().unwrap(), f[wv].parse().unwrap())
-        })
+    let rows: Vec<(f64, f64)> = log_column(&log, "weight_seg")
+        .into_iter()
+        .zip(log_column(&log, "weight_vector"))
         .collect();
     assert_eq!(rows.len(), 4);
     assert_eq!(rows[0], (1.0, 1.0), "GradNorm starts from equal weights");
@@ -148,13 +141,7 @@ fn the_learning_rate_warms_up_linearly_and_resumes_on_the_same_line() {
     run_steps(&set, &cfg, &dir.join("run"), false, 2).unwrap();
     run_steps(&set, &cfg, &dir.join("run"), true, 5).unwrap();
     let log = std::fs::read_to_string(dir.join("run").join("log.csv")).unwrap();
-    let header: Vec<&str> = log.lines().next().unwrap().split(',').collect();
-    let col = header.iter().position(|c| *c == "lr").unwrap();
-    let lrs: Vec<f64> = log
-        .lines()
-        .skip(1)
-        .map(|l| l.split(',').nth(col).unwrap().parse().unwrap())
-        .collect();
+    let lrs = log_column(&log, "lr");
     let want = [0.25e-3, 0.5e-3, 0.75e-3, 1e-3, 1e-3];
     assert_eq!(lrs.len(), want.len(), "{log}");
     for (got, want) in lrs.iter().zip(want) {
@@ -408,15 +395,22 @@ fn bad_training_input_is_a_clear_error() {
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
-/// The mean of `column` of a training log over the steps `from..to`.
-fn log_mean(log: &str, column: &str, from: usize, to: usize) -> f64 {
+/// Every step's value of `column` in a training log.
+fn log_column(log: &str, column: &str) -> Vec<f64> {
     let header: Vec<&str> = log.lines().next().unwrap().split(',').collect();
     let col = header.iter().position(|c| *c == column).unwrap();
-    let values: Vec<f64> = log
-        .lines()
-        .skip(1 + from)
-        .take(to - from)
+    log.lines()
+        .skip(1)
         .map(|l| l.split(',').nth(col).unwrap().parse().unwrap())
+        .collect()
+}
+
+/// The mean of `column` of a training log over the steps `from..to`.
+fn log_mean(log: &str, column: &str, from: usize, to: usize) -> f64 {
+    let values: Vec<f64> = log_column(log, column)
+        .into_iter()
+        .skip(from)
+        .take(to - from)
         .collect();
     assert_eq!(values.len(), to - from, "the log has fewer than {to} steps");
     values.iter().sum::<f64>() / values.len() as f64
