@@ -27,6 +27,23 @@ pub struct CheckpointEval {
     pub results_csv: PathBuf,
     pub pnp: crate::predict::PnpMode,
     pub diagnostics: KeypointDiagnostics,
+    /// Zoom-in checkpoints: the locator's box on each image against the truth, to see which
+    /// instances it misses (small ones, occluded ones, or clutter it prefers).
+    pub locator_checks: Vec<LocatorCheck>,
+}
+
+/// The located box of one image against the object's visible instances.
+#[derive(Clone, Debug, Serialize)]
+pub struct LocatorCheck {
+    pub scene_id: u32,
+    pub im_id: u32,
+    /// x0, y0, x1, y1 in image pixels; none when nothing was located.
+    pub located: Option<[f64; 4]>,
+    /// The best box IoU with a visible instance (>= 0.5 counts as found).
+    pub best_iou: f64,
+    /// The visible share and visible pixels of the largest visible instance.
+    pub visib_fract: f64,
+    pub px_count_visib: u64,
 }
 
 /// How good the voted keypoints and the vector field are, against the ground truth: the
@@ -101,33 +118,49 @@ impl DiagnosticSums {
         }
     }
 
-    /// The locator's box against the object's visible boxes (x, y, w, h as BOP stores them).
-    fn add_location(&mut self, p: &crate::predict::Prediction, visible: &[[i64; 4]]) {
+    /// The locator's box against the object's visible instances (boxes as BOP stores them:
+    /// x, y, w, h).
+    fn add_location(
+        &mut self,
+        p: &crate::predict::Prediction,
+        visible: &[&dpvl_data::bop::GtInfo],
+        (scene_id, im_id): (u32, u32),
+    ) -> LocatorCheck {
+        let largest = visible.iter().max_by_key(|v| v.px_count_visib);
+        let mut check = LocatorCheck {
+            scene_id,
+            im_id,
+            located: p.located,
+            best_iou: 0.0,
+            visib_fract: largest.map_or(0.0, |v| v.visib_fract),
+            px_count_visib: largest.map_or(0, |v| v.px_count_visib),
+        };
         let Some(found) = p.located else {
             self.located.1 += visible.len().min(1);
             self.false_located.1 += 1;
-            return;
+            return check;
         };
-        let boxes: Vec<[f64; 4]> = visible
+        check.best_iou = visible
             .iter()
-            .map(|b| {
-                [
+            .map(|v| {
+                let b = v.bbox_visib;
+                let b = [
                     b[0] as f64,
                     b[1] as f64,
                     (b[0] + b[2]) as f64,
                     (b[1] + b[3]) as f64,
-                ]
+                ];
+                dpvl_geometry::crop::box_iou(&found, &b)
             })
-            .collect();
-        let hit = boxes
-            .iter()
-            .any(|b| dpvl_geometry::crop::box_iou(&found, b) >= 0.5);
+            .fold(0.0, f64::max);
+        let hit = check.best_iou >= 0.5;
         if !visible.is_empty() {
             self.located.0 += hit as usize;
             self.located.1 += 1;
         }
         self.false_located.0 += !hit as usize;
         self.false_located.1 += 1;
+        check
     }
 
     fn finish(&self) -> KeypointDiagnostics {
@@ -218,6 +251,7 @@ pub fn evaluate_checkpoints(a: &EvalArgs) -> Result<CheckpointEval> {
     let mut results = vec![];
     let (mut not_found, mut timings) = (0usize, [0f64; 3]);
     let mut diagnostics = DiagnosticSums::default();
+    let mut locator_checks = vec![];
     for (n, (pi, scene, im)) in jobs.iter().enumerate() {
         let predictor = &predictors[*pi];
         let img = read_rgb(&scene.rgb_path(im.im_id)?)?;
@@ -232,16 +266,15 @@ pub fn evaluate_checkpoints(a: &EvalArgs) -> Result<CheckpointEval> {
             .map(|g| g.pose);
         if predictor.zoom.is_some() && a.options.zoom {
             // The visible boxes of this object's instances that show at all.
-            let visible: Vec<[i64; 4]> = im
+            let visible: Vec<&dpvl_data::bop::GtInfo> = im
                 .instances
                 .iter()
                 .enumerate()
                 .filter(|(_, g)| g.obj_id == predictor.meta.obj_id)
                 .filter_map(|(i, _)| im.info.as_ref().map(|info| &info[i]))
                 .filter(|info| info.px_count_visib > 0)
-                .map(|info| info.bbox_visib)
                 .collect();
-            diagnostics.add_location(&p, &visible);
+            locator_checks.push(diagnostics.add_location(&p, &visible, (scene.id, im.im_id)));
         }
         if let Some(gt) = &gt {
             let truth: Option<Vec<_>> = predictor
@@ -303,6 +336,7 @@ pub fn evaluate_checkpoints(a: &EvalArgs) -> Result<CheckpointEval> {
         results_csv: csv,
         pnp: a.options.pnp,
         diagnostics: diagnostics.finish(),
+        locator_checks,
         report,
     };
     std::fs::write(a.out.join("table.txt"), format_table(&out.report))
@@ -451,5 +485,44 @@ mod tests {
         sums.add(&prediction(&truth, None), &truth);
         // [1, 2, 3, inf, inf, inf]: half the images have no pose.
         assert_eq!(sums.finish().median_keypoint_error_px, None);
+    }
+
+    fn info(bbox_visib: [i64; 4], px: u64, fract: f64) -> dpvl_data::bop::GtInfo {
+        dpvl_data::bop::GtInfo {
+            bbox_obj: bbox_visib,
+            bbox_visib,
+            px_count_all: px,
+            px_count_valid: px,
+            px_count_visib: px,
+            visib_fract: fract,
+        }
+    }
+
+    #[test]
+    fn the_locator_check_scores_the_best_instance_and_counts_misses() {
+        let truth: Vec<Point2<f64>> = vec![];
+        let (small, large) = (
+            info([0, 0, 10, 10], 80, 0.3),
+            info([100, 100, 40, 20], 700, 0.9),
+        );
+        let visible = [&small, &large];
+        let mut sums = DiagnosticSums::default();
+        // On the large instance, shifted by a quarter of its width: IoU 30/50.
+        let mut p = prediction(&truth, None);
+        p.located = Some([110.0, 100.0, 150.0, 120.0]);
+        let c = sums.add_location(&p, &visible, (3, 7));
+        assert!((c.best_iou - 0.6).abs() < 1e-12, "{}", c.best_iou);
+        assert_eq!((c.scene_id, c.im_id, c.px_count_visib), (3, 7, 700));
+        assert!((c.visib_fract - 0.9).abs() < 1e-12);
+        // On clutter: no overlap, a false positive.
+        p.located = Some([300.0, 300.0, 340.0, 320.0]);
+        assert_eq!(sums.add_location(&p, &visible, (3, 8)).best_iou, 0.0);
+        // Nothing located: a miss, and no box to report.
+        p.located = None;
+        let c = sums.add_location(&p, &visible, (3, 9));
+        assert_eq!((c.located, c.best_iou), (None, 0.0));
+        let d = sums.finish();
+        assert!((d.locator_recall.unwrap() - 1.0 / 3.0).abs() < 1e-12);
+        assert!((d.locator_false_positives_per_image.unwrap() - 1.0 / 3.0).abs() < 1e-12);
     }
 }
