@@ -2,8 +2,11 @@
 # The zoom-in study (docs/EXPERIMENTS.md, "The zoom-in study"): which recipe leaves the
 # "point at the middle" plateau soonest on this CPU. Every arm trains on the same data from
 # random weights, one after the other (never side by side: the timings need an idle machine),
-# first for the same wall-clock budget, scored every CHUNK minutes, then for the same number of
-# samples. Resumable: rerun the same command and finished pieces are skipped.
+# for the same wall-clock budget, scored every CHUNK minutes. The same-samples budget costs no
+# second run: the first arm (fp32, the slowest) sets it, and every later arm's run is
+# snapshotted when it reaches that many samples (a run resumes exactly, so the snapshot is what
+# a run stopped there would give); an arm slower than that goes on past its budget to reach it.
+# Resumable: rerun the same command and finished pieces are skipped.
 #
 #   scripts/zoom_study.sh OBJ TRAIN_DIR HELD_DIR [ARM ...]
 #
@@ -11,10 +14,10 @@
 # (the commands that make them are in docs/EXPERIMENTS.md). Without ARM names every arm runs.
 # Environment: STUDY (the runs' root, default ~/.cache/dpvl-runs/study), DPVL (the binary,
 # default target/release/dpvl), MINUTES (the wall-clock budget, default 45), CHUNK (minutes
-# between scores, default 15), SAMPLES (the samples budget, default: the fewest any arm reached
-# in MINUTES), NICE (default 19).
+# between scores, default 15), SAMPLES (the samples budget, default: what the first arm run
+# reached in MINUTES), NICE (default 19).
 set -euo pipefail
-[ $# -ge 3 ] || { sed -n 2,16p "$0"; exit 2; }
+[ $# -ge 3 ] || { sed -n 2,20p "$0"; exit 2; }
 OBJ=$1 TRAIN=$2 HELD=$3
 shift 3
 STUDY=${STUDY:-$HOME/.cache/dpvl-runs/study}
@@ -27,18 +30,18 @@ mkdir -p "$OUT"
 
 # name | training flags. Every arm: lambda 1e-3 unless said, 10% negative windows, a 200-step
 # warm-up, seed 0, precision auto (bf16 here) unless said. The learning rate scales with the
-# batch (1e-3 at 16).
+# batch (1e-3 at 16). fp32 comes first: it is the slowest, and sets the samples budget.
 ARMS="
+zoom96_fp32|--size zoom96 --batch 16 --lr 1e-3 --precision fp32
 native128|--size 128x128 --batch 8 --lr 5e-4
 zoom128|--size zoom128 --batch 8 --lr 5e-4
 zoom96|--size zoom96 --batch 16 --lr 1e-3
 zoom64|--size zoom64 --batch 16 --lr 1e-3
-zoom96_fp32|--size zoom96 --batch 16 --lr 1e-3 --precision fp32
 zoom96_b8|--size zoom96 --batch 8 --lr 5e-4
 zoom96_b32|--size zoom96 --batch 32 --lr 2e-3
 zoom96_lambda0|--size zoom96 --batch 16 --lr 1e-3 --lambda 0
 "
-COMMON="--object $OBJ --background-crops 0.1 --warmup-steps 200 --seed 0 --checkpoint-every 200 --val $HELD --val-count 50"
+COMMON=(--object "$OBJ" --background-crops 0.1 --warmup-steps 200 --seed 0 --checkpoint-every 200 --val "$HELD" --val-count 50)
 
 WANT=("$@")
 wanted() {
@@ -52,60 +55,79 @@ score() { # checkpoint, eval folder
     nice -n "$NICE" "$DPVL" eval --checkpoint "$1" --dataset "$HELD" --out "$2" > "$2.log" 2>&1
 }
 
-# The wall-clock budget, in CHUNK-minute pieces, each piece's checkpoint scored.
+steps_done() { # run folder: the steps its log has
+    local n
+    n=$(tail -n 1 "$1/log.csv" 2>/dev/null | cut -d, -f1)
+    [[ "$n" =~ ^[0-9]+$ ]] && echo $((n + 1)) || echo 0
+}
+
+train() { # arm folder, flags, then train's own stopping flags
+    local run=$1 flags=$2
+    shift 2
+    # shellcheck disable=SC2086
+    nice -n "$NICE" "$DPVL" train --data "$TRAIN" --out "$run/train" "${COMMON[@]}" $flags \
+        --resume "$@" >> "$run/train.log" 2>&1
+}
+
+# The run as it stands, as the samples budget's checkpoint with its logs (for the report).
+snapshot() { # arm folder
+    local to=$1/samples_$SAMPLES
+    mkdir -p "$to/train"
+    cp "$1/train/log.csv" "$1/train/val_log.csv" "$to/train/" 2>/dev/null || true
+    cp "$1/train/checkpoint.safetensors" "$to/checkpoint.safetensors.part"
+    mv "$to/checkpoint.safetensors.part" "$to/checkpoint.safetensors"
+}
+
+SAMPLES=${SAMPLES:-$(cat "$OUT/samples_budget" 2>/dev/null || true)}
 while IFS='|' read -r name flags; do
     [ -n "$name" ] || continue
     wanted "$name" || continue
     run=$OUT/$name
     mkdir -p "$run"
-    sed -n 's/.*--batch \([0-9]*\).*/\1/p' <<< "$flags" > "$run/batch"
+    batch=$(sed -n 's/.*--batch \([0-9]*\).*/\1/p' <<< "$flags")
+    echo "$batch" > "$run/batch"
+    # The wall-clock budget, in CHUNK-minute pieces, each piece's checkpoint scored; stopping
+    # on the way at the samples budget, when there is one, for its snapshot.
     for ((m = CHUNK; m <= MINUTES; m += CHUNK)); do
         ck=$run/ck_${m}min.safetensors
         if [ ! -f "$ck" ]; then
             echo "$(date -u +%H:%M) $name: minutes $((m - CHUNK))-$m"
-            # shellcheck disable=SC2086
-            nice -n "$NICE" "$DPVL" train --data "$TRAIN" --out "$run/train" $COMMON $flags \
-                --minutes "$CHUNK" --resume >> "$run/train.log" 2>&1
+            start=$(date +%s)
+            if [ -n "$SAMPLES" ] && [ ! -f "$run/samples_$SAMPLES/checkpoint.safetensors" ]; then
+                target=$(((SAMPLES + batch - 1) / batch))
+                train "$run" "$flags" --minutes "$CHUNK" --max-steps "$target"
+                if [ "$(steps_done "$run/train")" -ge "$target" ]; then
+                    snapshot "$run"
+                    left=$((CHUNK * 60 - ($(date +%s) - start)))
+                    [ "$left" -lt 10 ] || train "$run" "$flags" --minutes "$(awk "BEGIN{print $left/60}")"
+                fi
+            else
+                train "$run" "$flags" --minutes "$CHUNK"
+            fi
             cp "$run/train/checkpoint.safetensors" "$ck.part" && mv "$ck.part" "$ck"
         fi
         score "$ck" "$run/eval_${m}min"
     done
-done <<< "$ARMS"
-
-# The samples budget: every arm again from scratch, up to the same number of samples.
-if [ -z "${SAMPLES:-}" ]; then
-    SAMPLES=$(python3 - "$OUT" <<'EOF'
-import csv, os, sys
-least = None
-for arm in sorted(os.listdir(sys.argv[1])):
-    log = os.path.join(sys.argv[1], arm, "train", "log.csv")
-    if not os.path.isfile(log):
-        continue
-    rows = list(csv.DictReader(open(log)))
-    if rows:
-        batch = int(open(os.path.join(sys.argv[1], arm, "batch")).read())
-        n = (int(rows[-1]["step"]) + 1) * batch
-        least = n if least is None else min(least, n)
-print(least or 0)
-EOF
-)
-fi
-[ "$SAMPLES" -gt 0 ] || { echo "no arm has trained yet: no samples budget"; exit 0; }
-echo "samples budget: $SAMPLES"
-while IFS='|' read -r name flags; do
-    [ -n "$name" ] || continue
-    wanted "$name" || continue
-    batch=$(sed -n 's/.*--batch \([0-9]*\).*/\1/p' <<< "$flags")
-    run=$OUT/$name/samples_$SAMPLES
-    mkdir -p "$run"
-    ck=$run/checkpoint.safetensors
-    if [ ! -f "$ck" ]; then
-        echo "$(date -u +%H:%M) $name: $SAMPLES samples"
-        # shellcheck disable=SC2086
-        nice -n "$NICE" "$DPVL" train --data "$TRAIN" --out "$run/train" $COMMON $flags \
-            --max-steps $(((SAMPLES + batch - 1) / batch)) --resume >> "$run/train.log" 2>&1
-        cp "$run/train/checkpoint.safetensors" "$ck.part" && mv "$ck.part" "$ck"
+    # The first arm to finish sets the samples budget.
+    if [ -z "$SAMPLES" ]; then
+        SAMPLES=$(($(steps_done "$run/train") * batch))
+        echo "$SAMPLES" > "$OUT/samples_budget"
+        echo "samples budget: $SAMPLES (from $name)"
     fi
-    score "$ck" "$run/eval"
+    # An arm slower than the first goes on past its budget to the same samples.
+    if [ ! -f "$run/samples_$SAMPLES/checkpoint.safetensors" ]; then
+        target=$(((SAMPLES + batch - 1) / batch))
+        if [ "$(steps_done "$run/train")" -lt "$target" ]; then
+            echo "$(date -u +%H:%M) $name: on to $SAMPLES samples"
+            train "$run" "$flags" --max-steps "$target"
+        fi
+        if [ "$(steps_done "$run/train")" -eq "$target" ]; then
+            snapshot "$run"
+        else
+            echo "$name: already past $SAMPLES samples, so no snapshot of them (rerun the arm from scratch)"
+        fi
+    fi
+    [ -f "$run/samples_$SAMPLES/checkpoint.safetensors" ] &&
+        score "$run/samples_$SAMPLES/checkpoint.safetensors" "$run/samples_$SAMPLES/eval"
 done <<< "$ARMS"
 echo "done: python3 scripts/zoom_study_report.py $OUT"
