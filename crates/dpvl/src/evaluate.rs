@@ -201,6 +201,43 @@ pub struct EvalArgs<'a> {
 }
 
 pub fn evaluate_checkpoints(a: &EvalArgs) -> Result<CheckpointEval> {
+    Ok(evaluate_checkpoints_in_modes(a, &[])?.0)
+}
+
+/// The poses of one PnP mode over the images, as they come.
+#[derive(Default)]
+struct Scored {
+    results: Vec<BopResult>,
+    not_found: usize,
+    pnp_ms: f64,
+}
+
+impl Scored {
+    fn add(&mut self, scene_id: u32, im_id: u32, obj_id: u32, p: &crate::predict::Prediction) {
+        self.pnp_ms += p.timings.pnp_ms;
+        match &p.estimate {
+            Ok(e) => self.results.push(BopResult {
+                scene_id,
+                im_id,
+                obj_id,
+                score: e.score,
+                pose: e.pose,
+                time: (p.timings.network_ms + p.timings.voting_ms + p.timings.pnp_ms) / 1e3,
+            }),
+            Err(_) => self.not_found += 1,
+        }
+    }
+}
+
+/// [`evaluate_checkpoints`] in `a.options.pnp`, and in each of `other_modes` too: PnP again on
+/// the same voted keypoints (the network and the vote run once per image), each mode's CSV,
+/// table and report in its own folder (overlays only in `a.out`). With the locator, a
+/// candidate's PnP failing in one mode and not in the other can change the winner, so the
+/// other modes' figures may differ from a separate run's in such images.
+pub fn evaluate_checkpoints_in_modes(
+    a: &EvalArgs,
+    other_modes: &[(crate::predict::PnpMode, &Path)],
+) -> Result<(CheckpointEval, Vec<CheckpointEval>)> {
     let ds = BopDataset::open(a.dataset)?;
     let mut predictors = vec![];
     for c in a.checkpoints {
@@ -213,7 +250,9 @@ pub fn evaluate_checkpoints(a: &EvalArgs) -> Result<CheckpointEval> {
         bail!("none of the checkpoints is for the objects asked for");
     }
     let obj_ids: Vec<u32> = predictors.iter().map(|p| p.meta.obj_id).collect();
-    std::fs::create_dir_all(a.out).with_context(|| format!("cannot create {}", a.out.display()))?;
+    for out in std::iter::once(a.out).chain(other_modes.iter().map(|m| m.1)) {
+        std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
+    }
 
     // The images that show each object, as BOP's test targets do.
     let mut jobs = vec![];
@@ -248,8 +287,9 @@ pub fn evaluate_checkpoints(a: &EvalArgs) -> Result<CheckpointEval> {
         )
         .expect("valid template"),
     );
-    let mut results = vec![];
-    let (mut not_found, mut timings) = (0usize, [0f64; 3]);
+    let mut scored = Scored::default();
+    let mut others: Vec<Scored> = other_modes.iter().map(|_| Scored::default()).collect();
+    let mut timings = [0f64; 2];
     let mut diagnostics = DiagnosticSums::default();
     let mut locator_checks = vec![];
     for (n, (pi, scene, im)) in jobs.iter().enumerate() {
@@ -288,17 +328,15 @@ pub fn evaluate_checkpoints(a: &EvalArgs) -> Result<CheckpointEval> {
         }
         timings[0] += p.timings.network_ms;
         timings[1] += p.timings.voting_ms;
-        timings[2] += p.timings.pnp_ms;
-        match &p.estimate {
-            Ok(e) => results.push(BopResult {
-                scene_id: scene.id,
-                im_id: im.im_id,
-                obj_id: predictor.meta.obj_id,
-                score: e.score,
-                pose: e.pose,
-                time: (p.timings.network_ms + p.timings.voting_ms + p.timings.pnp_ms) / 1e3,
-            }),
-            Err(_) => not_found += 1,
+        let obj_id = predictor.meta.obj_id;
+        scored.add(scene.id, im.im_id, obj_id, &p);
+        for (o, (mode, _)) in others.iter_mut().zip(other_modes) {
+            o.add(
+                scene.id,
+                im.im_id,
+                obj_id,
+                &predictor.with_pnp(&p, &camera, *mode),
+            );
         }
         if a.overlays > 0 && n % every == 0 && n / every < a.overlays {
             let path = a.out.join("overlays").join(format!(
@@ -307,42 +345,48 @@ pub fn evaluate_checkpoints(a: &EvalArgs) -> Result<CheckpointEval> {
             ));
             write_overlay(predictor, &img, &camera, &p, gt.as_ref(), &path)?;
         }
-        pb.set_message(format!("{} estimates", results.len()));
+        pb.set_message(format!("{} estimates", scored.results.len()));
         pb.inc(1);
     }
     pb.finish_and_clear();
-    let csv = a.out.join("results.csv");
-    dpvl_data::results::write_results(&csv, &results)?;
-    // Scored from the CSV just written, so that the table is exactly what `--results` gives.
-    let back = dpvl_data::results::read_results(&csv)?;
-    let scored: std::collections::HashSet<(u32, u32, u32)> = jobs
+    let scored_jobs: std::collections::HashSet<(u32, u32, u32)> = jobs
         .iter()
         .map(|(pi, s, im)| (s.id, im.im_id, predictors[*pi].meta.obj_id))
         .collect();
-    let report = evaluate(
-        &restrict(&ds, &scored),
-        &back,
-        Some(&obj_ids),
-        &Thresholds::default(),
-    )?;
+    let ds = restrict(&ds, &scored_jobs);
+    let diagnostics = diagnostics.finish();
     let n = jobs.len() as f64;
-    let out = CheckpointEval {
-        images: jobs.len(),
-        estimates: results.len(),
-        not_found,
-        mean_network_ms: timings[0] / n,
-        mean_voting_ms: timings[1] / n,
-        mean_pnp_ms: timings[2] / n,
-        results_csv: csv,
-        pnp: a.options.pnp,
-        diagnostics: diagnostics.finish(),
-        locator_checks,
-        report,
+    let finish = |scored: Scored, pnp, out: &Path| -> Result<CheckpointEval> {
+        let csv = out.join("results.csv");
+        dpvl_data::results::write_results(&csv, &scored.results)?;
+        // Scored from the CSV just written, so that the table is exactly what `--results` gives.
+        let back = dpvl_data::results::read_results(&csv)?;
+        let report = evaluate(&ds, &back, Some(&obj_ids), &Thresholds::default())?;
+        let e = CheckpointEval {
+            images: jobs.len(),
+            estimates: scored.results.len(),
+            not_found: scored.not_found,
+            mean_network_ms: timings[0] / n,
+            mean_voting_ms: timings[1] / n,
+            mean_pnp_ms: scored.pnp_ms / n,
+            results_csv: csv,
+            pnp,
+            diagnostics: diagnostics.clone(),
+            locator_checks: locator_checks.clone(),
+            report,
+        };
+        std::fs::write(out.join("table.txt"), format_table(&e.report))
+            .with_context(|| format!("cannot write {}", out.display()))?;
+        dpvl_data::bop::write_json(&out.join("report.json"), &e)?;
+        Ok(e)
     };
-    std::fs::write(a.out.join("table.txt"), format_table(&out.report))
-        .with_context(|| format!("cannot write {}", a.out.display()))?;
-    dpvl_data::bop::write_json(&a.out.join("report.json"), &out)?;
-    Ok(out)
+    let main = finish(scored, a.options.pnp, a.out)?;
+    let others = others
+        .into_iter()
+        .zip(other_modes)
+        .map(|(s, (mode, out))| finish(s, *mode, out))
+        .collect::<Result<Vec<_>>>()?;
+    Ok((main, others))
 }
 
 /// The dataset with only the (scene, image, object) instances that were predicted, so that

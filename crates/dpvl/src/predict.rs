@@ -477,6 +477,20 @@ impl Predictor {
         Ok(self.vote_and_pose(voted, camera, opts, timings, t1))
     }
 
+    /// `p` with its pose solved again in another PnP mode, from the same voted keypoints (a
+    /// prediction without a pose stays as it is).
+    pub fn with_pnp(&self, p: &Prediction, camera: &Camera, pnp: PnpMode) -> Prediction {
+        let mut q = p.clone();
+        if let Ok(e) = &p.estimate {
+            let opts = PredictOptions {
+                pnp,
+                ..Default::default()
+            };
+            self.solve(&mut q, e.keypoints.clone(), camera, &opts);
+        }
+        q
+    }
+
     /// EPnP + refinement on image-plane keypoints, into `prediction`.
     fn solve(
         &self,

@@ -348,3 +348,54 @@ fn absurd_locator_scales_are_an_error() {
         assert!(e.contains("locator scale"), "{bad}: {e}");
     }
 }
+
+/// The oracle's vectors with every third pixel's turned by 4 degrees, so that the votes have a
+/// spread and the two PnP modes give different poses.
+fn turned(truth: &Truth, input: &RgbImage, view: View) -> Result<NetworkOutputs> {
+    let (mask, mut field) = truth.outputs(input, view)?;
+    let hw = mask.len();
+    let (s, c) = 4f32.to_radians().sin_cos();
+    for k in 0..9 {
+        for at in (0..hw).step_by(3) {
+            let (x, y) = (field[2 * k * hw + at], field[(2 * k + 1) * hw + at]);
+            field[2 * k * hw + at] = c * x - s * y;
+            field[(2 * k + 1) * hw + at] = s * x + c * y;
+        }
+    }
+    Ok((mask, field))
+}
+
+#[test]
+fn a_pose_solved_again_in_the_other_pnp_mode_is_that_mode_s_pose() {
+    let predictor = shipped_ape();
+    let camera = predictor.training_camera().unwrap();
+    let image = RgbImage::new(camera.width, camera.height);
+    let gt = &poses()[0];
+    let truth = Truth::new(&predictor, &camera, gt);
+    let predict = |pnp| {
+        let opts = PredictOptions {
+            pnp,
+            ..Default::default()
+        };
+        predictor
+            .predict_with(&image, &camera, &opts, |input, view| {
+                turned(&truth, input, view)
+            })
+            .unwrap()
+    };
+    let pose = |p: &dpvl::predict::Prediction| p.estimate.as_ref().expect("found").pose;
+    let (plain, uncertainty) = (predict(PnpMode::Plain), predict(PnpMode::Uncertainty));
+    let gap = pose(&plain).translation_error(&pose(&uncertainty));
+    assert!(gap > 1e-3, "the modes should differ here, by {gap} mm");
+    for (from, to, want) in [
+        (&plain, PnpMode::Uncertainty, &uncertainty),
+        (&uncertainty, PnpMode::Plain, &plain),
+    ] {
+        let again = predictor.with_pnp(from, &camera, to);
+        let (r, t) = (
+            pose(&again).rotation_error_deg(&pose(want)),
+            pose(&again).translation_error(&pose(want)),
+        );
+        assert!(r < 1e-9 && t < 1e-9, "{to:?} again: {r} deg, {t} mm off");
+    }
+}

@@ -6,7 +6,7 @@
 
 use super::common::{bar, mesh_box, minutes_budget, RunFlags};
 use crate::assets::{ape_info, ape_mesh, APE_ID, SHIPPED_APE};
-use crate::evaluate::{evaluate_checkpoints, CheckpointEval, EvalArgs};
+use crate::evaluate::{evaluate_checkpoints_in_modes, CheckpointEval, EvalArgs};
 use crate::predict::{PnpMode, PredictOptions};
 use anyhow::{bail, Context, Result};
 use dpvl_geometry::crop::CropRule;
@@ -142,25 +142,30 @@ fn demo(
         PnpMode::Plain => [PnpMode::Plain, PnpMode::Uncertainty],
         PnpMode::Uncertainty => [PnpMode::Uncertainty, PnpMode::Plain],
     };
-    let evaluate = |pnp: PnpMode, out: &str, overlays: usize| {
-        evaluate_checkpoints(&EvalArgs {
+    // Both modes from one pass of the network and the vote over the images.
+    let other_out = a.out.join("eval_other");
+    let (eval, others) = evaluate_checkpoints_in_modes(
+        &EvalArgs {
             checkpoints: std::slice::from_ref(&a.model),
             dataset: &test_dir,
             objects: None,
-            out: &a.out.join(out),
+            out: &a.out.join("eval"),
             device,
             precision,
             options: PredictOptions {
-                pnp,
+                pnp: modes[0],
                 ..Default::default()
             },
-            overlays,
+            overlays: 6,
             max_images: None,
             progress: true,
-        })
-    };
-    let eval = evaluate(modes[0], "eval", 6)?;
-    let eval_other = evaluate(modes[1], "eval_other", 0)?;
+        },
+        &[(modes[1], other_out.as_path())],
+    )?;
+    let eval_other = others
+        .into_iter()
+        .next()
+        .context("the evaluation gave no second PnP mode")?;
     let shipped_minutes = start.elapsed().as_secs_f64() / 60.0;
     eprintln!(
         "the shipped model on {} held-out images: ADD(-S) {:.1}%, 2D projection {:.1}% ({} PnP), in {shipped_minutes:.1} min",
