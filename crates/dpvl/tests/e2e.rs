@@ -213,6 +213,54 @@ fn eval_with_a_checkpoint_agrees_with_eval_of_its_csv() {
     assert_eq!(std::fs::read_dir(out.join("overlays")).unwrap().count(), 2);
 }
 
+/// The results CSV without its time column (which no two runs share).
+fn poses_of(csv: &Path) -> Vec<String> {
+    std::fs::read_to_string(csv)
+        .unwrap()
+        .lines()
+        .map(|l| l.rsplit_once(',').unwrap().0.to_string())
+        .collect()
+}
+
+#[test]
+fn both_pnp_modes_from_one_pass_give_each_mode_s_own_results() {
+    let f = fixture();
+    let (both, alone) = (f.dir.join("eval_both"), f.dir.join("eval_uncertainty"));
+    let run = |out: &Path, extra: &[&str]| {
+        let mut a = vec![
+            "eval",
+            "--checkpoint",
+            s(&f.checkpoint),
+            "--dataset",
+            s(&f.test),
+            "--overlays",
+            "0",
+            "--out",
+            s(out),
+        ];
+        a.extend_from_slice(extra);
+        ok(&dpvl(&a))
+    };
+    let text = run(&both, &["--both-pnp"]);
+    assert!(text.contains("the same votes, uncertainty PnP"), "{text}");
+    run(&alone, &["--pnp", "uncertainty"]);
+    let other = both.join("pnp_uncertainty");
+    assert!(other.join("table.txt").is_file());
+    let report = |d: &Path| -> Value {
+        serde_json::from_str(&std::fs::read_to_string(d.join("report.json")).unwrap()).unwrap()
+    };
+    assert_eq!(report(&both)["pnp"], "plain");
+    assert_eq!(report(&other)["pnp"], "uncertainty");
+    // The same images, counted the same way (a tiny model may find no pose at all; the
+    // poses themselves are checked against a separate solve in predict_oracle.rs).
+    assert_eq!(report(&other)["images"], report(&alone)["images"]);
+    assert_eq!(report(&other)["not_found"], report(&alone)["not_found"]);
+    assert_eq!(
+        poses_of(&other.join("results.csv")),
+        poses_of(&alone.join("results.csv"))
+    );
+}
+
 #[test]
 fn bad_inputs_are_refused_clearly() {
     let f = fixture();

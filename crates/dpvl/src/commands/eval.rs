@@ -4,7 +4,8 @@
 
 use super::common::PredictFlags;
 use crate::eval;
-use crate::evaluate::{evaluate_checkpoints, oracle_results, EvalArgs};
+use crate::evaluate::{evaluate_checkpoints_in_modes, oracle_results, CheckpointEval, EvalArgs};
+use crate::predict::PnpMode;
 use anyhow::{bail, Result};
 use dpvl_data::BopDataset;
 use dpvl_geometry::metrics::Thresholds;
@@ -40,6 +41,10 @@ pub struct Args {
     pub max_images: Option<usize>,
     #[command(flatten)]
     pub flags: PredictFlags,
+    /// With --checkpoint: score the other PnP mode too, from the same votes (the network runs
+    /// once per image), into OUT/pnp_MODE/.
+    #[arg(long)]
+    pub both_pnp: bool,
     /// Print JSON instead of the table.
     #[arg(long)]
     pub json: bool,
@@ -75,22 +80,49 @@ fn eval_oracle(a: &Args, sigma: f64) -> Result<()> {
 /// The checkpoints run over the dataset: results CSV, report, table, overlays.
 fn eval_checkpoints(a: &Args) -> Result<()> {
     let (device, precision) = a.flags.run.resolve()?;
-    let e = evaluate_checkpoints(&EvalArgs {
-        checkpoints: &a.checkpoint,
-        dataset: &a.dataset,
-        objects: a.objects.as_deref(),
-        out: &a.out,
-        device,
-        precision,
-        options: a.flags.options(),
-        overlays: a.overlays,
-        max_images: a.max_images,
-        progress: !a.json,
-    })?;
+    let options = a.flags.options();
+    let other = match options.pnp {
+        PnpMode::Plain => PnpMode::Uncertainty,
+        PnpMode::Uncertainty => PnpMode::Plain,
+    };
+    let other_out = a.out.join(format!("pnp_{other}"));
+    let other_modes = match a.both_pnp {
+        true => vec![(other, other_out.as_path())],
+        false => vec![],
+    };
+    let (e, others) = evaluate_checkpoints_in_modes(
+        &EvalArgs {
+            checkpoints: &a.checkpoint,
+            dataset: &a.dataset,
+            objects: a.objects.as_deref(),
+            out: &a.out,
+            device,
+            precision,
+            options,
+            overlays: a.overlays,
+            max_images: a.max_images,
+            progress: !a.json,
+        },
+        &other_modes,
+    )?;
     if a.json {
-        println!("{}", serde_json::to_string_pretty(&e)?);
+        let all: Vec<&CheckpointEval> = std::iter::once(&e).chain(&others).collect();
+        match all.len() {
+            1 => println!("{}", serde_json::to_string_pretty(&e)?),
+            _ => println!("{}", serde_json::to_string_pretty(&all)?),
+        }
         return Ok(());
     }
+    print_eval(&e, &a.out);
+    for (o, (_, out)) in others.iter().zip(&other_modes) {
+        println!("\nthe same votes, {} PnP:", o.pnp);
+        print_eval(o, out);
+    }
+    Ok(())
+}
+
+/// The table and the summary lines of one evaluation written to `out`.
+fn print_eval(e: &CheckpointEval, out: &Path) {
     print!("{}", eval::format_table(&e.report));
     println!(
         "{} images, {} estimates ({} not found), mean network {:.0} ms, voting {:.1} ms, PnP {:.2} ms; results {}, report {}",
@@ -101,7 +133,7 @@ fn eval_checkpoints(a: &Args) -> Result<()> {
         e.mean_voting_ms,
         e.mean_pnp_ms,
         e.results_csv.display(),
-        a.out.join("report.json").display()
+        out.join("report.json").display()
     );
     let d = &e.diagnostics;
     let f = |v: Option<f64>, digits: usize| v.map_or("-".into(), |v| format!("{v:.digits$}"));
@@ -120,7 +152,6 @@ fn eval_checkpoints(a: &Args) -> Result<()> {
             f(d.locator_false_positives_per_image, 3)
         );
     }
-    Ok(())
 }
 
 fn eval_results(results: &Path, dataset: &Path, objects: Option<&[u32]>, json: bool) -> Result<()> {
