@@ -32,11 +32,11 @@ fn the_shipped_ape_model_places_the_ape_on_held_out_images() {
     eprintln!("2D projection errors (px): {errors:.1?}");
     let within = |px: f64| errors.iter().filter(|&&e| e < px).count();
     assert_eq!(errors.len(), 10);
-    // The aim is 8 of 10 within 5 px. The model gives 7 (2.0-4.9 px) and all 10
+    // The aim is 8 of 10 within 5 px. The model gives 8 (1.6-4.1 px) and all 10
     // within 10 px (models/README.md has its numbers on 100 images): this guards what it
     // reaches, with a margin of one image.
     assert!(
-        within(5.0) >= 6 && within(10.0) >= 9,
+        within(5.0) >= 7 && within(10.0) >= 9,
         "{} within 5 px, {} within 10, {} within 20",
         within(5.0),
         within(10.0),
