@@ -91,6 +91,15 @@ while IFS='|' read -r name flags; do
     for ((m = CHUNK; m <= MINUTES; m += CHUNK)); do
         ck=$run/ck_${m}min.safetensors
         if [ ! -f "$ck" ]; then
+            # A piece killed part way (a session ending) is run again whole, from the last
+            # piece's checkpoint, so that every piece is CHUNK minutes of training (resuming
+            # cuts the logs back to the checkpoint's step).
+            prev=$run/ck_$((m - CHUNK))min.safetensors
+            if [ "$m" -eq "$CHUNK" ]; then
+                rm -rf "$run/train"
+            elif ! cmp -s "$prev" "$run/train/checkpoint.safetensors"; then
+                cp "$prev" "$run/train/checkpoint.safetensors"
+            fi
             echo "$(date -u +%H:%M) $name: minutes $((m - CHUNK))-$m"
             start=$(date +%s)
             if [ -n "$SAMPLES" ] && [ ! -f "$run/samples_$SAMPLES/checkpoint.safetensors" ]; then
