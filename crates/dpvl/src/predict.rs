@@ -32,6 +32,16 @@ pub enum PnpMode {
 }
 
 /// As the command line spells it.
+impl PnpMode {
+    /// The mode that is not this one (`--both-pnp`, the demo's second table).
+    pub fn other(self) -> PnpMode {
+        match self {
+            PnpMode::Plain => PnpMode::Uncertainty,
+            PnpMode::Uncertainty => PnpMode::Plain,
+        }
+    }
+}
+
 impl std::fmt::Display for PnpMode {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         f.write_str(match self {

@@ -138,10 +138,7 @@ fn demo(
     synth(&test_dir, a.test_images, a.seed + 1_000_003, "held-out")?;
 
     // The trained model first: it is what a user came for; the short run only shows training.
-    let modes = match a.pnp {
-        PnpMode::Plain => [PnpMode::Plain, PnpMode::Uncertainty],
-        PnpMode::Uncertainty => [PnpMode::Uncertainty, PnpMode::Plain],
-    };
+    let modes = [a.pnp, a.pnp.other()];
     // Both modes from one pass of the network and the vote over the images.
     let other_out = a.out.join("eval_other");
     let (eval, others) = evaluate_checkpoints_in_modes(

@@ -5,7 +5,6 @@
 use super::common::PredictFlags;
 use crate::eval;
 use crate::evaluate::{evaluate_checkpoints_in_modes, oracle_results, CheckpointEval, EvalArgs};
-use crate::predict::PnpMode;
 use anyhow::{bail, Result};
 use dpvl_data::BopDataset;
 use dpvl_geometry::metrics::Thresholds;
@@ -81,10 +80,7 @@ fn eval_oracle(a: &Args, sigma: f64) -> Result<()> {
 fn eval_checkpoints(a: &Args) -> Result<()> {
     let (device, precision) = a.flags.run.resolve()?;
     let options = a.flags.options();
-    let other = match options.pnp {
-        PnpMode::Plain => PnpMode::Uncertainty,
-        PnpMode::Uncertainty => PnpMode::Plain,
-    };
+    let other = options.pnp.other();
     let other_out = a.out.join(format!("pnp_{other}"));
     let other_modes = match a.both_pnp {
         true => vec![(other, other_out.as_path())],
@@ -106,11 +102,14 @@ fn eval_checkpoints(a: &Args) -> Result<()> {
         &other_modes,
     )?;
     if a.json {
-        let all: Vec<&CheckpointEval> = std::iter::once(&e).chain(&others).collect();
-        match all.len() {
-            1 => println!("{}", serde_json::to_string_pretty(&e)?),
-            _ => println!("{}", serde_json::to_string_pretty(&all)?),
-        }
+        // One mode: the evaluation itself, as before; with --both-pnp: both, in a list.
+        let json = match others.is_empty() {
+            true => serde_json::to_string_pretty(&e)?,
+            false => serde_json::to_string_pretty(
+                &std::iter::once(&e).chain(&others).collect::<Vec<_>>(),
+            )?,
+        };
+        println!("{json}");
         return Ok(());
     }
     print_eval(&e, &a.out);
