@@ -9,7 +9,8 @@ Plain Python (no numpy or matplotlib on the development VM).
 import json
 import sys
 
-COLOURS = ["#1f77b4", "#d62728", "#2ca02c", "#9467bd"]
+COLOURS = ["#1f77b4", "#d62728", "#2ca02c", "#9467bd", "#ff7f0e", "#8c564b", "#e377c2",
+           "#7f7f7f", "#bcbd22", "#17becf"]
 W, H, PAD = 420, 300, 50
 
 
@@ -34,7 +35,8 @@ def panel(x0, title, ylabel, series, ymax, hmax):
         out.append(f'<polyline points="{path}" fill="none" stroke="{colour}" stroke-width="2"{dash}/>')
         for h, v in pts:
             out.append(f'<circle cx="{sx(h):.1f}" cy="{sy(v):.1f}" r="3" fill="{colour}"/>')
-        out.append(f'<text x="{W - 20}" y="{45 + 14 * k}" text-anchor="end" font-size="11" fill="{colour}">{name}</text>')
+        if name:
+            out.append(f'<text x="{W - 20}" y="{45 + 14 * k}" text-anchor="end" font-size="11" fill="{colour}">{name}</text>')
     out.append("</g>")
     return out
 
@@ -43,17 +45,25 @@ def main():
     runs = json.load(open(sys.argv[1]))
     hmax = max(p[0] for r in runs for p in r["points"]) * 1.05
     err, pct = [], []
+    # With many runs (the zoom-in study's arms) the second panel names each run once: solid
+    # is the 2D projection, dashed ADD(-S), as its title says.
+    many = len(runs) > 4
     for i, r in enumerate(runs):
         c = COLOURS[i % len(COLOURS)]
         err.append((r["name"], c, [(p[0], p[1]) for p in r["points"]], False))
-        pct.append((r["name"] + " 2D proj", c, [(p[0], p[2]) for p in r["points"]], False))
-        pct.append((r["name"] + " ADD(-S)", c, [(p[0], p[3]) for p in r["points"]], True))
+        pct.append((r["name"] if many else r["name"] + " 2D proj", c,
+                    [(p[0], p[2]) for p in r["points"]], False))
+        pct.append(("" if many else r["name"] + " ADD(-S)", c,
+                    [(p[0], p[3]) for p in r["points"]], True))
+    if many:
+        pct.sort(key=lambda s: s[0] == "")
     ymax_err = max(p[1] for r in runs for p in r["points"]) * 1.1
     ymax_pct = max(5.0, max(max(p[2], p[3]) for r in runs for p in r["points"]) * 1.2)
     svg = [f'<svg xmlns="http://www.w3.org/2000/svg" width="{2 * W}" height="{H}" font-family="sans-serif">',
            '<rect width="100%" height="100%" fill="white"/>']
     svg += panel(0, "held-out median 2D error", "px", err, ymax_err, hmax)
-    svg += panel(W, "held-out scores", "% of images", pct, ymax_pct, hmax)
+    title = "2D projection (solid), ADD(-S) (dashed)" if many else "held-out scores"
+    svg += panel(W, title, "% of images", pct, ymax_pct, hmax)
     svg.append("</svg>")
     open(sys.argv[2], "w").write("\n".join(svg))
 

@@ -1,6 +1,8 @@
 //! Adam (Kingma and Ba), written out so that its moments live in plain tensors that a
 //! checkpoint saves and restores exactly (tch's optimiser hides its state), and PVNet's
-//! learning-rate schedule: x0.85 every 5 epochs down to 1e-5 (the paper's).
+//! learning-rate schedules: PVNet's x0.85 every 5 epochs down to 1e-5 (the paper's), and a
+//! cosine decay over a known number of steps, for runs whose budget is steps rather than the
+//! paper's hundreds of epochs.
 
 use tch::Tensor;
 
@@ -95,6 +97,19 @@ pub fn learning_rate(lr0: f64, decay: f64, every_epochs: usize, min: f64, epoch:
     (lr0 * decay.powi((epoch / every_epochs.max(1)) as i32)).max(min)
 }
 
+/// A cosine decay from `lr0` at step 0 to `min` at step `steps`, then `min` (Loshchilov and
+/// Hutter's SGDR without restarts). PVNet's epoch decay assumes 240 epochs; a run of a few
+/// thousand steps stops with the rate still near `lr0`, and on this project's runs a second,
+/// lower-rate run took the held-out vector loss down at once (docs/EXPERIMENTS.md, "a
+/// learning-rate anneal"). This puts that anneal inside one run.
+pub fn cosine_learning_rate(lr0: f64, min: f64, steps: usize, step: usize) -> f64 {
+    if step >= steps {
+        return min;
+    }
+    let t = step as f64 / steps as f64;
+    min + (lr0 - min) * 0.5 * (1.0 + (std::f64::consts::PI * t).cos())
+}
+
 /// A linear warm-up over the first `warmup` steps (Goyal et al.'s remedy for the larger
 /// learning rate a larger batch takes): `lr * (step + 1) / warmup`, then `lr`.
 pub fn warmed_up(lr: f64, step: usize, warmup: usize) -> f64 {
@@ -109,6 +124,24 @@ pub fn warmed_up(lr: f64, step: usize, warmup: usize) -> f64 {
 mod tests {
     use super::*;
     use tch::{Device, Kind};
+
+    #[test]
+    fn the_cosine_schedule_falls_from_the_rate_to_the_floor() {
+        let (lr0, min, n) = (1e-3, 1e-5, 100);
+        assert_eq!(cosine_learning_rate(lr0, min, n, 0), lr0);
+        assert!((cosine_learning_rate(lr0, min, n, 50) - (lr0 + min) / 2.0).abs() < 1e-15);
+        assert_eq!(cosine_learning_rate(lr0, min, n, 100), min);
+        assert_eq!(cosine_learning_rate(lr0, min, n, 1000), min);
+        let lrs: Vec<f64> = (0..=n)
+            .map(|s| cosine_learning_rate(lr0, min, n, s))
+            .collect();
+        assert!(lrs.windows(2).all(|w| w[1] < w[0]), "{lrs:?}");
+        // Symmetric about the middle: as far below lr0 at step k as above min at n - k.
+        for k in 0..=n {
+            let (a, b) = (lrs[k], lrs[n - k]);
+            assert!((lr0 - a - (b - min)).abs() < 1e-15, "step {k}: {a} {b}");
+        }
+    }
 
     #[test]
     fn adam_minimises_a_quadratic() {

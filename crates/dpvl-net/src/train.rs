@@ -3,7 +3,7 @@
 //! voting distance too, even at lambda = 0, as the paper's Fig. 4), and atomic checkpoints that
 //! a killed run resumes from exactly.
 
-use crate::adam::{learning_rate, warmed_up, Adam};
+use crate::adam::{cosine_learning_rate, learning_rate, warmed_up, Adam};
 use crate::checkpoint::{self, Meta};
 use crate::gradnorm::GradNorm;
 use crate::loss::{proxy_voting_loss, segmentation_loss, vector_loss};
@@ -53,6 +53,27 @@ pub struct TrainConfig {
     /// Steps over which the learning rate rises linearly to its value (0: none).
     #[serde(default)]
     pub warmup_steps: usize,
+    /// With a value, the learning rate follows a cosine from `lr` to `lr_min` over this many
+    /// steps instead of PVNet's epoch decay.
+    #[serde(default)]
+    pub cosine_steps: Option<usize>,
+}
+
+impl TrainConfig {
+    /// The learning rate of `step` (in `epoch`): the schedule, under the warm-up.
+    pub fn learning_rate(&self, step: usize, epoch: usize) -> f64 {
+        let scheduled = match self.cosine_steps {
+            Some(n) => cosine_learning_rate(self.lr, self.lr_min, n, step),
+            None => learning_rate(
+                self.lr,
+                self.lr_decay,
+                self.lr_every_epochs,
+                self.lr_min,
+                epoch,
+            ),
+        };
+        warmed_up(scheduled, step, self.warmup_steps)
+    }
 }
 
 fn default_gradnorm_alpha() -> f64 {
@@ -112,6 +133,7 @@ impl Default for TrainConfig {
             gradnorm_lr: default_gradnorm_lr(),
             vector_loss: true,
             warmup_steps: 0,
+            cosine_steps: None,
         }
     }
 }
@@ -537,6 +559,9 @@ pub fn train(
     if cfg.lr_every_epochs == 0 {
         bail!("--lr-every-epochs must be at least 1");
     }
+    if cfg.cosine_steps == Some(0) {
+        bail!("--cosine-steps must be at least 1");
+    }
     if !cfg.lambda.is_finite() || cfg.lambda < 0.0 {
         bail!("lambda must be a non-negative number, got {}", cfg.lambda);
     }
@@ -690,11 +715,7 @@ pub fn train(
                 .context("the batch producer stopped")??
                 .to_device(device);
             let epoch = step / per_epoch;
-            let lr = warmed_up(
-                learning_rate(cfg.lr, cfg.lr_decay, cfg.lr_every_epochs, cfg.lr_min, epoch),
-                step,
-                cfg.warmup_steps,
-            );
+            let lr = cfg.learning_rate(step, epoch);
             for p in &params {
                 let mut g = p.grad();
                 if g.defined() {

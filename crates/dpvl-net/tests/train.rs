@@ -149,6 +149,53 @@ fn the_learning_rate_warms_up_linearly_and_resumes_on_the_same_line() {
     }
 }
 
+/// With `cosine_steps` the logged learning rate follows the cosine from `lr` to `lr_min`, under
+/// the warm-up, holds the floor after it, and a resumed run stays on the curve; a resume with
+/// another length is refused, since it would bend the curve mid-run.
+#[test]
+fn the_cosine_schedule_is_logged_resumed_and_fixed_for_the_run() {
+    let dir = tmp("cosine");
+    let data = dataset(&dir, 6, Mode::Paste);
+    let set = training_set(&data, 1).unwrap();
+    let cfg = TrainConfig {
+        warmup_steps: 2,
+        cosine_steps: Some(4),
+        lr: 1e-3,
+        lr_min: 1e-4,
+        ..small_config()
+    };
+    let run = dir.join("run");
+    run_steps(&set, &cfg, &run, false, 3).unwrap();
+    run_steps(&set, &cfg, &run, true, 6).unwrap();
+    let log = std::fs::read_to_string(run.join("log.csv")).unwrap();
+    let lrs = log_column(&log, "lr");
+    let cos = |s: f64| 1e-4 + 0.9e-3 * 0.5 * (1.0 + (std::f64::consts::PI * s / 4.0).cos());
+    let want = [cos(0.0) / 2.0, cos(1.0), cos(2.0), cos(3.0), 1e-4, 1e-4];
+    assert_eq!(lrs.len(), want.len(), "{log}");
+    for (got, want) in lrs.iter().zip(want) {
+        assert!((got - want).abs() < 1e-12, "{lrs:?} against {want:?}");
+    }
+    let other = TrainConfig {
+        cosine_steps: Some(8),
+        ..cfg.clone()
+    };
+    let e = run_steps(&set, &other, &run, true, 7)
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(e.contains("cosine_steps"), "{e}");
+    let zero = TrainConfig {
+        cosine_steps: Some(0),
+        ..cfg
+    };
+    let e = run_steps(&set, &zero, &dir.join("zero"), false, 1)
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(e.contains("--cosine-steps"), "{e}");
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
 /// A checkpoint whose optimiser state or GradNorm weights were damaged is refused on resume
 /// with an error naming it, instead of a panic inside libtorch or an index out of bounds.
 #[test]

@@ -122,6 +122,14 @@ pub struct Args {
     /// with a scaled learning rate (0: none).
     #[arg(long, default_value_t = 0)]
     pub warmup_steps: usize,
+    /// Decay the learning rate along a cosine from --lr to --lr-min over this many steps
+    /// (then hold --lr-min), instead of PVNet's x0.85 every --lr-every-epochs. For runs
+    /// budgeted in steps: with --max-steps the same number, the run ends annealed.
+    #[arg(long)]
+    pub cosine_steps: Option<usize>,
+    /// The learning rate's floor, for either schedule.
+    #[arg(long, default_value_t = 1e-5)]
+    pub lr_min: f64,
     /// Train segmentation + lambda * DPVL only, without the smooth-L1 vector loss (the
     /// paper's Sec. 3.4 claim that this does not converge); pass a larger --lambda with it.
     #[arg(long)]
@@ -150,6 +158,8 @@ pub fn run(a: Args) -> Result<()> {
         lr_every_epochs: a.lr_every_epochs,
         vector_loss: !a.no_vector_loss,
         warmup_steps: a.warmup_steps,
+        cosine_steps: a.cosine_steps,
+        lr_min: a.lr_min,
         ..Default::default()
     };
     if !a.val.is_empty() && a.val_count == 0 {
