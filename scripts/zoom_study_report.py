@@ -10,7 +10,10 @@ import csv
 import json
 import os
 import re
+import struct
 import sys
+
+META = "__dpvl_meta__"
 
 
 def eval_scores(folder):
@@ -29,14 +32,27 @@ def eval_scores(folder):
     }
 
 
-def training(folder, batch):
-    """Samples seen, and the last held-out vector loss of the run in `folder`."""
+def checkpoint_step(path):
+    """The step a dpvl checkpoint was saved at, from the metadata tensor in its safetensors."""
+    with open(path, "rb") as f:
+        n = struct.unpack("<Q", f.read(8))[0]
+        header = json.loads(f.read(n))
+        begin, end = header[META]["data_offsets"]
+        f.seek(8 + n + begin)
+        return json.loads(f.read(end - begin))["step"]
+
+
+def training(folder, batch, step=None):
+    """Samples seen, and the held-out vector loss, of the run in `folder`: at its end, or at
+    `step` (a piece's checkpoint, when the run went on past it to the samples budget)."""
     log = os.path.join(folder, "log.csv")
     val = os.path.join(folder, "val_log.csv")
     rows = list(csv.DictReader(open(log))) if os.path.isfile(log) else []
     vrows = list(csv.DictReader(open(val))) if os.path.isfile(val) else []
-    samples = (int(rows[-1]["step"]) + 1) * batch if rows else 0
-    return samples, (float(vrows[-1]["vector"]) if vrows else None)
+    if step is None:
+        step = int(rows[-1]["step"]) + 1 if rows else 0
+    vrows = [r for r in vrows if int(r["step"]) <= step]
+    return step * batch, (float(vrows[-1]["vector"]) if vrows else None)
 
 
 def fmt(v, digits=1, suffix=""):
@@ -63,7 +79,8 @@ def main(out):
             curves.append({"name": arm, "points": points})
         if chunks:
             minutes, ev = chunks[-1]
-            samples, vloss = training(os.path.join(folder, "train"), batch)
+            step = checkpoint_step(os.path.join(folder, f"ck_{minutes}min.safetensors"))
+            samples, vloss = training(os.path.join(folder, "train"), batch, step)
             wall.append((arm, minutes, samples, samples / (minutes * 60), vloss, eval_scores(ev)))
         for e in sorted(os.listdir(folder)):
             if e.startswith("samples_"):
