@@ -1,6 +1,8 @@
 //! Random object poses for training images: a viewpoint on the view sphere (full, or the
 //! upper hemisphere of the model's z axis), a distance (LM-O's 400 to 1,500 mm by default), an
 //! in-plane rotation, and a position in the image that keeps the object fully or partly in view.
+//! An upright prior restricts both to what a camera above a table sees, as in LM-O's test
+//! images (every view from above, the model's +z within 45 degrees of image up).
 
 use dpvl_geometry::{Camera, Pose};
 use nalgebra::{Matrix3, Vector3};
@@ -13,6 +15,11 @@ pub struct PoseSampling {
     pub upper_hemisphere: bool,
     /// In-plane rotation about the optical axis, uniform in +/- this many degrees.
     pub in_plane_deg: f64,
+    /// Objects standing upright before the camera: views from the upper hemisphere, and the
+    /// model's +z within this many degrees of image up (in place of `in_plane_deg`). Seen from
+    /// nearly straight above, where +z points at the camera and "up" in the image means
+    /// nothing, the in-plane rotation stays free.
+    pub upright_deg: Option<f64>,
     /// How far the object's bounding sphere may leave the image, as a fraction of its radius:
     /// 0 keeps it fully in view, 1 allows half of it out.
     pub truncation: f64,
@@ -24,6 +31,7 @@ impl Default for PoseSampling {
             distance_mm: (400.0, 1500.0),
             upper_hemisphere: false,
             in_plane_deg: 180.0,
+            upright_deg: None,
             truncation: 0.0,
         }
     }
@@ -54,7 +62,7 @@ pub fn sample_pose<R: Rng>(
 ) -> Pose {
     // Viewpoint: the direction from the object to the camera, in model coordinates.
     let mut view = unit_vector(rng);
-    if cfg.upper_hemisphere && view.z < 0.0 {
+    if (cfg.upper_hemisphere || cfg.upright_deg.is_some()) && view.z < 0.0 {
         view.z = -view.z;
     }
     // The camera looks along -view; pick any up vector not parallel to it, then roll.
@@ -67,9 +75,14 @@ pub fn sample_pose<R: Rng>(
     let x_c = helper.cross(&z_c).normalize();
     let y_c = z_c.cross(&x_c);
     let look = Matrix3::from_rows(&[x_c.transpose(), y_c.transpose(), z_c.transpose()]);
-    let roll = rng
-        .gen_range(-cfg.in_plane_deg..=cfg.in_plane_deg)
-        .to_radians();
+    // With the model's z as the helper, `look` turns model +z to image down (camera +y), so
+    // upright is half a turn of roll away.
+    let roll = match cfg.upright_deg {
+        Some(d) if z_c.z.abs() < 0.9 => 180.0 + rng.gen_range(-d..=d),
+        Some(_) => rng.gen_range(-180.0..=180.0),
+        None => rng.gen_range(-cfg.in_plane_deg..=cfg.in_plane_deg),
+    }
+    .to_radians();
     let r = *nalgebra::Rotation3::from_axis_angle(&Vector3::z_axis(), roll).matrix() * look;
 
     let (lo, hi) = cfg.distance_mm;
@@ -151,6 +164,55 @@ mod tests {
             let r_px = cam.fx * 50.0 / c.norm();
             assert!(uv.x >= r_px * 0.99 - 1.0 && uv.x <= 640.0 - r_px * 0.99 + 1.0);
         }
+    }
+
+    /// The upright prior: every view from above, and the model's +z drawn within the bound of
+    /// image up wherever the view is not nearly straight down; without it, the +z axis points
+    /// every way.
+    #[test]
+    fn upright_poses_stand_up_in_the_image() {
+        let cam = Camera::LINEMOD;
+        let centre = Vector3::new(0.0, 0.0, 30.0);
+        let tilt = |cfg: &PoseSampling, seed: u64| -> Vec<(f64, f64)> {
+            let mut rng = ChaCha8Rng::seed_from_u64(seed);
+            (0..500)
+                .map(|_| {
+                    let p = sample_pose(&mut rng, cfg, &cam, &centre, 50.0);
+                    // The angle from image up (-v) of +z as drawn: the image of a short
+                    // stick along it, and the view's height.
+                    let a = cam.project(&p.transform(&centre)).unwrap();
+                    let b = cam
+                        .project(&p.transform(&(centre + Vector3::new(0.0, 0.0, 10.0))))
+                        .unwrap();
+                    let view_z = (p.inverse().t - centre).normalize().z;
+                    ((b.x - a.x).atan2(a.y - b.y).to_degrees(), view_z)
+                })
+                .collect()
+        };
+        let upright = PoseSampling {
+            upright_deg: Some(45.0),
+            ..Default::default()
+        };
+        let got = tilt(&upright, 3);
+        assert!(got.iter().all(|&(_, z)| z >= -1e-9), "a view from below");
+        let side: Vec<f64> = got.iter().filter(|g| g.1 < 0.85).map(|g| g.0).collect();
+        assert!(side.len() > 300, "{}", side.len());
+        // 45 degrees, and a little more from the turn that puts the object off the image
+        // centre (47 degrees at worst in these 500).
+        let worst = side.iter().fold(0f64, |m, a| m.max(a.abs()));
+        assert!(worst < 50.0, "{worst}");
+        assert!(
+            side.iter().any(|a| a.abs() > 35.0),
+            "the whole range is used"
+        );
+        let free = tilt(&PoseSampling::default(), 3);
+        assert!(
+            free.iter()
+                .filter(|g| g.1.abs() < 0.85 && g.0.abs() > 90.0)
+                .count()
+                > 100,
+            "without the prior, +z points down in the image as often as up"
+        );
     }
 
     #[test]

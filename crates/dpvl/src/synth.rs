@@ -23,6 +23,8 @@ pub struct SynthOptions {
     pub mode: SynthMode,
     pub seed: u64,
     pub upper_hemisphere: bool,
+    /// See [`PoseSampling::upright_deg`].
+    pub upright_deg: Option<f64>,
     pub truncation: f64,
     /// Replace a dataset an earlier synth wrote in the output folder.
     pub overwrite: bool,
@@ -160,6 +162,7 @@ pub fn synth(
         },
         poses: PoseSampling {
             upper_hemisphere: o.upper_hemisphere,
+            upright_deg: o.upright_deg,
             truncation: o.truncation,
             ..Default::default()
         },

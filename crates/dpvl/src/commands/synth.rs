@@ -32,17 +32,28 @@ pub struct Args {
     /// Only viewpoints from the model's upper hemisphere (+z).
     #[arg(long)]
     pub upper_hemisphere: bool,
+    /// Objects standing upright before the camera, as on a table seen from above (LM-O's
+    /// test images: every view from above, +z within 45 degrees of image up): views from the
+    /// upper hemisphere, and the model's +z within this many degrees of image up.
+    #[arg(long, value_name = "DEG")]
+    pub upright: Option<f64>,
     /// How far the object may leave the image, as a fraction of its radius (0: fully in view).
     #[arg(long, default_value_t = 0.0)]
     pub truncation: f64,
 }
 
 pub fn run(a: Args) -> Result<()> {
+    if let Some(d) = a.upright {
+        if !(d.is_finite() && (0.0..=180.0).contains(&d)) {
+            anyhow::bail!("--upright {d}: expected degrees between 0 and 180");
+        }
+    }
     let opts = crate::synth::SynthOptions {
         count: a.count,
         mode: a.mode,
         seed: a.seed,
         upper_hemisphere: a.upper_hemisphere,
+        upright_deg: a.upright,
         truncation: a.truncation,
         overwrite: a.overwrite,
     };
