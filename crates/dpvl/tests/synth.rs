@@ -125,6 +125,22 @@ fn bad_synth_input_is_an_error() {
         ]),
         "no triangles",
     );
+    // An upright bound that is not an angle.
+    for bad in ["--upright=500", "--upright=-1", "--upright=NaN"] {
+        fails_cleanly(
+            &dpvl(&[
+                "synth",
+                "--model",
+                empty.to_str().unwrap(),
+                "--out",
+                o,
+                "--count",
+                "1",
+                bad,
+            ]),
+            "--upright",
+        );
+    }
     let junk = dir.join("junk.ply");
     std::fs::write(&junk, "ply\nformat ascii 1.0\nelement vertex 3\n").unwrap();
     fails_cleanly(
