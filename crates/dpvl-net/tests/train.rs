@@ -140,13 +140,7 @@ fn the_learning_rate_warms_up_linearly_and_resumes_on_the_same_line() {
     };
     run_steps(&set, &cfg, &dir.join("run"), false, 2).unwrap();
     run_steps(&set, &cfg, &dir.join("run"), true, 5).unwrap();
-    let log = std::fs::read_to_string(dir.join("run").join("log.csv")).unwrap();
-    let lrs = log_column(&log, "lr");
-    let want = [0.25e-3, 0.5e-3, 0.75e-3, 1e-3, 1e-3];
-    assert_eq!(lrs.len(), want.len(), "{log}");
-    for (got, want) in lrs.iter().zip(want) {
-        assert!((got - want).abs() < 1e-12, "{lrs:?}");
-    }
+    assert_logged_rates(&dir.join("run"), &[0.25e-3, 0.5e-3, 0.75e-3, 1e-3, 1e-3]);
 }
 
 /// With `cosine_steps` the logged learning rate follows the cosine from `lr` to `lr_min`, under
@@ -167,14 +161,11 @@ fn the_cosine_schedule_is_logged_resumed_and_fixed_for_the_run() {
     let run = dir.join("run");
     run_steps(&set, &cfg, &run, false, 3).unwrap();
     run_steps(&set, &cfg, &run, true, 6).unwrap();
-    let log = std::fs::read_to_string(run.join("log.csv")).unwrap();
-    let lrs = log_column(&log, "lr");
     let cos = |s: f64| 1e-4 + 0.9e-3 * 0.5 * (1.0 + (std::f64::consts::PI * s / 4.0).cos());
-    let want = [cos(0.0) / 2.0, cos(1.0), cos(2.0), cos(3.0), 1e-4, 1e-4];
-    assert_eq!(lrs.len(), want.len(), "{log}");
-    for (got, want) in lrs.iter().zip(want) {
-        assert!((got - want).abs() < 1e-12, "{lrs:?} against {want:?}");
-    }
+    assert_logged_rates(
+        &run,
+        &[cos(0.0) / 2.0, cos(1.0), cos(2.0), cos(3.0), 1e-4, 1e-4],
+    );
     let other = TrainConfig {
         cosine_steps: Some(8),
         ..cfg.clone()
@@ -443,6 +434,16 @@ fn bad_training_input_is_a_clear_error() {
 }
 
 /// Every step's value of `column` in a training log.
+/// The run's log has one row per step, with these learning rates.
+fn assert_logged_rates(run: &Path, want: &[f64]) {
+    let log = std::fs::read_to_string(run.join("log.csv")).unwrap();
+    let lrs = log_column(&log, "lr");
+    assert_eq!(lrs.len(), want.len(), "{log}");
+    for (got, want) in lrs.iter().zip(want) {
+        assert!((got - want).abs() < 1e-12, "{lrs:?} against {want:?}");
+    }
+}
+
 fn log_column(log: &str, column: &str) -> Vec<f64> {
     let header: Vec<&str> = log.lines().next().unwrap().split(',').collect();
     let col = header.iter().position(|c| *c == column).unwrap();

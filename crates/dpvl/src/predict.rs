@@ -31,7 +31,6 @@ pub enum PnpMode {
     Uncertainty,
 }
 
-/// As the command line spells it.
 impl PnpMode {
     /// The mode that is not this one (`--both-pnp`, the demo's second table).
     pub fn other(self) -> PnpMode {
@@ -42,6 +41,7 @@ impl PnpMode {
     }
 }
 
+/// As the command line spells it.
 impl std::fmt::Display for PnpMode {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         f.write_str(match self {

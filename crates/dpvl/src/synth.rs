@@ -137,6 +137,13 @@ pub fn synth(
     if o.count == 0 {
         bail!("--count must be at least 1");
     }
+    // Checked here rather than left to the pose sampler, whose random draw would panic on an
+    // empty or NaN range.
+    if let Some(d) = o.upright_deg {
+        if !(d.is_finite() && (0.0..=180.0).contains(&d)) {
+            bail!("--upright {d}: expected degrees between 0 and 180");
+        }
+    }
     let target = load_object(model, 1)?;
     warn_if_not_millimetres(model, target.mesh.diameter());
     let mut others = Vec::new();

@@ -113,76 +113,39 @@ fn bad_synth_input_is_an_error() {
     std::fs::write(&empty, "ply\nformat ascii 1.0\nelement vertex 0\nproperty float x\nproperty float y\nproperty float z\nelement face 0\nproperty list uchar int vertex_indices\nend_header\n").unwrap();
     let out = dir.join("o");
     let o = out.to_str().unwrap();
-    fails_cleanly(
-        &dpvl(&[
+    // One image of `model` into `out`, with `extra` flags.
+    let synth_one = |model: &Path, out: &str, extra: &[&str]| {
+        let mut args = vec![
             "synth",
             "--model",
-            empty.to_str().unwrap(),
+            model.to_str().unwrap(),
             "--out",
-            o,
+            out,
             "--count",
             "1",
-        ]),
-        "no triangles",
-    );
+        ];
+        args.extend_from_slice(extra);
+        dpvl(&args)
+    };
+    let ape = Path::new(APE);
+    fails_cleanly(&synth_one(&empty, o, &[]), "no triangles");
     // An upright bound that is not an angle.
     for bad in ["--upright=500", "--upright=-1", "--upright=NaN"] {
-        fails_cleanly(
-            &dpvl(&[
-                "synth",
-                "--model",
-                empty.to_str().unwrap(),
-                "--out",
-                o,
-                "--count",
-                "1",
-                bad,
-            ]),
-            "--upright",
-        );
+        fails_cleanly(&synth_one(ape, o, &[bad]), "--upright");
     }
     let junk = dir.join("junk.ply");
     std::fs::write(&junk, "ply\nformat ascii 1.0\nelement vertex 3\n").unwrap();
-    fails_cleanly(
-        &dpvl(&[
-            "synth",
-            "--model",
-            junk.to_str().unwrap(),
-            "--out",
-            o,
-            "--count",
-            "1",
-        ]),
-        "junk.ply",
-    );
+    fails_cleanly(&synth_one(&junk, o, &[]), "junk.ply");
     // An output folder that cannot be created (a file is in the way).
     let blocker = dir.join("file");
     std::fs::write(&blocker, "x").unwrap();
     let inside = blocker.join("ds");
     fails_cleanly(
-        &dpvl(&[
-            "synth",
-            "--model",
-            APE,
-            "--out",
-            inside.to_str().unwrap(),
-            "--count",
-            "1",
-        ]),
+        &synth_one(ape, inside.to_str().unwrap(), &[]),
         "cannot create",
     );
     fails_cleanly(
-        &dpvl(&[
-            "synth",
-            "--model",
-            APE,
-            "--out",
-            o,
-            "--count",
-            "1",
-            "--backgrounds",
-            "/no/such/dir",
-        ]),
+        &synth_one(ape, o, &["--backgrounds", "/no/such/dir"]),
         "/no/such/dir",
     );
     fails_cleanly(

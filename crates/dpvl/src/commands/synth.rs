@@ -43,11 +43,6 @@ pub struct Args {
 }
 
 pub fn run(a: Args) -> Result<()> {
-    if let Some(d) = a.upright {
-        if !(d.is_finite() && (0.0..=180.0).contains(&d)) {
-            anyhow::bail!("--upright {d}: expected degrees between 0 and 180");
-        }
-    }
     let opts = crate::synth::SynthOptions {
         count: a.count,
         mode: a.mode,
