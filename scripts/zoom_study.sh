@@ -29,8 +29,11 @@ OUT=$STUDY/obj$OBJ
 mkdir -p "$OUT"
 
 # name | training flags. Every arm: lambda 1e-3 unless said, 10% negative windows, a 200-step
-# warm-up, seed 0, precision auto (bf16 here) unless said. The learning rate scales with the
-# batch (1e-3 at 16). fp32 comes first: it is the slowest, and sets the samples budget.
+# warm-up, seed 0, precision auto (bf16 on a CPU with AMX-BF16 or AVX512-BF16, fp32 on one
+# without) unless said. The learning rate scales with the batch (1e-3 at 16). fp32 comes first:
+# it is the slowest, and sets the samples budget. The *_fp32 arms after the first are the
+# same arms pinned to fp32, for a machine without native bf16, where they are compared with
+# zoom96_fp32 at the same samples (bf16 is emulated there, and slower than fp32).
 ARMS="
 zoom96_fp32|--size zoom96 --batch 16 --lr 1e-3 --precision fp32
 native128|--size 128x128 --batch 8 --lr 5e-4
@@ -40,6 +43,10 @@ zoom64|--size zoom64 --batch 16 --lr 1e-3
 zoom96_b8|--size zoom96 --batch 8 --lr 5e-4
 zoom96_b32|--size zoom96 --batch 32 --lr 2e-3
 zoom96_lambda0|--size zoom96 --batch 16 --lr 1e-3 --lambda 0
+zoom64_fp32|--size zoom64 --batch 16 --lr 1e-3 --precision fp32
+zoom96_lambda0_fp32|--size zoom96 --batch 16 --lr 1e-3 --lambda 0 --precision fp32
+zoom96_b8_fp32|--size zoom96 --batch 8 --lr 5e-4 --precision fp32
+zoom96_b32_fp32|--size zoom96 --batch 32 --lr 2e-3 --precision fp32
 "
 COMMON=(--object "$OBJ" --background-crops 0.1 --warmup-steps 200 --seed 0 --checkpoint-every 200 --val "$HELD" --val-count 50)
 

@@ -778,14 +778,16 @@ pub fn train(
             )?;
             on_step(&rec, total_steps);
             let done = step + 1;
+            let out_of_time = deadline.is_some_and(|d| Instant::now() >= d);
             if let Some(v) = &opts.validation {
-                if done % per_epoch == 0 || done == total_steps {
+                // Also when the time runs out, so that a run budgeted in minutes ends with the
+                // held-out loss of the weights it saves, not that of the last epoch's end.
+                if done % per_epoch == 0 || done == total_steps || out_of_time {
                     let [vs, vv, vp, vd] = validation_losses(&model, v, cfg.size)?;
                     let mut f = std::fs::OpenOptions::new().append(true).open(&val_log)?;
                     writeln!(f, "{epoch},{done},{vs},{vv},{vp},{vd}")?;
                 }
             }
-            let out_of_time = deadline.is_some_and(|d| Instant::now() >= d);
             if done % cfg.checkpoint_every == 0 || done == total_steps || out_of_time {
                 save(&model, &adam, &gradnorm, done)?;
                 last_saved = done;

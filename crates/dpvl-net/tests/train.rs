@@ -126,6 +126,34 @@ fn a_resumed_gradnorm_run_equals_an_uninterrupted_one() {
     );
 }
 
+/// A run stopped by its deadline part way through an epoch scores the held-out set before it
+/// stops, so the last row of its validation log is the saved weights', not an older epoch's.
+#[test]
+fn a_run_out_of_time_validates_the_weights_it_saves() {
+    let dir = tmp("deadline-val");
+    let data = dataset(&dir, 6, Mode::Render);
+    let set = training_set(&data, 1).unwrap();
+    let validation = dpvl_net::train::Validation {
+        set: std::sync::Arc::new(training_set(&data, 1).unwrap()),
+        crops: 2,
+    };
+    let opts = RunOptions {
+        // Already past: the first step is the last, and an epoch is 3 steps.
+        deadline: Some(std::time::Instant::now()),
+        validation: Some(validation),
+        ..Default::default()
+    };
+    let run = dir.join("run");
+    train(&set, &object(), &small_config(), &run, &opts, |_, _| {}).unwrap();
+    let log = std::fs::read_to_string(dpvl_net::train::log_path(&run)).unwrap();
+    assert_eq!(log.lines().count(), 1 + 1, "one step: {log}");
+    let val = std::fs::read_to_string(dpvl_net::train::val_log_path(&run)).unwrap();
+    let rows: Vec<&str> = val.lines().skip(1).collect();
+    assert_eq!(rows.len(), 1, "one validation, at the deadline: {val}");
+    assert_eq!(rows[0].split(',').nth(1), Some("1"), "at step 1: {val}");
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
 /// With a warm-up the logged learning rate climbs linearly to its value, and a resumed run
 /// carries on the same climb.
 #[test]
