@@ -132,9 +132,9 @@ fn a_resumed_gradnorm_run_equals_an_uninterrupted_one() {
 fn a_run_out_of_time_validates_the_weights_it_saves() {
     let dir = tmp("deadline-val");
     let data = dataset(&dir, 6, Mode::Render);
-    let set = training_set(&data, 1).unwrap();
+    let set = std::sync::Arc::new(training_set(&data, 1).unwrap());
     let validation = dpvl_net::train::Validation {
-        set: std::sync::Arc::new(training_set(&data, 1).unwrap()),
+        set: set.clone(),
         crops: 2,
     };
     let opts = RunOptions {
@@ -461,7 +461,6 @@ fn bad_training_input_is_a_clear_error() {
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
-/// Every step's value of `column` in a training log.
 /// The run's log has one row per step, with these learning rates.
 fn assert_logged_rates(run: &Path, want: &[f64]) {
     let log = std::fs::read_to_string(run.join("log.csv")).unwrap();
@@ -472,6 +471,7 @@ fn assert_logged_rates(run: &Path, want: &[f64]) {
     }
 }
 
+/// Every step's value of `column` in a training log.
 fn log_column(log: &str, column: &str) -> Vec<f64> {
     let header: Vec<&str> = log.lines().next().unwrap().split(',').collect();
     let col = header.iter().position(|c| *c == column).unwrap();
