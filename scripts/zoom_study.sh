@@ -17,7 +17,7 @@
 # between scores, default 15), SAMPLES (the samples budget, default: what the first arm run
 # reached in MINUTES), NICE (default 19).
 set -euo pipefail
-[ $# -ge 3 ] || { sed -n 2,20p "$0"; exit 2; }
+[ $# -ge 3 ] || { sed -n 2,18p "$0"; exit 2; }
 OBJ=$1 TRAIN=$2 HELD=$3
 shift 3
 STUDY=${STUDY:-$HOME/.cache/dpvl-runs/study}
@@ -31,9 +31,12 @@ mkdir -p "$OUT"
 # name | training flags. Every arm: lambda 1e-3 unless said, 10% negative windows, a 200-step
 # warm-up, seed 0, precision auto (bf16 on a CPU with AMX-BF16 or AVX512-BF16, fp32 on one
 # without) unless said. The learning rate scales with the batch (1e-3 at 16). fp32 comes first:
-# it is the slowest, and sets the samples budget. The *_fp32 arms after the first are the
+# it is the slowest, and sets the samples budget. Most *_fp32 arms after the first are the
 # same arms pinned to fp32, for a machine without native bf16, where they are compared with
-# zoom96_fp32 at the same samples (bf16 is emulated there, and slower than fp32).
+# zoom96_fp32 at the same samples (bf16 is emulated there, and slower than fp32). The cosine
+# arm is our own idea: the learning rate falls along a cosine to --lr-min over 1,460 steps,
+# which is 23,360 samples at batch 16 (the samples budget the first machine set), so that the
+# run is annealed at the budget instead of near its starting rate.
 ARMS="
 zoom96_fp32|--size zoom96 --batch 16 --lr 1e-3 --precision fp32
 native128|--size 128x128 --batch 8 --lr 5e-4
@@ -45,6 +48,7 @@ zoom96_b32|--size zoom96 --batch 32 --lr 2e-3
 zoom96_lambda0|--size zoom96 --batch 16 --lr 1e-3 --lambda 0
 zoom64_fp32|--size zoom64 --batch 16 --lr 1e-3 --precision fp32
 zoom96_lambda0_fp32|--size zoom96 --batch 16 --lr 1e-3 --lambda 0 --precision fp32
+zoom96_cosine_fp32|--size zoom96 --batch 16 --lr 1e-3 --precision fp32 --cosine-steps 1460
 zoom96_b8_fp32|--size zoom96 --batch 8 --lr 5e-4 --precision fp32
 zoom96_b32_fp32|--size zoom96 --batch 32 --lr 2e-3 --precision fp32
 "

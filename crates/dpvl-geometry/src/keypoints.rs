@@ -1,4 +1,4 @@
-//! The object's keypoints (paper Sec. 4.1, following PVNet): 8 points by farthest point
+//! The object's keypoints (paper Sec. 3.5, following PVNet): 8 points by farthest point
 //! sampling on the model's vertices, then the bounding-box centre, always in that order.
 
 use nalgebra::{Point2, Vector3};

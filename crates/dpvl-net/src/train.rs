@@ -421,7 +421,8 @@ pub struct RunOptions {
     /// A dpvl checkpoint or exported weights to start a fresh run from (all of the network;
     /// the optimiser starts anew).
     pub init_weights: Option<PathBuf>,
-    /// Held-out data scored at the end of every epoch into `val_log.csv`.
+    /// Held-out data scored into `val_log.csv` at each epoch's end, at the run's last step, and
+    /// when its time budget runs out.
     pub validation: Option<Validation>,
     /// What the network computes in (the default: `auto`'s choice for the CPU).
     pub precision: Precision,
@@ -429,8 +430,8 @@ pub struct RunOptions {
     pub channels_last: bool,
 }
 
-/// Held-out crops scored after every epoch (the paper's Fig. 4 plots the proxy-voting
-/// distance per epoch on training and held-out data): `crops` unaugmented crops around the
+/// Held-out crops scored after every epoch and when a run stops (the paper's Fig. 4 plots the
+/// proxy-voting distance per epoch on training and held-out data): `crops` unaugmented crops around the
 /// object, the same ones each time, in evaluation mode.
 #[derive(Clone)]
 pub struct Validation {

@@ -42,7 +42,7 @@ pub struct EstimatorOptions {
     /// all), so that stray detections elsewhere in the image do not join the vote.
     pub min_component_share: f64,
     /// For zoom-in models: how many of the locator's mask regions to zoom in on (the one
-    /// whose zoomed mask shows the most object is kept).
+    /// whose votes agree best, by the mean inlier ratio, is kept).
     pub locator_candidates: usize,
     /// For zoom-in models: how many times the window may be redrawn on the zoomed mask's box.
     pub zoom_refinements: usize,

@@ -761,8 +761,9 @@ fn ms(t: Instant) -> f64 {
     t.elapsed().as_secs_f64() * 1e3
 }
 
-/// The PnP weight of a keypoint: the inverse of its voting covariance, floored at a quarter
-/// pixel squared so that a keypoint whose hypotheses all coincide does not take all weight.
+/// The PnP weight of a keypoint: the inverse of its voting covariance regularised by adding
+/// a quarter pixel squared, so that a keypoint whose hypotheses all coincide does not take all
+/// weight.
 fn information_matrix(k: &VotedKeypoint) -> Matrix2<f64> {
     let floored = k.covariance + Matrix2::identity() * 0.25;
     floored.try_inverse().unwrap_or_else(Matrix2::identity)

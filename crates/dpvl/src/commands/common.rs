@@ -106,7 +106,7 @@ pub struct PredictFlags {
     #[arg(long)]
     pub no_zoom: bool,
     /// Zoom-in: how many of the locator's mask regions (largest first) to zoom in on; the one
-    /// whose zoomed mask shows the most object is kept.
+    /// whose votes agree best (the mean inlier ratio) is kept.
     #[arg(long, default_value_t = 3, value_parser = clap::value_parser!(u16).range(1..=64))]
     pub locator_candidates: u16,
     /// Zoom-in: how many times the window may be redrawn on the zoomed mask's own box (0: the

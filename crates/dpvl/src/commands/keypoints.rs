@@ -1,5 +1,5 @@
-//! `dpvl keypoints`: the object's 9 keypoints (paper Sec. 3.1: 8 by farthest point sampling on
-//! the model's surface, then the bounding-box centre), as JSON.
+//! `dpvl keypoints`: the object's 9 keypoints (paper Sec. 3.5: 8 by farthest point sampling on
+//! the model's vertices, then the bounding-box centre), as JSON.
 
 use anyhow::Result;
 use dpvl_data::Mesh;

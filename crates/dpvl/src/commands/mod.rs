@@ -36,13 +36,14 @@ pub enum Command {
     Keypoints(keypoints::Args),
     /// Solves PnP: reads `{"K": [9], "points_3d": [[x,y,z],..], "points_2d": [[u,v],..]}` (and
     /// optionally `"weights": [[a,b,c,d],..]`, 2x2 information matrices) on stdin, prints
-    /// `{"R", "t"}`.
+    /// `{"R", "t", "reprojection_error_px"}`.
     Pnp(pnp::Args),
     /// Estimates the pose in one image (--image; JSON on stdout, an overlay PNG) or in every
     /// image of a folder (--images; one JSON per image, a summary.json).
     Predict(predict::Args),
     /// Scores poses against a BOP dataset's ground truth as the paper's tables do: from a BOP
-    /// results CSV (--results), or by running checkpoints over the dataset (--checkpoint).
+    /// results CSV (--results), by running checkpoints over the dataset (--checkpoint), or
+    /// from the ground truth's own keypoints with noise added (--oracle-noise).
     Eval(eval::Args),
     /// Experiments that test the paper's claims.
     Experiment {

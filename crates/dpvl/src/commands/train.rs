@@ -134,10 +134,12 @@ pub struct Args {
     /// paper's Sec. 3.4 claim that this does not converge); pass a larger --lambda with it.
     #[arg(long)]
     pub no_vector_loss: bool,
-    /// Held-out BOP datasets: after training, the segmentation IoU on their whole images.
+    /// Held-out BOP datasets: their losses on unaugmented crops at each epoch's end and when
+    /// the run stops (`val_log.csv`), and after training the segmentation IoU on their whole
+    /// images (`val.json`).
     #[arg(long, num_args = 1..)]
     pub val: Vec<PathBuf>,
-    /// How many held-out images to score.
+    /// How many held-out images to score (for both the losses and the IoU).
     #[arg(long, default_value_t = 50)]
     pub val_count: usize,
 }
