@@ -34,9 +34,9 @@ mkdir -p "$OUT"
 # it is the slowest, and sets the samples budget. Most *_fp32 arms after the first are the
 # same arms pinned to fp32, for a machine without native bf16, where they are compared with
 # zoom96_fp32 at the same samples (bf16 is emulated there, and slower than fp32). The cosine
-# arm is our own idea: the learning rate falls along a cosine to --lr-min over 1,460 steps,
-# which is 23,360 samples at batch 16 (the samples budget the first machine set), so that the
-# run is annealed at the budget instead of near its starting rate.
+# arm is our own idea: the learning rate falls along a cosine to --lr-min over @BUDGET_STEPS@,
+# the samples budget's steps at the arm's batch (1,460 for the ape's 23,360 at batch 16), so
+# that the run is annealed at the budget instead of near its starting rate.
 ARMS="
 zoom96_fp32|--size zoom96 --batch 16 --lr 1e-3 --precision fp32
 native128|--size 128x128 --batch 8 --lr 5e-4
@@ -48,7 +48,7 @@ zoom96_b32|--size zoom96 --batch 32 --lr 2e-3
 zoom96_lambda0|--size zoom96 --batch 16 --lr 1e-3 --lambda 0
 zoom64_fp32|--size zoom64 --batch 16 --lr 1e-3 --precision fp32
 zoom96_lambda0_fp32|--size zoom96 --batch 16 --lr 1e-3 --lambda 0 --precision fp32
-zoom96_cosine_fp32|--size zoom96 --batch 16 --lr 1e-3 --precision fp32 --cosine-steps 1460
+zoom96_cosine_fp32|--size zoom96 --batch 16 --lr 1e-3 --precision fp32 --cosine-steps @BUDGET_STEPS@
 zoom96_b8_fp32|--size zoom96 --batch 8 --lr 5e-4 --precision fp32
 zoom96_b32_fp32|--size zoom96 --batch 32 --lr 2e-3 --precision fp32
 "
@@ -96,6 +96,10 @@ while IFS='|' read -r name flags; do
     run=$OUT/$name
     mkdir -p "$run"
     batch=$(sed -n 's/.*--batch \([0-9]*\).*/\1/p' <<< "$flags")
+    if [[ "$flags" == *@BUDGET_STEPS@* ]]; then
+        [ -n "$SAMPLES" ] || { echo "$name needs the samples budget: run the first arm, or set SAMPLES" >&2; exit 2; }
+        flags=${flags//@BUDGET_STEPS@/$(((SAMPLES + batch - 1) / batch))}
+    fi
     echo "$batch" > "$run/batch"
     # The wall-clock budget, in CHUNK-minute pieces, each piece's checkpoint scored; stopping
     # on the way at the samples budget, when there is one, for its snapshot.

@@ -431,8 +431,8 @@ pub struct RunOptions {
 }
 
 /// Held-out crops scored after every epoch and when a run stops (the paper's Fig. 4 plots the
-/// proxy-voting distance per epoch on training and held-out data): `crops` unaugmented crops around the
-/// object, the same ones each time, in evaluation mode.
+/// proxy-voting distance per epoch on training and held-out data): `crops` unaugmented crops
+/// around the object, the same ones each time, in evaluation mode.
 #[derive(Clone)]
 pub struct Validation {
     pub set: std::sync::Arc<TrainingSet>,

@@ -765,8 +765,8 @@ fn ms(t: Instant) -> f64 {
 /// a quarter pixel squared, so that a keypoint whose hypotheses all coincide does not take all
 /// weight.
 fn information_matrix(k: &VotedKeypoint) -> Matrix2<f64> {
-    let floored = k.covariance + Matrix2::identity() * 0.25;
-    floored.try_inverse().unwrap_or_else(Matrix2::identity)
+    let regularised = k.covariance + Matrix2::identity() * 0.25;
+    regularised.try_inverse().unwrap_or_else(Matrix2::identity)
 }
 
 pub fn box_corners(lo: [f64; 3], hi: [f64; 3]) -> [Vector3<f64>; 8] {
