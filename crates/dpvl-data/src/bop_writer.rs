@@ -227,7 +227,10 @@ pub fn write_masks(
                 .map_err(|e| DataError::new(&d, format!("cannot create: {e}")))?;
             let raw: Vec<u8> = m.iter().map(|&v| if v { 255 } else { 0 }).collect();
             let p = d.join(format!("{im_id:06}_{k:06}.png"));
-            std::fs::write(&p, png(&raw, width, height, ExtendedColorType::L8)?)
+            // Through a temporary file and a rename, so that a killed run leaves no torn mask.
+            let tmp = d.join(format!("{im_id:06}_{k:06}.png.tmp"));
+            std::fs::write(&tmp, png(&raw, width, height, ExtendedColorType::L8)?)
+                .and_then(|()| std::fs::rename(&tmp, &p))
                 .map_err(|e| DataError::new(&p, format!("cannot write: {e}")))?;
         }
     }

@@ -36,6 +36,13 @@ pub struct TrainingSet {
     pub image_size: (u32, u32),
 }
 
+/// The longest side `BatchSize::Fixed` may ask for.
+pub const MAX_WINDOW_SIDE: u32 = 2048;
+
+/// The most pixels one batch may hold (batch x height x width): 16 windows of 2048x2048, whose
+/// images and vector targets take about 5 GB.
+pub const MAX_BATCH_PIXELS: u64 = 1 << 26;
+
 /// The windows a batch is cut from the images, and their output size.
 #[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 pub enum BatchSize {

@@ -9,7 +9,9 @@ use crate::gradnorm::GradNorm;
 use crate::loss::{proxy_voting_loss, segmentation_loss, vector_loss};
 use crate::network::{to_channels_last, PvNet};
 use crate::precision::Precision;
-use crate::samples::{make_batch, Batch, BatchSize, TrainingSet};
+use crate::samples::{
+    make_batch, Batch, BatchSize, TrainingSet, MAX_BATCH_PIXELS, MAX_WINDOW_SIDE,
+};
 use anyhow::{bail, Context, Result};
 use dpvl_data::augment::AugmentConfig;
 use serde::{Deserialize, Serialize};
@@ -495,7 +497,11 @@ fn truncate_log(path: &Path, header: &str, step_col: usize, start: usize) -> Res
             }
         }
     }
-    std::fs::write(path, kept).with_context(|| format!("cannot write {}", path.display()))
+    // Through a temporary file and a rename: a run killed here keeps its whole log.
+    let tmp = path.with_extension("csv.tmp");
+    std::fs::write(&tmp, kept)
+        .and_then(|()| std::fs::rename(&tmp, path))
+        .with_context(|| format!("cannot write {}", path.display()))
 }
 
 impl Default for RunOptions {
@@ -579,12 +585,25 @@ pub fn train(
         );
     }
     if let BatchSize::Fixed(h, w) = cfg.size {
-        if h % 8 != 0 || w % 8 != 0 || h == 0 || w == 0 {
-            bail!("--size {h}x{w}: both sides must be positive multiples of 8");
+        if h % 8 != 0 || w % 8 != 0 || h == 0 || w == 0 || h.max(w) > MAX_WINDOW_SIDE {
+            bail!("--size {h}x{w}: both sides must be positive multiples of 8, at most {MAX_WINDOW_SIDE}");
         }
     }
     if let BatchSize::Zoom(rule) = &cfg.size {
         rule.validate().map_err(anyhow::Error::msg)?;
+    }
+    // The batch's images and vector targets are Rust allocations, which abort rather than
+    // fail when memory runs out: refuse what cannot fit before allocating it. (Random
+    // windows are at most 480x640.)
+    let (h, w) = cfg.size.fixed().unwrap_or((480, 640));
+    let pixels = cfg.batch as u64 * h as u64 * w as u64;
+    if pixels > MAX_BATCH_PIXELS {
+        bail!(
+            "a batch of {} windows of {h}x{w} is {:.0} Mpx, more than the {:.0} Mpx one step may hold: use a smaller --batch or --size",
+            cfg.batch,
+            pixels as f64 / 1e6,
+            MAX_BATCH_PIXELS as f64 / 1e6
+        );
     }
     std::fs::create_dir_all(run).with_context(|| format!("cannot create {}", run.display()))?;
     let mut model = Model::new(device, cfg.seed);

@@ -452,6 +452,21 @@ fn bad_training_input_is_a_clear_error() {
             },
             "nothing would train the vectors",
         ),
+        (
+            TrainConfig {
+                size: BatchSize::Fixed(65536, 65536),
+                ..small_config()
+            },
+            "at most 2048",
+        ),
+        (
+            TrainConfig {
+                size: BatchSize::Fixed(2048, 2048),
+                batch: 17,
+                ..small_config()
+            },
+            "Mpx, more than",
+        ),
     ] {
         let e = run_steps(&set, &cfg, &dir.join("bad-config"), false, 1)
             .err()

@@ -155,6 +155,12 @@ impl Predictor {
             Some(Ok(BatchSize::Zoom(rule))) => Some(rule),
             _ => None,
         };
+        // An edited or foreign file could ask for a window of gigapixels.
+        if let Some(rule) = &zoom {
+            rule.validate().map_err(|e| {
+                anyhow::anyhow!("{}: its crop rule is not valid: {e}", path.display())
+            })?;
+        }
         Ok(Predictor {
             model,
             meta,

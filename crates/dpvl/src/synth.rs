@@ -221,7 +221,12 @@ pub fn synth(
     Ok(())
 }
 
-pub fn render_gt(dataset: &Path, out: Option<&Path>, overlays: Option<&Path>) -> Result<()> {
+pub fn render_gt(
+    dataset: &Path,
+    out: Option<&Path>,
+    overlays: Option<&Path>,
+    overwrite: bool,
+) -> Result<()> {
     let ds = BopDataset::open(dataset)?;
     let images: usize = ds.scenes.iter().map(|s| s.images.len()).sum();
     let split_dir = ds
@@ -231,6 +236,16 @@ pub fn render_gt(dataset: &Path, out: Option<&Path>, overlays: Option<&Path>) ->
         .context("the dataset has no scene")?
         .to_path_buf();
     let out = out.map(Path::to_path_buf).unwrap_or(split_dir);
+    // A real dataset ships its own masks (BOP's full LM-O does), which are not ours to replace.
+    if !overwrite {
+        if let Some(existing) = existing_masks(&ds, &out) {
+            bail!(
+                "{} already has masks ({}): they may be the dataset's own; pass --out DIR to write elsewhere, or --overwrite to replace them",
+                out.display(),
+                existing.display()
+            );
+        }
+    }
     let pb = progress_bar(images, "render-gt");
     let summary = render_gt_masks(&ds, &out, |done| pb.set_position(done as u64))?;
     pb.finish_and_clear();
@@ -254,6 +269,19 @@ pub fn render_gt(dataset: &Path, out: Option<&Path>, overlays: Option<&Path>) ->
         }
     );
     Ok(())
+}
+
+/// The first mask PNG already under `out`'s scene folders, if any.
+fn existing_masks(ds: &BopDataset, out: &Path) -> Option<std::path::PathBuf> {
+    ds.scenes.iter().find_map(|scene| {
+        let scene_out = out.join(scene.dir.file_name().unwrap_or_default());
+        ["mask", "mask_visib"].iter().find_map(|sub| {
+            std::fs::read_dir(scene_out.join(sub))
+                .ok()?
+                .filter_map(|e| e.ok().map(|e| e.path()))
+                .find(|p| p.extension().is_some_and(|e| e == "png"))
+        })
+    })
 }
 
 /// The rendered full (green) and visible (yellow) outlines on each photo, as JPEG.

@@ -362,6 +362,14 @@ fn the_demo_runs_end_to_end_and_writes_its_report() {
         "was not made by `dpvl demo`",
     );
     assert!(foreign.join("keep.txt").is_file());
+    // A model inside the folder the demo clears (its own short run) is refused, not deleted.
+    let inside = out.join("run/checkpoint.safetensors");
+    assert!(inside.is_file());
+    fails_cleanly(
+        &dpvl(&["demo", "--out", s(&out), "--model", s(&inside)]),
+        "which the demo clears",
+    );
+    assert!(inside.is_file(), "the demo deleted the model it was given");
     // A model that is not there is named, before any work.
     let gone = out.join("no-such-model.safetensors");
     fails_cleanly(
@@ -559,6 +567,56 @@ fn careless_use_loses_no_file_and_makes_up_no_number() {
     ] {
         assert!(out.join(name).is_file(), "{name} missing");
     }
+    // Predicting into the images' own folder, which holds the user's a.json: refused, and
+    // a.json is untouched.
+    let own = f.dir.join("own-json");
+    std::fs::create_dir_all(&own).unwrap();
+    std::fs::copy(&image, own.join("a.png")).unwrap();
+    std::fs::write(own.join("a.json"), "{\"mine\": true}").unwrap();
+    fails_cleanly(
+        &dpvl(&[
+            "predict",
+            "--checkpoint",
+            ck,
+            "--images",
+            s(&own),
+            "--out",
+            s(&own),
+        ]),
+        "was not written by `dpvl predict`",
+    );
+    assert_eq!(
+        std::fs::read_to_string(own.join("a.json")).unwrap(),
+        "{\"mine\": true}"
+    );
+    // A rerun into predict's own folder replaces its outputs.
+    ok(&dpvl(&[
+        "predict",
+        "--checkpoint",
+        ck,
+        "--images",
+        s(&dir),
+        "--out",
+        s(&out),
+    ]));
+    // Even there, a camera file that bears an output's name is an input, not an output.
+    let cam = out.join("a_png.json");
+    std::fs::write(&cam, "my camera").unwrap();
+    fails_cleanly(
+        &dpvl(&[
+            "predict",
+            "--checkpoint",
+            ck,
+            "--images",
+            s(&dir),
+            "--out",
+            s(&out),
+            "--camera",
+            s(&cam),
+        ]),
+        "would overwrite the input",
+    );
+    assert_eq!(std::fs::read_to_string(&cam).unwrap(), "my camera");
     // A results file whose R is 0.9 x a rotation is refused; one for images the dataset does
     // not have is scored, with a warning; an object it does not show is an error.
     let dataset = s(f.test.parent().unwrap().parent().unwrap());

@@ -399,3 +399,45 @@ fn a_pose_solved_again_in_the_other_pnp_mode_is_that_mode_s_pose() {
         assert!(r < 1e-9 && t < 1e-9, "{to:?} again: {r} deg, {t} mm off");
     }
 }
+
+/// A checkpoint whose stored crop rule is absurd (edited, or from elsewhere) is refused on
+/// load, before any image is cut or resized by it.
+#[test]
+fn a_checkpoint_with_an_absurd_crop_rule_is_refused() {
+    use dpvl_geometry::crop::CropRule;
+    use dpvl_net::checkpoint;
+    use dpvl_net::samples::BatchSize;
+    let path = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../models/ape.safetensors");
+    let (meta, tensors) = checkpoint::load(&path).unwrap();
+    let mut named: Vec<(String, tch::Tensor)> = tensors.into_iter().collect();
+    named.sort_by(|a, b| a.0.cmp(&b.0));
+    let dir = std::env::temp_dir().join(format!("dpvl-crop-rule-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let edit = |f: fn(&mut CropRule)| {
+        let mut meta = meta.clone();
+        let Ok(BatchSize::Zoom(mut rule)) = serde_json::from_value(meta.config["size"].clone())
+        else {
+            panic!("the shipped ape is a zoom-in model");
+        };
+        f(&mut rule);
+        meta.config["size"] = serde_json::to_value(BatchSize::Zoom(rule)).unwrap();
+        let out = dir.join("edited.safetensors");
+        checkpoint::save(&out, &meta, &named).unwrap();
+        Predictor::load(&out, Device::Cpu, Precision::Fp32).map(|_| ())
+    };
+    edit(|_| {}).expect("the unedited rule loads");
+    type Edit = fn(&mut CropRule);
+    let absurd: [(&str, Edit); 3] = [
+        ("locator scale", |r| r.locator_scale = 1e6),
+        ("crop input", |r| r.input = 65536),
+        ("crop input", |r| r.input = 0),
+    ];
+    for (what, f) in absurd {
+        let e = edit(f).unwrap_err().to_string();
+        assert!(
+            e.contains("crop rule is not valid") && e.contains(what),
+            "{e}"
+        );
+    }
+    std::fs::remove_dir_all(&dir).unwrap();
+}

@@ -224,6 +224,23 @@ fn render_gt_writes_masks_for_lmo() {
             b.bbox_obj
         );
     }
+    // Masks already there (a real dataset's own, here stand-ins) are not replaced unasked.
+    let theirs = bare.join("test/000002/mask_visib/000003_000000.png");
+    assert!(theirs.is_file());
+    std::fs::write(&theirs, b"the dataset's own mask").unwrap();
+    fails_cleanly(
+        &dpvl(&["render-gt", "--dataset", bare.to_str().unwrap()]),
+        "already has masks",
+    );
+    assert_eq!(std::fs::read(&theirs).unwrap(), b"the dataset's own mask");
+    let o = dpvl(&[
+        "render-gt",
+        "--dataset",
+        bare.to_str().unwrap(),
+        "--overwrite",
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(std::fs::read(&theirs).unwrap().starts_with(b"\x89PNG"));
     std::fs::remove_dir_all(&dir).unwrap();
 }
 

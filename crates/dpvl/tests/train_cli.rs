@@ -211,6 +211,7 @@ fn bad_train_settings_are_errors() {
         a
     };
     fails_cleanly(&dpvl(&base(&["--size", "100x100"])), "multiples of 8");
+    fails_cleanly(&dpvl(&base(&["--size", "65536x65536"])), "at most 2048");
     fails_cleanly(&dpvl(&base(&["--size", "big"])), "HxW");
     if !tch::Cuda::is_available() {
         fails_cleanly(&dpvl(&base(&["--device", "cuda"])), "no CUDA device");

@@ -34,10 +34,21 @@ pub fn parse_size(s: &str) -> Result<BatchSize> {
         h.parse().with_context(|| format!("--size '{s}'"))?,
         w.parse().with_context(|| format!("--size '{s}'"))?,
     );
-    if h == 0 || w == 0 || h % 8 != 0 || w % 8 != 0 {
-        bail!("--size {s}: both sides must be positive multiples of 8");
+    let most = dpvl_net::samples::MAX_WINDOW_SIDE;
+    if h == 0 || w == 0 || h % 8 != 0 || w % 8 != 0 || h.max(w) > most {
+        bail!("--size {s}: both sides must be positive multiples of 8, at most {most}");
     }
     Ok(BatchSize::Fixed(h, w))
+}
+
+/// A clap parser for a share (`--truncation`, `--min-component-share`): a finite number from 0
+/// to 1, so that NaN cannot slip through a clamp into every sample.
+pub fn parse_share(s: &str) -> std::result::Result<f64, String> {
+    match s.parse::<f64>() {
+        Ok(v) if (0.0..=1.0).contains(&v) => Ok(v),
+        Ok(v) => Err(format!("{v} is not a share: expected a number from 0 to 1")),
+        Err(e) => Err(e.to_string()),
+    }
 }
 
 /// A minutes flag (`flag`, for the message) as a time budget: a positive, finite number, capped at a year so that adding
@@ -99,7 +110,7 @@ pub struct PredictFlags {
     #[arg(long, default_value_t = 30)]
     pub min_foreground: usize,
     /// Keep only mask regions with at least this share of the largest region's pixels (0 keeps all).
-    #[arg(long, default_value_t = 0.0)]
+    #[arg(long, default_value_t = 0.0, value_parser = parse_share)]
     pub min_component_share: f64,
     /// For a checkpoint trained on zoom-in crops: run the network on the whole image instead
     /// of locating the object and zooming in (for comparison).
@@ -167,6 +178,23 @@ mod tests {
     use std::time::Instant;
 
     /// `train` and `demo` both take their budget from here.
+    #[test]
+    fn a_share_is_a_finite_number_from_0_to_1() {
+        assert_eq!(parse_share("0.25"), Ok(0.25));
+        assert_eq!(parse_share("0"), Ok(0.0));
+        assert_eq!(parse_share("1"), Ok(1.0));
+        for bad in ["NaN", "nan", "-0.1", "1.5", "inf", "x"] {
+            assert!(parse_share(bad).is_err(), "{bad}");
+        }
+    }
+
+    #[test]
+    fn a_window_side_is_bounded() {
+        assert!(parse_size("2048x2048").is_ok());
+        let e = parse_size("65536x65536").unwrap_err().to_string();
+        assert!(e.contains("at most 2048"), "{e}");
+    }
+
     #[test]
     fn a_minutes_budget_is_positive_finite_and_bounded() {
         assert_eq!(

@@ -109,6 +109,16 @@ fn demo(
             a.model.display()
         );
     }
+    // Clearing the folder would delete a model kept in it (say, an earlier demo's run).
+    if let (Ok(m), Ok(o)) = (a.model.canonicalize(), a.out.canonicalize()) {
+        if m.starts_with(&o) {
+            bail!(
+                "the model {} lies inside {}, which the demo clears; copy it elsewhere (or `dpvl export` it) first, or choose another --out",
+                a.model.display(),
+                a.out.display()
+            );
+        }
+    }
     prepare_folder(&a.out)?;
     let (train_dir, test_dir, run_dir) = (
         a.out.join("data/train"),

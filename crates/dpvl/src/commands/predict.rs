@@ -185,6 +185,9 @@ pub fn run(a: Args) -> Result<()> {
     }
 }
 
+/// Marks a folder as `predict --images`'s own, so that a rerun may replace its outputs.
+const PREDICTIONS_MARKER: &str = ".dpvl-predictions";
+
 /// An error when `output` is one of `inputs` (the same file, however it is spelled).
 pub fn refuse_to_overwrite(output: &Path, inputs: &[&Path]) -> Result<()> {
     let same = |a: &Path, b: &Path| match (a.canonicalize(), b.canonicalize()) {
@@ -202,8 +205,25 @@ pub fn refuse_to_overwrite(output: &Path, inputs: &[&Path]) -> Result<()> {
 }
 
 /// The names of each image's outputs: its file stem, or its whole file name (`a_png`,
-/// `a_jpg`) where two images share a stem, so that no result overwrites another.
+/// `a_jpg`) where two images share a stem, then `_2`, `_3`... where a name is still taken
+/// (`a_png.png` beside those two) or is the summary's, so that no result overwrites another.
 fn output_stems(files: &[PathBuf]) -> Vec<String> {
+    let mut used: std::collections::HashSet<String> = ["summary".to_string()].into();
+    readable_stems(files)
+        .into_iter()
+        .map(|s| {
+            let (mut name, mut n) = (s.clone(), 1);
+            while used.contains(&name) {
+                n += 1;
+                name = format!("{s}_{n}");
+            }
+            used.insert(name.clone());
+            name
+        })
+        .collect()
+}
+
+fn readable_stems(files: &[PathBuf]) -> Vec<String> {
     let stem = |f: &PathBuf| {
         f.file_stem()
             .unwrap_or_default()
@@ -262,6 +282,9 @@ fn predict_folder(
         .out
         .clone()
         .unwrap_or_else(|| dir.join("dpvl_predictions"));
+    // A folder an earlier `predict` wrote may be written again; in any other (the images'
+    // own, say) an existing file is the user's, such as their own a.json beside a.png.
+    let ours = out.join(PREDICTIONS_MARKER).is_file();
     std::fs::create_dir_all(&out).with_context(|| format!("cannot create {}", out.display()))?;
     let predictor = Predictor::load(&a.checkpoint, device, precision)?;
     let pb = bar(files.len(), "predict");
@@ -274,14 +297,28 @@ fn predict_folder(
     };
     let mut timed = 0usize;
     let stems = output_stems(&files);
-    let inputs: Vec<&Path> = files.iter().map(|f| f.as_path()).collect();
+    let mut inputs: Vec<&Path> = files.iter().map(|f| f.as_path()).collect();
+    inputs.push(a.checkpoint.as_path());
+    inputs.extend(a.camera.as_deref());
     for name in stems
         .iter()
         .flat_map(|s| [format!("{s}.json"), format!("{s}_overlay.png")])
+        .chain(["summary.json".to_string()])
     {
-        refuse_to_overwrite(&out.join(name), &inputs)?;
+        let path = out.join(name);
+        refuse_to_overwrite(&path, &inputs)?;
+        if !ours && path.exists() {
+            bail!(
+                "{} exists and was not written by `dpvl predict`; choose another --out (a new or empty folder)",
+                path.display()
+            );
+        }
     }
-    refuse_to_overwrite(&out.join("summary.json"), &inputs)?;
+    std::fs::write(
+        out.join(PREDICTIONS_MARKER),
+        "written by dpvl predict; a rerun may replace its outputs here\n",
+    )
+    .with_context(|| format!("cannot write into {}", out.display()))?;
     for (f, stem) in files.iter().zip(&stems) {
         // One bad file is reported in the summary; the others still run.
         let one = || -> Result<PredictionJson> {
@@ -338,4 +375,24 @@ fn predict_folder(
         eprintln!("{f}: {e}");
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn every_image_gets_its_own_output_name() {
+        let files: Vec<PathBuf> = ["a.png", "a.jpg", "a_png.png", "summary.png", "b.png"]
+            .iter()
+            .map(PathBuf::from)
+            .collect();
+        let names = output_stems(&files);
+        let unique: std::collections::HashSet<&String> = names.iter().collect();
+        assert_eq!(unique.len(), files.len(), "{names:?}");
+        assert!(!names.contains(&"summary".to_string()), "{names:?}");
+        assert_eq!(names[4], "b", "a lone stem keeps its plain name");
+        assert_eq!(names[0], "a_png");
+        assert_eq!(names[1], "a_jpg");
+    }
 }

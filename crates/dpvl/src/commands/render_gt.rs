@@ -15,8 +15,17 @@ pub struct Args {
     /// Also write JPEG overlays of the rendered outlines on the photos into this folder.
     #[arg(long)]
     pub overlays: Option<PathBuf>,
+    /// Replace masks already in the output's scene folders (refused without it, since a real
+    /// dataset's own masks would be lost).
+    #[arg(long)]
+    pub overwrite: bool,
 }
 
 pub fn run(a: Args) -> Result<()> {
-    crate::synth::render_gt(&a.dataset, a.out.as_deref(), a.overlays.as_deref())
+    crate::synth::render_gt(
+        &a.dataset,
+        a.out.as_deref(),
+        a.overlays.as_deref(),
+        a.overwrite,
+    )
 }

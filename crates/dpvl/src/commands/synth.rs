@@ -38,7 +38,7 @@ pub struct Args {
     #[arg(long, value_name = "DEG")]
     pub upright: Option<f64>,
     /// How far the object may leave the image, as a fraction of its radius (0: fully in view).
-    #[arg(long, default_value_t = 0.0)]
+    #[arg(long, default_value_t = 0.0, value_parser = super::common::parse_share)]
     pub truncation: f64,
 }
 
