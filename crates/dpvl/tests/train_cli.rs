@@ -262,3 +262,44 @@ fn running_out_of_memory_is_an_error_not_a_panic() {
     assert!(err.contains("smaller image, --size or --batch"), "{err}");
     assert!(!err.contains("frame #"), "no C++ backtrace: {err}");
 }
+
+/// With no --size, `dpvl train` uses the recipe the shipped models and the zoom-in study use:
+/// zoom-in windows at 96x96 with 10% negative windows, as the checkpoint's config records.
+#[test]
+fn the_default_recipe_is_zoom96_with_a_tenth_of_negative_windows() {
+    let dir = tmp("default-recipe");
+    let data = dir.join("data");
+    ok(&dpvl(&[
+        "synth",
+        "--model",
+        APE,
+        "--out",
+        data.to_str().unwrap(),
+        "--count",
+        "2",
+    ]));
+    let run = dir.join("run");
+    ok(&dpvl(&[
+        "train",
+        "--data",
+        data.to_str().unwrap(),
+        "--object",
+        "1",
+        "--out",
+        run.to_str().unwrap(),
+        "--batch",
+        "2",
+        "--max-steps",
+        "1",
+    ]));
+    let (meta, _) =
+        dpvl_net::checkpoint::load(&run.join("checkpoint.safetensors")).expect("a checkpoint");
+    let size: dpvl_net::samples::BatchSize =
+        serde_json::from_value(meta.config["size"].clone()).unwrap();
+    match size {
+        dpvl_net::samples::BatchSize::Zoom(rule) => assert_eq!(rule.input, 96),
+        other => panic!("the default size is {other:?}"),
+    }
+    assert_eq!(meta.config["background_crops"].as_f64(), Some(0.1));
+    std::fs::remove_dir_all(&dir).unwrap();
+}

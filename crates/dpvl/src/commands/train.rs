@@ -7,7 +7,7 @@ use anyhow::{bail, Context, Result};
 use dpvl_data::bop::read_models_info;
 use dpvl_data::{BopDataset, Mesh};
 use dpvl_geometry::object_keypoints;
-use dpvl_net::samples::TrainingSet;
+use dpvl_net::samples::{BatchSize, TrainingSet};
 use dpvl_net::train::{train, ObjectSpec, RunOptions, TrainConfig};
 use std::path::PathBuf;
 use std::time::Instant;
@@ -70,10 +70,11 @@ pub struct Args {
     pub epochs: usize,
     #[arg(long, default_value_t = 16)]
     pub batch: usize,
-    /// Training crops: HxW at the image's scale (multiples of 8), "random" (clean-pvnet's
-    /// per-batch sizes), or zoomN: zoom-in windows on the visible box (side 1.2-1.6x the
-    /// box, shifted up to 10%, rotated up to 30 degrees), resized to N x N.
-    #[arg(long, default_value = "random")]
+    /// Training crops: zoomN, zoom-in windows on the visible box (side 1.2-1.6x the box,
+    /// shifted up to 10%, rotated up to 30 degrees) resized to N x N, the recipe of the
+    /// shipped models and of the zoom-in study (docs/EXPERIMENTS.md); HxW at the image's
+    /// scale (multiples of 8); or "random" (clean-pvnet's per-batch sizes).
+    #[arg(long, default_value = "zoom96")]
     pub size: String,
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
@@ -105,8 +106,9 @@ pub struct Args {
     pub no_augment: bool,
     /// The share of crops placed anywhere in the image instead of around the object, so
     /// that the network learns to reject background (with zoomN: the negative windows).
-    #[arg(long, alias = "negatives", default_value_t = 0.25)]
-    pub background_crops: f64,
+    /// Default: 0.1 with zoomN (the shipped models' recipe), 0.25 otherwise.
+    #[arg(long, alias = "negatives")]
+    pub background_crops: Option<f64>,
     /// Task balancing between segmentation and the vector field (with DPVL): fixed
     /// weights of 1, or GradNorm's learnable weights (paper Sec. 3.3).
     #[arg(long, default_value = "fixed")]
@@ -145,16 +147,21 @@ pub struct Args {
 }
 
 pub fn run(a: Args) -> Result<()> {
+    let size = parse_size(&a.size)?;
+    let background_crops = a.background_crops.unwrap_or(match size {
+        BatchSize::Zoom(_) => 0.1,
+        _ => 0.25,
+    });
     let config = TrainConfig {
         lambda: a.lambda,
         epochs: a.epochs,
         batch: a.batch,
-        size: parse_size(&a.size)?,
+        size,
         lr: a.lr,
         seed: a.seed,
         checkpoint_every: a.checkpoint_every,
         augment: !a.no_augment,
-        background_crops: a.background_crops,
+        background_crops,
         balance: a.balance,
         gradnorm_alpha: a.gradnorm_alpha,
         lr_every_epochs: a.lr_every_epochs,
