@@ -177,7 +177,6 @@ mod tests {
     use super::*;
     use std::time::Instant;
 
-    /// `train` and `demo` both take their budget from here.
     #[test]
     fn a_share_is_a_finite_number_from_0_to_1() {
         assert_eq!(parse_share("0.25"), Ok(0.25));
@@ -195,6 +194,7 @@ mod tests {
         assert!(e.contains("at most 2048"), "{e}");
     }
 
+    /// `train` and `demo` both take their budget from here.
     #[test]
     fn a_minutes_budget_is_positive_finite_and_bounded() {
         assert_eq!(

@@ -223,6 +223,7 @@ fn output_stems(files: &[PathBuf]) -> Vec<String> {
         .collect()
 }
 
+/// Each image's file stem, or its file name with the dot made `_` where stems repeat.
 fn readable_stems(files: &[PathBuf]) -> Vec<String> {
     let stem = |f: &PathBuf| {
         f.file_stem()
