@@ -523,6 +523,19 @@ fn careless_use_loses_no_file_and_makes_up_no_number() {
     std::fs::copy(&image, &copy).unwrap();
     let before = std::fs::read(&copy).unwrap();
     let ck = s(&f.checkpoint);
+    let predict_images = |images: &Path, out: &Path, extra: &[&str]| {
+        let mut args = vec![
+            "predict",
+            "--checkpoint",
+            ck,
+            "--images",
+            s(images),
+            "--out",
+            s(out),
+        ];
+        args.extend_from_slice(extra);
+        dpvl(&args)
+    };
     fails_cleanly(
         &dpvl(&[
             "predict",
@@ -550,15 +563,7 @@ fn careless_use_loses_no_file_and_makes_up_no_number() {
         .save(dir.join("a.jpg"))
         .unwrap();
     let out = dir.join("out");
-    ok(&dpvl(&[
-        "predict",
-        "--checkpoint",
-        ck,
-        "--images",
-        s(&dir),
-        "--out",
-        s(&out),
-    ]));
+    ok(&predict_images(&dir, &out, &[]));
     for name in [
         "a_png.json",
         "a_jpg.json",
@@ -574,15 +579,7 @@ fn careless_use_loses_no_file_and_makes_up_no_number() {
     std::fs::copy(&image, own.join("a.png")).unwrap();
     std::fs::write(own.join("a.json"), "{\"mine\": true}").unwrap();
     fails_cleanly(
-        &dpvl(&[
-            "predict",
-            "--checkpoint",
-            ck,
-            "--images",
-            s(&own),
-            "--out",
-            s(&own),
-        ]),
+        &predict_images(&own, &own, &[]),
         "was not written by `dpvl predict`",
     );
     assert_eq!(
@@ -590,30 +587,12 @@ fn careless_use_loses_no_file_and_makes_up_no_number() {
         "{\"mine\": true}"
     );
     // A rerun into predict's own folder replaces its outputs.
-    ok(&dpvl(&[
-        "predict",
-        "--checkpoint",
-        ck,
-        "--images",
-        s(&dir),
-        "--out",
-        s(&out),
-    ]));
+    ok(&predict_images(&dir, &out, &[]));
     // Even there, a camera file that bears an output's name is an input, not an output.
     let cam = out.join("a_png.json");
     std::fs::write(&cam, "my camera").unwrap();
     fails_cleanly(
-        &dpvl(&[
-            "predict",
-            "--checkpoint",
-            ck,
-            "--images",
-            s(&dir),
-            "--out",
-            s(&out),
-            "--camera",
-            s(&cam),
-        ]),
+        &predict_images(&dir, &out, &["--camera", s(&cam)]),
         "would overwrite the input",
     );
     assert_eq!(std::fs::read_to_string(&cam).unwrap(), "my camera");

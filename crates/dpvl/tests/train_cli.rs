@@ -230,13 +230,9 @@ fn bad_train_settings_are_errors() {
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
-/// Running out of memory is a clear error with advice, not a panic (exit 101): 2048x2048
-/// crops at batch 8 in fp32 under a 14 GB address-space limit, as the issue reproduced it.
-#[test]
-fn running_out_of_memory_is_an_error_not_a_panic() {
-    let dir = tmp("oom");
-    let data = dir.join("data");
-    ok(&dpvl(&[
+/// Two synthetic ape images in `data`, with `extra` synth flags.
+fn synth_ape(data: &std::path::Path, extra: &[&str]) {
+    let mut args = vec![
         "synth",
         "--model",
         APE,
@@ -244,9 +240,18 @@ fn running_out_of_memory_is_an_error_not_a_panic() {
         data.to_str().unwrap(),
         "--count",
         "2",
-        "--mode",
-        "render",
-    ]));
+    ];
+    args.extend_from_slice(extra);
+    ok(&dpvl(&args));
+}
+
+/// Running out of memory is a clear error with advice, not a panic (exit 101): 2048x2048
+/// crops at batch 8 in fp32 under a 14 GB address-space limit, as the issue reproduced it.
+#[test]
+fn running_out_of_memory_is_an_error_not_a_panic() {
+    let dir = tmp("oom");
+    let data = dir.join("data");
+    synth_ape(&data, &["--mode", "render"]);
     let o = std::process::Command::new("bash")
         .arg("-c")
         .arg(format!(
@@ -269,15 +274,7 @@ fn running_out_of_memory_is_an_error_not_a_panic() {
 fn the_default_recipe_is_zoom96_with_a_tenth_of_negative_windows() {
     let dir = tmp("default-recipe");
     let data = dir.join("data");
-    ok(&dpvl(&[
-        "synth",
-        "--model",
-        APE,
-        "--out",
-        data.to_str().unwrap(),
-        "--count",
-        "2",
-    ]));
+    synth_ape(&data, &[]);
     let run = dir.join("run");
     ok(&dpvl(&[
         "train",
