@@ -30,6 +30,9 @@ pub struct CheckpointEval {
     /// Zoom-in checkpoints: the locator's box on each image against the truth, to see which
     /// instances it misses (small ones, occluded ones, or clutter it prefers).
     pub locator_checks: Vec<LocatorCheck>,
+    /// Images that could not be read ("path: why"). Each counts as a miss (not found), so one
+    /// bad file in a long run neither aborts it nor flatters the score.
+    pub unreadable: Vec<String>,
 }
 
 /// The located box of one image against the object's visible instances.
@@ -292,9 +295,21 @@ pub fn evaluate_checkpoints_in_modes(
     let mut timings = [0f64; 2];
     let mut diagnostics = DiagnosticSums::default();
     let mut locator_checks = vec![];
+    let mut unreadable = vec![];
     for (n, (pi, scene, im)) in jobs.iter().enumerate() {
         let predictor = &predictors[*pi];
-        let img = read_rgb(&scene.rgb_path(im.im_id)?)?;
+        let path = scene.rgb_path(im.im_id)?;
+        let img = match read_rgb(&path) {
+            Ok(img) => img,
+            Err(e) => {
+                pb.println(format!("eval: {e:#}; scored as not found"));
+                unreadable.push(format!("{e:#}"));
+                scored.not_found += 1;
+                others.iter_mut().for_each(|o| o.not_found += 1);
+                pb.inc(1);
+                continue;
+            }
+        };
         let camera = ds.camera(im)?;
         let p = predictor
             .predict(&img, &camera, &a.options)
@@ -349,6 +364,14 @@ pub fn evaluate_checkpoints_in_modes(
         pb.inc(1);
     }
     pb.finish_and_clear();
+    if unreadable.len() == jobs.len() {
+        bail!(
+            "{}: none of its {} images could be read (the first: {})",
+            a.dataset.display(),
+            jobs.len(),
+            unreadable[0]
+        );
+    }
     let scored_jobs: std::collections::HashSet<(u32, u32, u32)> = jobs
         .iter()
         .map(|(pi, s, im)| (s.id, im.im_id, predictors[*pi].meta.obj_id))
@@ -373,6 +396,7 @@ pub fn evaluate_checkpoints_in_modes(
             pnp,
             diagnostics: diagnostics.clone(),
             locator_checks: locator_checks.clone(),
+            unreadable: unreadable.clone(),
             report,
         };
         std::fs::write(out.join("table.txt"), format_table(&e.report))

@@ -150,10 +150,16 @@ impl Predictor {
             .iter()
             .map(|k| Vector3::new(k[0], k[1], k[2]))
             .collect();
-        // The training windows are in the checkpoint's config: zoom-in needs no flag.
+        // The training windows are in the checkpoint's config: zoom-in needs no flag. A config
+        // we cannot read must not quietly fall back to whole-image inference, which a zoom-in
+        // network was never trained for and which scores near 0%.
         let zoom = match meta.config.get("size").cloned().map(serde_json::from_value) {
             Some(Ok(BatchSize::Zoom(rule))) => Some(rule),
-            _ => None,
+            Some(Ok(_)) | None => None,
+            Some(Err(e)) => bail!(
+                "{}: its training window config (\"size\") is not readable: {e}",
+                path.display()
+            ),
         };
         // An edited or foreign file could ask for a window of gigapixels.
         if let Some(rule) = &zoom {

@@ -413,19 +413,32 @@ fn a_checkpoint_with_an_absurd_crop_rule_is_refused() {
     named.sort_by(|a, b| a.0.cmp(&b.0));
     let dir = std::env::temp_dir().join(format!("dpvl-crop-rule-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
-    let edit = |f: fn(&mut CropRule)| {
+    let with_size = |size: serde_json::Value| {
         let mut meta = meta.clone();
+        meta.config["size"] = size;
+        let out = dir.join("edited.safetensors");
+        checkpoint::save(&out, &meta, &named).unwrap();
+        Predictor::load(&out, Device::Cpu, Precision::Fp32)
+    };
+    let edit = |f: fn(&mut CropRule)| {
         let Ok(BatchSize::Zoom(mut rule)) = serde_json::from_value(meta.config["size"].clone())
         else {
             panic!("the shipped ape is a zoom-in model");
         };
         f(&mut rule);
-        meta.config["size"] = serde_json::to_value(BatchSize::Zoom(rule)).unwrap();
-        let out = dir.join("edited.safetensors");
-        checkpoint::save(&out, &meta, &named).unwrap();
-        Predictor::load(&out, Device::Cpu, Precision::Fp32).map(|_| ())
+        with_size(serde_json::to_value(BatchSize::Zoom(rule)).unwrap()).map(|_| ())
     };
     edit(|_| {}).expect("the unedited rule loads");
+    // A window config that does not parse must not quietly become whole-image inference,
+    // which a zoom-in network was never trained for.
+    let e = with_size(serde_json::json!({"Zoom": "garbled"}))
+        .map(|_| ())
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("not readable") && e.contains("size"), "{e}");
+    // A fixed-window checkpoint (no zoom-in) still loads, for whole-image inference.
+    let fixed = with_size(serde_json::to_value(BatchSize::Fixed(128, 128)).unwrap()).unwrap();
+    assert!(fixed.zoom.is_none());
     type Edit = fn(&mut CropRule);
     let absurd: [(&str, Edit); 3] = [
         ("locator scale", |r| r.locator_scale = 1e6),

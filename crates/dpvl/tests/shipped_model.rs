@@ -76,3 +76,58 @@ fn dpvl_predict_runs_on_the_shipped_model() {
     assert!(overlay.is_file());
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+/// `dpvl eval --checkpoint` over a dataset with a corrupt image: the run goes on, the image
+/// counts as a miss (so it does not flatter the score) and is named in the report; when no
+/// image can be read, the run fails with a clear error instead of printing a 0% table.
+#[test]
+fn eval_scores_an_unreadable_image_as_a_miss() {
+    let dir = std::env::temp_dir().join(format!("dpvl-shipped-corrupt-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let ds = common::procedural_ape_images(&dir.join("data"), 3, 4_000_101);
+    let corrupt = ds.scenes[0].rgb_path(1).unwrap();
+    std::fs::write(&corrupt, b"not a png").unwrap();
+    let eval = |out: &str| {
+        std::process::Command::new(env!("CARGO_BIN_EXE_dpvl"))
+            .args(["eval", "--checkpoint", dpvl::assets::SHIPPED_APE, "--json"])
+            .arg("--dataset")
+            .arg(dir.join("data"))
+            .arg("--out")
+            .arg(dir.join(out))
+            .output()
+            .unwrap()
+    };
+    let out = eval("eval");
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let j: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(j["images"], 3, "{j}");
+    let unreadable = j["unreadable"].as_array().unwrap();
+    assert_eq!(unreadable.len(), 1, "{j}");
+    assert!(
+        unreadable[0]
+            .as_str()
+            .unwrap()
+            .contains(corrupt.file_name().unwrap().to_str().unwrap()),
+        "{j}"
+    );
+    let (estimates, not_found) = (
+        j["estimates"].as_u64().unwrap(),
+        j["not_found"].as_u64().unwrap(),
+    );
+    assert!(not_found >= 1 && estimates + not_found == 3, "{j}");
+    for im in [0, 2] {
+        std::fs::write(ds.scenes[0].rgb_path(im).unwrap(), b"").unwrap();
+    }
+    let out = eval("eval_none");
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success() && stderr.contains("none of its 3 images"),
+        "{stderr}"
+    );
+    assert!(!stderr.contains("panicked"), "{stderr}");
+    std::fs::remove_dir_all(&dir).unwrap();
+}

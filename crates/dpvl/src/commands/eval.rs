@@ -134,6 +134,15 @@ fn print_eval(e: &CheckpointEval, out: &Path) {
         e.results_csv.display(),
         out.join("report.json").display()
     );
+    if !e.unreadable.is_empty() {
+        // The first few here, every one in report.json.
+        println!(
+            "{} image(s) could not be read and count as not found: {}{}",
+            e.unreadable.len(),
+            e.unreadable[..e.unreadable.len().min(3)].join("; "),
+            if e.unreadable.len() > 3 { "; ..." } else { "" }
+        );
+    }
     let d = &e.diagnostics;
     let f = |v: Option<f64>, digits: usize| v.map_or("-".into(), |v| format!("{v:.digits$}"));
     println!(
