@@ -3,6 +3,7 @@
 
 use dpvl_data::bop::ModelInfo;
 use dpvl_data::Mesh;
+use dpvl_render::poses::PoseSampling;
 
 const APE_PLY: &[u8] = include_bytes!("../../../assets/models/obj_000001.ply");
 const APE_INFO: &str = include_str!("../../../assets/models/models_info.json");
@@ -25,6 +26,16 @@ pub fn ape_info() -> ModelInfo {
 
 /// The shipped ape model of this clone (models/README.md is its model card).
 pub const SHIPPED_APE: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../../models/ape.safetensors");
+
+/// The views the shipped ape was last trained on, so that `dpvl demo` shows it on the views it
+/// is for: upright, seen from above as on a table (LM-O's test views; the model's +z within 45
+/// degrees of image up), 0.4-1.5 m away. docs/EXPERIMENTS.md has why ("upright training poses").
+pub fn shipped_ape_poses() -> PoseSampling {
+    PoseSampling {
+        upright_deg: Some(45.0),
+        ..Default::default()
+    }
+}
 
 #[cfg(test)]
 mod tests {

@@ -330,14 +330,26 @@ fn the_demo_runs_end_to_end_and_writes_its_report() {
         "--train-images",
         "6",
         "--test-images",
-        "2",
+        "6",
         "--max-steps",
         "2",
     ]));
     assert!(stdout.contains("held-out synthetic ADD(-S)"), "{stdout}");
     let report = std::fs::read_to_string(out.join("report.md")).unwrap();
-    assert!(report.contains("| ape | plain | 2 |"), "{report}");
-    assert!(report.contains("| ape | uncertainty | 2 |"), "{report}");
+    assert!(report.contains("| ape | plain | 6 |"), "{report}");
+    assert!(report.contains("| ape | uncertainty | 6 |"), "{report}");
+    // The held-out images show the views the shipped model was trained for: every camera
+    // above the ape (from the whole sphere, all six would be by chance once in 64 runs).
+    let target = dpvl_render::compose::SceneObject::new(1, dpvl::assets::ape_mesh()).unwrap();
+    let test = dpvl_data::BopDataset::open(&out.join("data/test")).unwrap();
+    for (_, im, _, gt) in test.instances().filter(|i| i.3.obj_id == 1) {
+        let camera_in_model = gt.pose.inverse().t - target.centre;
+        assert!(
+            camera_in_model.z >= -1e-6,
+            "image {}: a view from below",
+            im.im_id
+        );
+    }
     assert!(stdout.contains("models/ape.safetensors"), "{stdout}");
     assert!(report.contains("run/curves.png") && out.join("run/curves.png").is_file());
     assert!(out.join("eval/results.csv").is_file());

@@ -1,6 +1,6 @@
 //! The shipped ape model (`models/ape.safetensors`) as a user meets it: on freshly synthesised
-//! held-out images (procedural backgrounds, as `dpvl demo` makes them, at a seed no training
-//! saw) it must find the ape and place it. A regression guard for the whole chain from the
+//! held-out images (procedural backgrounds and upright views, as `dpvl demo` makes them, at a
+//! seed no training saw) it must find the ape and place it. A regression guard for the whole chain from the
 //! file on disk to the pose: weights, precision, locator, crop, voting, PnP.
 
 mod common;
@@ -32,9 +32,10 @@ fn the_shipped_ape_model_places_the_ape_on_held_out_images() {
     eprintln!("2D projection errors (px): {errors:.1?}");
     let within = |px: f64| errors.iter().filter(|&&e| e < px).count();
     assert_eq!(errors.len(), 10);
-    // The aim is 8 of 10 within 5 px. The model gives 8 (1.6-4.1 px) and all 10
-    // within 10 px (models/README.md has its numbers on 100 images): this guards what it
-    // reaches, with a margin of one image.
+    // The aim is 9 of 10 within 5 px. On these upright views (the views it was last
+    // trained on) the model gives 9 (2.2-3.8 px) and all 10 within 10 px, in fp32
+    // (models/README.md has its numbers on 100 images): this guards what it reaches, with a
+    // margin of two images (one within 10 px) for a CPU that runs it in bf16.
     assert!(
         within(5.0) >= 7 && within(10.0) >= 9,
         "{} within 5 px, {} within 10, {} within 20",

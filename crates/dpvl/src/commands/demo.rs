@@ -5,7 +5,7 @@
 //! to show training and its curves; and it writes a one-page report of both.
 
 use super::common::{bar, mesh_box, minutes_budget, RunFlags};
-use crate::assets::{ape_info, ape_mesh, APE_ID, SHIPPED_APE};
+use crate::assets::{ape_info, ape_mesh, shipped_ape_poses, APE_ID, SHIPPED_APE};
 use crate::evaluate::{evaluate_checkpoints_in_modes, CheckpointEval, EvalArgs};
 use crate::predict::{PnpMode, PredictOptions};
 use anyhow::{bail, Context, Result};
@@ -130,7 +130,10 @@ fn demo(
     let backgrounds = Backgrounds::Procedural;
     let synth = |dir: &Path, count: usize, seed: u64, what: &str| -> Result<()> {
         let job = SynthJob {
-            cfg: SynthConfig::default(),
+            cfg: SynthConfig {
+                poses: shipped_ape_poses(),
+                ..Default::default()
+            },
             count,
             seed,
             target: &target,
@@ -333,7 +336,8 @@ fn write_report(
     s += "## The shipped model on held-out images\n\n";
     s += &format!(
         "`{}` (models/README.md is its model card) on {} freshly synthesised images: cut and \
-         paste on procedural backgrounds with random occluders, at a seed no training saw. \
+         paste on procedural backgrounds with random occluders, at a seed no training saw, in the \
+         views the model was trained for (upright, seen from above, as LM-O's). \
          ADD(-S) counts a pose within 10% of the diameter, 2D projection within 5 px. The model \
          card's held-out numbers are on other images (photos, LM-O objects as occluders), so \
          the two differ.\n\n",
@@ -378,7 +382,7 @@ fn write_report(
     }
     s += "\n## A short training run from scratch\n\n";
     s += &format!(
-        "{} synthetic training images (procedural backgrounds, seed {}), the shipped model's \
+        "{} synthetic training images (procedural backgrounds, upright views, seed {}), the shipped model's \
          recipe (zoom-in crops 96x96, batch 16, DPVL lambda 1e-3) from random weights: {} steps \
          in {:.1} min",
         a.train_images, a.seed, run.steps, run.minutes

@@ -64,7 +64,10 @@ pub fn procedural_ape_images(
 ) -> dpvl_data::BopDataset {
     let target = dpvl_render::compose::SceneObject::new(1, dpvl::assets::ape_mesh()).unwrap();
     let job = dpvl_render::dataset::SynthJob {
-        cfg: Default::default(),
+        cfg: dpvl_render::compose::SynthConfig {
+            poses: dpvl::assets::shipped_ape_poses(),
+            ..Default::default()
+        },
         count,
         seed,
         target: &target,
