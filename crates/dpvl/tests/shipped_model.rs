@@ -1,7 +1,7 @@
 //! The shipped ape model (`models/ape.safetensors`) as a user meets it: on freshly synthesised
 //! held-out images (procedural backgrounds and upright views, as `dpvl demo` makes them, at a
-//! seed no training saw) it must find the ape and place it. A regression guard for the whole chain from the
-//! file on disk to the pose: weights, precision, locator, crop, voting, PnP.
+//! seed no training saw) it must find the ape and place it. A regression guard for the whole
+//! chain from the file on disk to the pose: weights, precision, locator, crop, voting, PnP.
 
 mod common;
 
@@ -85,26 +85,25 @@ fn dpvl_predict_runs_on_the_shipped_model() {
 fn eval_scores_an_unreadable_image_as_a_miss() {
     let dir = std::env::temp_dir().join(format!("dpvl-shipped-corrupt-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
-    let ds = common::procedural_ape_images(&dir.join("data"), 3, 4_000_101);
+    let data = dir.join("data");
+    let ds = common::procedural_ape_images(&data, 3, 4_000_101);
     let corrupt = ds.scenes[0].rgb_path(1).unwrap();
     std::fs::write(&corrupt, b"not a png").unwrap();
     let eval = |out: &str| {
-        std::process::Command::new(env!("CARGO_BIN_EXE_dpvl"))
-            .args(["eval", "--checkpoint", dpvl::assets::SHIPPED_APE, "--json"])
-            .arg("--dataset")
-            .arg(dir.join("data"))
-            .arg("--out")
-            .arg(dir.join(out))
-            .output()
-            .unwrap()
+        let out = dir.join(out);
+        common::dpvl(&[
+            "eval",
+            "--checkpoint",
+            dpvl::assets::SHIPPED_APE,
+            "--json",
+            "--dataset",
+            data.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+        ])
     };
-    let out = eval("eval");
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let j: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let stdout = common::ok(&eval("eval"));
+    let j: serde_json::Value = serde_json::from_str(&stdout).unwrap();
     assert_eq!(j["images"], 3, "{j}");
     let unreadable = j["unreadable"].as_array().unwrap();
     assert_eq!(unreadable.len(), 1, "{j}");
@@ -123,12 +122,6 @@ fn eval_scores_an_unreadable_image_as_a_miss() {
     for im in [0, 2] {
         std::fs::write(ds.scenes[0].rgb_path(im).unwrap(), b"").unwrap();
     }
-    let out = eval("eval_none");
-    let stderr = String::from_utf8_lossy(&out.stderr);
-    assert!(
-        !out.status.success() && stderr.contains("none of its 3 images"),
-        "{stderr}"
-    );
-    assert!(!stderr.contains("panicked"), "{stderr}");
+    common::fails_cleanly(&eval("eval_none"), "none of its 3 images");
     std::fs::remove_dir_all(&dir).unwrap();
 }
