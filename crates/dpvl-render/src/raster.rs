@@ -427,6 +427,34 @@ pub fn silhouette(cam: &Camera, mesh: &Mesh, pose: &Pose) -> Silhouette {
     canvas.finish(cam)
 }
 
+/// How many of the silhouette's pixels inside the image fall inside `mask` (`width * height`,
+/// row-major), and how many outside it: [`silhouette`]'s mask against `mask`, without drawing
+/// the whole image, for searches that render the object many times.
+pub fn silhouette_overlap(cam: &Camera, mesh: &Mesh, pose: &Pose, mask: &[bool]) -> (u64, u64) {
+    let sv = project_mesh(cam, mesh, pose);
+    let Some(mut canvas) = Canvas::new(cam, &sv, &mesh.faces) else {
+        return (0, 0);
+    };
+    let (cols, rows) = (canvas.cols, canvas.rows);
+    for f in mesh.faces.iter().filter(|f| usable(&sv, f)) {
+        let [a, b, c] = f.map(|i| &sv[i as usize]);
+        rasterise_triangle([a, b, c], cols, rows, |i, j, _, _, _| canvas.mark(i, j));
+    }
+    let (w, h) = (cam.width as i64, cam.height as i64);
+    let cw = (cols.1 - cols.0 + 1) as usize;
+    let (mut inside, mut outside) = (0, 0);
+    for (idx, _) in canvas.covered.iter().enumerate().filter(|(_, &c)| c) {
+        let (i, j) = ((idx % cw) as i64 + cols.0, (idx / cw) as i64 + rows.0);
+        if (0..w).contains(&i) && (0..h).contains(&j) {
+            match mask.get((j * w + i) as usize) {
+                Some(true) => inside += 1,
+                _ => outside += 1,
+            }
+        }
+    }
+    (inside, outside)
+}
+
 /// Draws the outline of `mask` onto `img` in `color` (pixels of the mask with a 4-neighbour
 /// outside it), for checking rendered masks against photos.
 pub fn draw_outline(img: &mut image::RgbImage, mask: &[bool], color: [u8; 3]) {
@@ -486,6 +514,34 @@ mod tests {
             &Vector3::new(2.0, 0.5, -0.3),
             Vector3::new(30.0, -20.0, 700.0),
         )
+    }
+
+    #[test]
+    fn the_silhouettes_overlap_counts_what_its_mask_shows() {
+        let (m, cam) = (ape(), Camera::LINEMOD);
+        // Partly out of the image, so that the clipping is tested too.
+        let mut p = pose();
+        p.t.x = 385.0;
+        let s = silhouette(&cam, &m, &p);
+        let n = s.mask.iter().filter(|&&b| b).count() as u64;
+        assert!(
+            n > 500 && s.pixel_count_all > n,
+            "{n} of {}",
+            s.pixel_count_all
+        );
+        // A mask of the columns left of one through the object.
+        let cut = s.bbox.unwrap()[0] as usize + 15;
+        let half: Vec<bool> = (0..s.mask.len())
+            .map(|i| i % (cam.width as usize) < cut)
+            .collect();
+        let inside = s.mask.iter().zip(&half).filter(|(a, b)| **a && **b).count() as u64;
+        assert!(inside > 0 && inside < n);
+        assert_eq!(
+            silhouette_overlap(&cam, &m, &p, &half),
+            (inside, n - inside)
+        );
+        // A mask of the wrong size never panics: what it lacks counts as outside.
+        assert_eq!(silhouette_overlap(&cam, &m, &p, &[]), (0, n));
     }
 
     #[test]

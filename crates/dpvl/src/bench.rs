@@ -325,9 +325,11 @@ fn median(mut v: Vec<f64>) -> f64 {
 /// Latency of the three stages of `predict` at the image's size on the CPU: with a checkpoint
 /// and an image, the real pipeline; without, a fresh network at 640x480 and the synthetic
 /// voting field (what the stages cost, not what they find).
+#[allow(clippy::too_many_arguments)]
 pub fn bench_predict(
     checkpoint: Option<&Path>,
     image: Option<&Path>,
+    model: Option<&Path>,
     runs: usize,
     warmup: usize,
     precision: Precision,
@@ -343,6 +345,9 @@ pub fn bench_predict(
         (Some(c), Some(i)) => {
             let mut p = Predictor::load(c, tch::Device::Cpu, precision)?;
             p.set_channels_last(channels_last);
+            if let Some(m) = model {
+                p.silhouette_model = Some(dpvl_data::Mesh::read_ply(m)?);
+            }
             let img = dpvl_data::bop::read_rgb(i)?;
             let cam = p.training_camera()?;
             let cam = Camera {

@@ -51,6 +51,9 @@ pub struct EstimatorOptions {
     /// For zoom-in models: how many more windows on the found object (other scales and
     /// rotations) join the vote, 0 to 6.
     pub test_time_windows: usize,
+    /// The object's mesh (mm, the one the model was trained on): with it, PnP's distance is
+    /// refined on the silhouette, which roughly triples the poses within ADD(-S)'s 10%.
+    pub silhouette_model: Option<dpvl_data::Mesh>,
 }
 
 impl Default for EstimatorOptions {
@@ -67,6 +70,7 @@ impl Default for EstimatorOptions {
             zoom_refinements: p.zoom_refinements,
             locator_scales: p.locator_scales,
             test_time_windows: p.test_time_windows,
+            silhouette_model: None,
         }
     }
 }
@@ -107,7 +111,8 @@ impl Estimator {
     ) -> Result<Estimator> {
         let (precision, _) =
             precision::resolve(options.precision, device, precision::cpu_has_bf16());
-        let predictor = Predictor::load(path.as_ref(), device, precision)?;
+        let mut predictor = Predictor::load(path.as_ref(), device, precision)?;
+        predictor.silhouette_model = options.silhouette_model;
         let options = PredictOptions {
             pnp: options.pnp,
             vote: options.vote,
@@ -118,6 +123,7 @@ impl Estimator {
             zoom_refinements: options.zoom_refinements,
             locator_scales: options.locator_scales,
             test_time_windows: options.test_time_windows,
+            ..Default::default()
         };
         Ok(Estimator {
             predictor,

@@ -244,7 +244,13 @@ pub fn evaluate_checkpoints_in_modes(
     let ds = BopDataset::open(a.dataset)?;
     let mut predictors = vec![];
     for c in a.checkpoints {
-        let p = Predictor::load(c, a.device, a.precision)?;
+        let mut p = Predictor::load(c, a.device, a.precision)?;
+        if a.options.silhouette_depth.is_some() {
+            // The dataset's own mesh of the object, when it has one.
+            if let Ok(path) = ds.model_path(p.meta.obj_id, false) {
+                p.silhouette_model = Some(dpvl_data::Mesh::read_ply(&path)?);
+            }
+        }
         if a.objects.is_none_or(|o| o.contains(&p.meta.obj_id)) {
             predictors.push(p);
         }
@@ -350,7 +356,14 @@ pub fn evaluate_checkpoints_in_modes(
                 scene.id,
                 im.im_id,
                 obj_id,
-                &predictor.with_pnp(&p, &camera, *mode),
+                &predictor.with_pnp(
+                    &p,
+                    &camera,
+                    &PredictOptions {
+                        pnp: *mode,
+                        ..a.options.clone()
+                    },
+                ),
             );
         }
         if a.overlays > 0 && n % every == 0 && n / every < a.overlays {

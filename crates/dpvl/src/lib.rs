@@ -15,6 +15,7 @@ pub mod evaluate;
 pub mod overlay;
 pub mod plot;
 pub mod predict;
+pub mod silhouette_depth;
 pub mod synth;
 
 pub use dpvl_geometry::{Camera, Pose};

@@ -3,8 +3,10 @@
 //! turns the keypoints into a pose. Optionally the voting covariances weight the refinement,
 //! as PVNet's uncertainty-driven PnP does.
 
+use crate::silhouette_depth::{refine_depth, DepthSearch};
 use anyhow::{bail, Context, Result};
 use dpvl_data::augment::LabelledImage;
+use dpvl_data::Mesh;
 use dpvl_geometry::crop::{box_iou, mask_box, BoxPx, Crop, CropRule};
 use dpvl_geometry::pnp::solve_pnp;
 use dpvl_geometry::voting::{vote_keypoints, VectorField, VoteConfig, VotedKeypoint};
@@ -72,6 +74,9 @@ pub struct PredictOptions {
     /// Zoom-in: how many more windows on the found object, at other scales and rotations,
     /// join the vote (test-time augmentation; 0: the one window).
     pub test_time_windows: usize,
+    /// After PnP, move the object along PnP's ray to where its rendered silhouette fits the
+    /// predicted mask best (`silhouette_depth`; only with [`Predictor::silhouette_model`]).
+    pub silhouette_depth: Option<DepthSearch>,
 }
 
 impl Default for PredictOptions {
@@ -86,6 +91,7 @@ impl Default for PredictOptions {
             zoom_refinements: 2,
             locator_scales: Vec::new(),
             test_time_windows: 0,
+            silhouette_depth: Some(DepthSearch::default()),
         }
     }
 }
@@ -128,6 +134,8 @@ pub struct Predictor {
     pub keypoints_3d: Vec<Vector3<f64>>,
     /// The zoom-in rule the network was trained with, if it was.
     pub zoom: Option<CropRule>,
+    /// The object's mesh, for the silhouette's depth refinement.
+    pub silhouette_model: Option<Mesh>,
 }
 
 impl Predictor {
@@ -172,6 +180,7 @@ impl Predictor {
             meta,
             keypoints_3d,
             zoom,
+            silhouette_model: None,
         })
     }
 
@@ -499,16 +508,12 @@ impl Predictor {
         Ok(self.vote_and_pose(voted, camera, opts, timings, t1))
     }
 
-    /// `p` with its pose solved again in another PnP mode, from the same voted keypoints (a
-    /// prediction without a pose stays as it is).
-    pub fn with_pnp(&self, p: &Prediction, camera: &Camera, pnp: PnpMode) -> Prediction {
+    /// `p` with its pose solved again as `opts` asks (its PnP mode, its depth refinement), from
+    /// the same voted keypoints (a prediction without a pose stays as it is).
+    pub fn with_pnp(&self, p: &Prediction, camera: &Camera, opts: &PredictOptions) -> Prediction {
         let mut q = p.clone();
         if let Ok(e) = &p.estimate {
-            let opts = PredictOptions {
-                pnp,
-                ..Default::default()
-            };
-            self.solve(&mut q, e.keypoints.clone(), camera, &opts);
+            self.solve(&mut q, e.keypoints.clone(), camera, opts);
         }
         q
     }
@@ -527,7 +532,14 @@ impl Predictor {
             PnpMode::Plain => None,
             PnpMode::Uncertainty => Some(keypoints.iter().map(information_matrix).collect()),
         };
-        let pose = solve_pnp(&self.keypoints_3d, &points_2d, camera, weights.as_deref());
+        let mut pose = solve_pnp(&self.keypoints_3d, &points_2d, camera, weights.as_deref());
+        if let (Ok(p), Some(search), Some(mesh)) =
+            (&mut pose, &opts.silhouette_depth, &self.silhouette_model)
+        {
+            if let Some(r) = refine_depth(camera, mesh, p, &prediction.mask, search) {
+                *p = r.pose;
+            }
+        }
         prediction.timings.pnp_ms = ms(t2);
         prediction.estimate = match pose {
             Ok(pose) if pose.is_finite() && pose.t.z > 0.0 => Ok(Estimate {
@@ -923,6 +935,20 @@ pub fn read_pose(path: &Path) -> Result<Pose> {
     let pose = Pose::from_bop(&p.cam_r_m2c, &p.cam_t_m2c);
     if !pose.is_finite() {
         bail!("{}: the pose is not finite", path.display());
+    }
+    // Errors against a matrix that is no rotation would be made-up numbers.
+    if !Pose::is_rotation(&p.cam_r_m2c, dpvl_data::results::ROTATION_TOLERANCE) {
+        bail!(
+            "{}: cam_R_m2c is not a rotation matrix (orthonormal with determinant +1, to 1e-2)",
+            path.display()
+        );
+    }
+    // Beyond a light-year the errors overflow to nothing.
+    if p.cam_t_m2c.iter().any(|v| v.abs() > 1e12) {
+        bail!(
+            "{}: cam_t_m2c is absurdly far (over 1e12 mm)",
+            path.display()
+        );
     }
     Ok(pose)
 }

@@ -391,7 +391,11 @@ fn a_pose_solved_again_in_the_other_pnp_mode_is_that_mode_s_pose() {
         (&plain, PnpMode::Uncertainty, &uncertainty),
         (&uncertainty, PnpMode::Plain, &plain),
     ] {
-        let again = predictor.with_pnp(from, &camera, to);
+        let opts = PredictOptions {
+            pnp: to,
+            ..Default::default()
+        };
+        let again = predictor.with_pnp(from, &camera, &opts);
         let (r, t) = (
             pose(&again).rotation_error_deg(&pose(want)),
             pose(&again).translation_error(&pose(want)),

@@ -55,6 +55,10 @@ pub enum Bench {
         /// With a zoom-in checkpoint: time the whole-image path instead of locate-and-zoom.
         #[arg(long)]
         no_zoom: bool,
+        /// The object's mesh, as `predict --model`: PnP's time then includes the silhouette's
+        /// depth refinement.
+        #[arg(long, requires = "checkpoint")]
+        model: Option<PathBuf>,
         /// Zoom-in: how many of the locator's regions are zoomed in on (as `predict`).
         #[arg(long, default_value_t = 3, value_parser = clap::value_parser!(u16).range(1..=64))]
         locator_candidates: u16,
@@ -137,6 +141,7 @@ pub fn run(which: Bench) -> Result<()> {
             runs,
             warmup,
             no_zoom,
+            model,
             locator_candidates,
             zoom_refinements,
             precision,
@@ -153,6 +158,7 @@ pub fn run(which: Bench) -> Result<()> {
             let b = crate::bench::bench_predict(
                 checkpoint.as_deref(),
                 image.as_deref(),
+                model.as_deref(),
                 runs,
                 warmup,
                 precision,

@@ -132,6 +132,12 @@ pub struct PredictFlags {
     /// the vote, 0 to 6 (test-time augmentation).
     #[arg(long, default_value_t = 0, value_parser = clap::value_parser!(u8).range(0..=6))]
     pub test_time_windows: u8,
+    /// Keep PnP's distance as it is. By default, wherever the object's mesh is known (eval's
+    /// dataset, predict's --model, the demo), the object moves along PnP's ray to the distance
+    /// at which its rendered silhouette fits the predicted mask best: PnP on 9 keypoints gets
+    /// the depth wrong by several percent, which is what fails ADD(-S).
+    #[arg(long)]
+    pub no_silhouette_depth: bool,
     #[command(flatten)]
     pub run: RunFlags,
 }
@@ -147,6 +153,7 @@ impl PredictFlags {
             zoom_refinements: self.zoom_refinements as usize,
             locator_scales: self.locator_scales.clone(),
             test_time_windows: self.test_time_windows as usize,
+            silhouette_depth: (!self.no_silhouette_depth).then(Default::default),
             ..Default::default()
         }
     }

@@ -6,7 +6,9 @@ use crate::overlay::write_overlay;
 use crate::predict::{read_camera, read_pose, Prediction, Predictor};
 use anyhow::{bail, Context, Result};
 use dpvl_data::bop::read_rgb;
+use dpvl_data::Mesh;
 use dpvl_geometry::{Camera, Pose};
+use dpvl_net::precision::Precision;
 use nalgebra::Point2;
 use serde::Serialize;
 use std::path::{Path, PathBuf};
@@ -151,15 +153,28 @@ pub struct Args {
     /// (--images; default DIR/dpvl_predictions).
     #[arg(long)]
     pub out: Option<PathBuf>,
+    /// The object's mesh (PLY, mm, the one the model was trained on): with it, the distance
+    /// PnP gives is refined on the silhouette (see --no-silhouette-depth).
+    #[arg(long)]
+    pub model: Option<PathBuf>,
     #[command(flatten)]
     pub flags: PredictFlags,
+}
+
+/// The checkpoint, with the mesh for the silhouette's depth refinement when --model gives one.
+fn load_predictor(a: &Args, device: tch::Device, precision: Precision) -> Result<Predictor> {
+    let mut predictor = Predictor::load(&a.checkpoint, device, precision)?;
+    if let Some(path) = &a.model {
+        predictor.silhouette_model = Some(Mesh::read_ply(path)?);
+    }
+    Ok(predictor)
 }
 
 pub fn run(a: Args) -> Result<()> {
     let (device, precision) = a.flags.run.resolve()?;
     match (&a.image, &a.images) {
         (Some(image), None) => {
-            let predictor = Predictor::load(&a.checkpoint, device, precision)?;
+            let predictor = load_predictor(&a, device, precision)?;
             let gt = a.gt.as_deref().map(read_pose).transpose()?;
             let img = read_rgb(image)?;
             let camera = camera_for(&predictor, a.camera.as_deref(), img.dimensions())?;
@@ -168,7 +183,14 @@ pub fn run(a: Args) -> Result<()> {
                 let stem = image.file_stem().unwrap_or_default().to_string_lossy();
                 image.with_file_name(format!("{stem}_dpvl.png"))
             });
-            refuse_to_overwrite(&overlay_path, &[image.as_path(), a.checkpoint.as_path()])?;
+            let inputs = [
+                Some(image),
+                Some(&a.checkpoint),
+                a.camera.as_ref(),
+                a.gt.as_ref(),
+            ];
+            let inputs: Vec<&Path> = inputs.into_iter().flatten().map(|p| p.as_path()).collect();
+            refuse_to_overwrite(&overlay_path, &inputs)?;
             write_overlay(&predictor, &img, &camera, &p, gt.as_ref(), &overlay_path)?;
             let mut j = to_json(&predictor, image, &p, &camera, gt.as_ref());
             j.overlay = Some(overlay_path.display().to_string());
@@ -188,10 +210,11 @@ pub fn run(a: Args) -> Result<()> {
 /// Marks a folder as `predict --images`'s own, so that a rerun may replace its outputs.
 const PREDICTIONS_MARKER: &str = ".dpvl-predictions";
 
-/// An error when `output` is one of `inputs` (the same file, however it is spelled).
+/// An error when `output` is one of `inputs` (the same file, however it is spelled, or a hard
+/// link to it).
 pub fn refuse_to_overwrite(output: &Path, inputs: &[&Path]) -> Result<()> {
     let same = |a: &Path, b: &Path| match (a.canonicalize(), b.canonicalize()) {
-        (Ok(x), Ok(y)) => x == y,
+        (Ok(x), Ok(y)) => x == y || same_inode(&x, &y),
         _ => false,
     };
     if let Some(input) = inputs.iter().find(|i| same(output, i)) {
@@ -202,6 +225,20 @@ pub fn refuse_to_overwrite(output: &Path, inputs: &[&Path]) -> Result<()> {
         );
     }
     Ok(())
+}
+
+#[cfg(unix)]
+fn same_inode(a: &Path, b: &Path) -> bool {
+    use std::os::unix::fs::MetadataExt;
+    match (a.metadata(), b.metadata()) {
+        (Ok(x), Ok(y)) => x.dev() == y.dev() && x.ino() == y.ino(),
+        _ => false,
+    }
+}
+
+#[cfg(not(unix))]
+fn same_inode(_: &Path, _: &Path) -> bool {
+    false
 }
 
 /// The names of each image's outputs: its file stem, or its whole file name (`a_png`,
@@ -287,7 +324,7 @@ fn predict_folder(
     // own, say) an existing file is the user's, such as their own a.json beside a.png.
     let ours = out.join(PREDICTIONS_MARKER).is_file();
     std::fs::create_dir_all(&out).with_context(|| format!("cannot create {}", out.display()))?;
-    let predictor = Predictor::load(&a.checkpoint, device, precision)?;
+    let predictor = load_predictor(a, device, precision)?;
     let pb = bar(files.len(), "predict");
     let mut summary = FolderSummary {
         images: files.len(),

@@ -1,0 +1,252 @@
+//! Depth from the silhouette, a refinement after PnP (not in the paper). PnP on the 9 voted
+//! keypoints places the object well across the image but poorly in depth: depth shows only
+//! in the keypoints' spread, so a few pixels of keypoint error become several percent of the
+//! distance, and that, not the rotation, is what fails ADD(-S) (docs/EXPERIMENTS.md). The
+//! predicted mask measures the object's extent over hundreds of boundary pixels instead. This
+//! keeps PnP's rotation and the direction of its translation (the projected centre), and picks
+//! the distance along that ray whose rendered silhouette best explains the predicted mask.
+
+use dpvl_data::Mesh;
+use dpvl_geometry::{Camera, Pose};
+use dpvl_render::raster::silhouette_overlap;
+use rayon::prelude::*;
+
+/// How far (as a factor of PnP's distance) the search looks, and how finely.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct DepthSearch {
+    /// The nearest and farthest distance tried, as factors of PnP's.
+    pub range: (f64, f64),
+    /// The coarse grid's number of factors (log-spaced over `range`).
+    pub coarse: usize,
+    /// The fine grid's number of factors around the coarse best, one coarse step either side.
+    pub fine: usize,
+    /// A silhouette pixel outside the mask costs this much against one inside it gains: below
+    /// 1, because an occluder hides part of the silhouette from the mask; above 0, or the
+    /// nearest distance (the largest silhouette) would always win.
+    pub outside_cost: f64,
+    /// Masks with fewer pixels than this are left to PnP alone.
+    pub min_mask_pixels: usize,
+    /// The search runs at a reduced resolution where the mask's box is wider or taller than
+    /// this many pixels: a render costs in proportion to the silhouette's area, and a box of
+    /// this size already measures its scale to well under 1%.
+    pub max_side: u32,
+}
+
+impl Default for DepthSearch {
+    fn default() -> Self {
+        DepthSearch {
+            range: (0.7, 1.4),
+            coarse: 24,
+            fine: 12,
+            // Tuned on the first 50 upright held-out apes (uncertainty PnP's ADD(-S)): 20% at
+            // 0.4, 42% at 0.6, 44% at 0.8, 34% at 1.0 (docs/EXPERIMENTS.md).
+            outside_cost: 0.8,
+            min_mask_pixels: 50,
+            max_side: 128,
+        }
+    }
+}
+
+/// The pose at the distance the silhouette chose, and that distance as a factor of PnP's.
+#[derive(Clone, Copy, Debug)]
+pub struct DepthRefinement {
+    pub pose: Pose,
+    pub factor: f64,
+}
+
+/// How well `mesh` at `pose` explains `mask` (the predicted visible mask, `width * height`):
+/// the silhouette's pixels inside the mask, less `outside_cost` for each outside it.
+pub fn silhouette_agreement(
+    cam: &Camera,
+    mesh: &Mesh,
+    pose: &Pose,
+    mask: &[bool],
+    outside_cost: f64,
+) -> f64 {
+    let (inside, outside) = silhouette_overlap(cam, mesh, pose, mask);
+    inside as f64 - outside_cost * outside as f64
+}
+
+/// PnP's `pose` moved along its own ray to the distance whose silhouette best explains `mask`;
+/// `None` when the mask is too small to say, or `mask` is not the camera's size.
+pub fn refine_depth(
+    cam: &Camera,
+    mesh: &Mesh,
+    pose: &Pose,
+    mask: &[bool],
+    search: &DepthSearch,
+) -> Option<DepthRefinement> {
+    let pixels = mask.iter().filter(|m| **m).count();
+    let (lo, hi) = search.range;
+    if mask.len() != (cam.width * cam.height) as usize
+        || pixels < search.min_mask_pixels.max(1)
+        || !(lo > 0.0 && lo < 1.0 && hi > 1.0 && hi.is_finite())
+        || search.coarse < 2
+        || !pose.is_finite()
+        || pose.t.z <= 0.0
+    {
+        return None;
+    }
+    let at = |f: f64| Pose {
+        r: pose.r,
+        t: pose.t * f,
+    };
+    let (cam, mask) = working_resolution(cam, mask, search.max_side);
+    let score = |f: f64| silhouette_agreement(&cam, mesh, &at(f), &mask, search.outside_cost);
+    let step = (hi / lo).ln() / (search.coarse - 1) as f64;
+    let coarse = (0..search.coarse).map(|i| lo * (step * i as f64).exp());
+    // PnP's own distance is a candidate too, so the search never makes the fit worse.
+    let best = best_of(coarse.chain([1.0]), &score)?;
+    let fine = (0..search.fine).map(|i| {
+        let u = -1.0 + 2.0 * (i as f64 + 0.5) / search.fine as f64;
+        best.0 * (step * u).exp()
+    });
+    let best = best_of(fine.chain([best.0]), &score)?;
+    Some(DepthRefinement {
+        pose: at(best.0),
+        factor: best.0,
+    })
+}
+
+/// `cam` and `mask` at 1/k of their resolution, k the smallest integer that brings the mask's
+/// box within `max_side` pixels: a reduced pixel is the block of k x k whose centre it shares
+/// (K scaled by 1/k), and it is in the mask when at least half of its block is.
+fn working_resolution(cam: &Camera, mask: &[bool], max_side: u32) -> (Camera, Vec<bool>) {
+    let (w, h) = (cam.width as usize, cam.height as usize);
+    let (mut x0, mut y0, mut x1, mut y1) = (usize::MAX, usize::MAX, 0, 0);
+    for (i, _) in mask.iter().enumerate().filter(|(_, m)| **m) {
+        let (x, y) = (i % w, i / w);
+        (x0, y0, x1, y1) = (x0.min(x), y0.min(y), x1.max(x), y1.max(y));
+    }
+    let side = (x1.saturating_sub(x0) + 1).max(y1.saturating_sub(y0) + 1);
+    let k = side.div_ceil(max_side.max(1) as usize).max(1);
+    if k == 1 {
+        return (*cam, mask.to_vec());
+    }
+    let (sw, sh) = (w / k, h / k);
+    let mut small = vec![false; sw * sh];
+    for (j, row) in small.chunks_mut(sw.max(1)).enumerate() {
+        for (i, out) in row.iter_mut().enumerate() {
+            let n = (0..k)
+                .flat_map(|dy| (0..k).map(move |dx| (j * k + dy) * w + i * k + dx))
+                .filter(|&p| mask[p])
+                .count();
+            *out = 2 * n >= k * k;
+        }
+    }
+    let f = 1.0 / k as f64;
+    let small_cam = Camera {
+        fx: cam.fx * f,
+        fy: cam.fy * f,
+        cx: cam.cx * f,
+        cy: cam.cy * f,
+        width: sw as u32,
+        height: sh as u32,
+    };
+    (small_cam, small)
+}
+
+/// The factor with the highest score (the first of equals). The renders run in parallel:
+/// this runs after the network, whose threads are idle by then.
+fn best_of(
+    factors: impl Iterator<Item = f64>,
+    score: &(impl Fn(f64) -> f64 + Sync),
+) -> Option<(f64, f64)> {
+    let factors: Vec<f64> = factors.collect();
+    let scores: Vec<f64> = factors.par_iter().map(|&f| score(f)).collect();
+    factors
+        .into_iter()
+        .zip(scores)
+        .fold(None, |best: Option<(f64, f64)>, c| match best {
+            Some(b) if b.1 >= c.1 => Some(b),
+            _ => Some(c),
+        })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use dpvl_render::raster::silhouette;
+    use nalgebra::{Matrix3, Rotation3, Vector3};
+
+    fn ape() -> Mesh {
+        crate::assets::ape_mesh()
+    }
+
+    fn pose(z: f64) -> Pose {
+        Pose {
+            r: *Rotation3::from_euler_angles(2.0, 0.4, -0.3).matrix(),
+            t: Vector3::new(40.0, -30.0, z),
+        }
+    }
+
+    #[test]
+    fn a_pose_too_far_or_too_near_comes_back_to_the_silhouettes_distance() {
+        let cam = Camera::LINEMOD;
+        let mesh = ape();
+        let truth = pose(800.0);
+        let mask = silhouette(&cam, &mesh, &truth).mask;
+        for off in [0.9, 0.95, 1.06, 1.15] {
+            let start = Pose {
+                r: truth.r,
+                t: truth.t * off,
+            };
+            let r = refine_depth(&cam, &mesh, &start, &mask, &DepthSearch::default())
+                .expect("a refinement");
+            let z = r.pose.t.z;
+            assert!(
+                (z - 800.0).abs() < 0.005 * 800.0,
+                "from {:.0} mm: {z:.1} mm",
+                start.t.z
+            );
+            // Along the ray: the projected centre does not move.
+            let c = |p: &Pose| cam.project(&p.t).unwrap();
+            assert!((c(&r.pose) - c(&start)).norm() < 1e-9);
+        }
+    }
+
+    #[test]
+    fn an_occluded_mask_still_gives_the_distance() {
+        // A third of the silhouette hidden (its left part): the mask is smaller, but a pixel
+        // of silhouette outside it costs no more than one inside gains, so the distance holds.
+        let cam = Camera::LINEMOD;
+        let mesh = ape();
+        let truth = pose(1000.0);
+        let s = silhouette(&cam, &mesh, &truth);
+        let [x0, _, w, _] = s.bbox.unwrap();
+        let cut = x0 + w / 3;
+        let mask: Vec<bool> = s
+            .mask
+            .iter()
+            .enumerate()
+            .map(|(i, &m)| m && (i as i64 % cam.width as i64) >= cut)
+            .collect();
+        let start = Pose {
+            r: truth.r,
+            t: truth.t * 1.08,
+        };
+        let r = refine_depth(&cam, &mesh, &start, &mask, &DepthSearch::default()).unwrap();
+        assert!(
+            (r.pose.t.z - 1000.0).abs() < 0.02 * 1000.0,
+            "{:.1} mm",
+            r.pose.t.z
+        );
+    }
+
+    #[test]
+    fn a_tiny_or_misshapen_mask_is_left_to_pnp() {
+        let cam = Camera::LINEMOD;
+        let mesh = ape();
+        let mut mask = vec![false; (cam.width * cam.height) as usize];
+        mask[1000] = true;
+        let s = DepthSearch::default();
+        assert!(refine_depth(&cam, &mesh, &pose(800.0), &mask, &s).is_none());
+        assert!(refine_depth(&cam, &mesh, &pose(800.0), &[true; 10], &s).is_none());
+        let behind = Pose {
+            r: Matrix3::identity(),
+            t: Vector3::new(0.0, 0.0, -500.0),
+        };
+        let full = vec![true; mask.len()];
+        assert!(refine_depth(&cam, &mesh, &behind, &full, &s).is_none());
+    }
+}
