@@ -666,6 +666,19 @@ pub fn train(
             "{} already holds a run; pass --resume to continue it, or choose another --out",
             run.display()
         );
+    } else if let Some(theirs) = (!resume)
+        .then(|| {
+            [log_path(run), val_log_path(run)]
+                .into_iter()
+                .find(|p| p.exists())
+        })
+        .flatten()
+    {
+        // A fresh run starts its logs anew, and these may be someone's own.
+        bail!(
+            "{} exists but no checkpoint goes with it (someone else's file, or a run stopped before its first checkpoint); remove it or choose another --out",
+            theirs.display()
+        );
     } else if let Some(w) = &opts.init_weights {
         let (_, tensors) = checkpoint::load(w)?;
         model.load_weights(&tensors, w)?;

@@ -153,7 +153,16 @@ pub fn render_gt(
     let mut meshes: HashMap<u32, Mesh> = HashMap::new();
     for (_, _, _, g) in dataset.instances() {
         if let std::collections::hash_map::Entry::Vacant(e) = meshes.entry(g.obj_id) {
-            e.insert(Mesh::read_ply(&dataset.model_path(g.obj_id, false)?)?);
+            let path = dataset.model_path(g.obj_id, false)?;
+            let mesh = Mesh::read_ply(&path)?;
+            // All-empty masks would pass for annotations of an object that is never seen.
+            if mesh.faces.is_empty() {
+                return Err(DataError::new(
+                    &path,
+                    format!("object {}: the mesh has no triangles", g.obj_id),
+                ));
+            }
+            e.insert(mesh);
         }
     }
     let mut summary = RenderGtSummary::default();

@@ -237,6 +237,35 @@ impl Scored {
 /// table and report in its own folder (overlays only in `a.out`). With the locator, a
 /// candidate's PnP failing in one mode and not in the other can change the winner, so the
 /// other modes' figures may differ from a separate run's in such images.
+/// Marks a folder as `eval`'s own, so that a rerun may replace its outputs.
+const EVAL_MARKER: &str = ".dpvl-eval";
+
+/// What `eval --checkpoint` writes in its output folder.
+const EVAL_OUTPUTS: [&str; 4] = ["results.csv", "report.json", "table.txt", "overlays"];
+
+/// Creates `out` for an evaluation's files. A folder an earlier eval wrote may be written
+/// again; in any other, a file of the name eval writes is the user's and is kept.
+fn claim_output(out: &Path) -> Result<()> {
+    if !out.join(EVAL_MARKER).is_file() {
+        if let Some(theirs) = EVAL_OUTPUTS
+            .iter()
+            .map(|f| out.join(f))
+            .find(|p| p.exists())
+        {
+            bail!(
+                "{} exists and was not written by dpvl eval; choose another --out",
+                theirs.display()
+            );
+        }
+    }
+    std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
+    std::fs::write(
+        out.join(EVAL_MARKER),
+        "written by dpvl eval; a rerun may replace its outputs here\n",
+    )
+    .with_context(|| format!("cannot write into {}", out.display()))
+}
+
 pub fn evaluate_checkpoints_in_modes(
     a: &EvalArgs,
     other_modes: &[(crate::predict::PnpMode, &Path)],
@@ -260,7 +289,7 @@ pub fn evaluate_checkpoints_in_modes(
     }
     let obj_ids: Vec<u32> = predictors.iter().map(|p| p.meta.obj_id).collect();
     for out in std::iter::once(a.out).chain(other_modes.iter().map(|m| m.1)) {
-        std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
+        claim_output(out)?;
     }
 
     // The images that show each object, as BOP's test targets do.

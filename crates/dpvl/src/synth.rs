@@ -158,6 +158,17 @@ pub fn synth(
         }
         others.push(d);
     }
+    // The photos are read one by one as the images are made, so clearing the folder they are
+    // in would lose them halfway.
+    if let (Some(dir), Ok(o)) = (backgrounds, out.canonicalize()) {
+        if dir.canonicalize().is_ok_and(|d| d.starts_with(&o)) {
+            bail!(
+                "--backgrounds {} is inside --out {}, which synth writes (and --overwrite clears); choose another --out",
+                dir.display(),
+                out.display()
+            );
+        }
+    }
     let backgrounds = match backgrounds {
         Some(dir) => Backgrounds::from_folder(dir).map_err(anyhow::Error::msg)?,
         None => Backgrounds::Procedural,

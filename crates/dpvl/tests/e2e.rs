@@ -565,6 +565,60 @@ fn careless_use_loses_no_file_and_makes_up_no_number() {
         before,
         "the input is untouched"
     );
+    // The camera and the true pose are inputs too, and so is a hard link to the image; a
+    // --gt whose R is no rotation would give made-up errors.
+    let camera = f.dir.join("camera.png");
+    std::fs::write(
+        &camera,
+        r#"{"fx": 572.4, "fy": 573.6, "cx": 325.3, "cy": 242.0}"#,
+    )
+    .unwrap();
+    let gt = f.dir.join("gt.png");
+    std::fs::write(
+        &gt,
+        r#"{"cam_R_m2c": [1,0,0,0,1,0,0,0,1], "cam_t_m2c": [0,0,800]}"#,
+    )
+    .unwrap();
+    let link = f.dir.join("link.png");
+    std::fs::hard_link(&copy, &link).unwrap();
+    let predict_one = |out: &Path, extra: &[&str]| {
+        let mut args = vec![
+            "predict",
+            "--checkpoint",
+            ck,
+            "--image",
+            s(&copy),
+            "--out",
+            s(out),
+        ];
+        args.extend_from_slice(extra);
+        dpvl(&args)
+    };
+    for (out, extra) in [
+        (&camera, vec!["--camera", s(&camera)]),
+        (&gt, vec!["--gt", s(&gt)]),
+        (&link, vec![]),
+    ] {
+        let kept = std::fs::read(out).unwrap();
+        fails_cleanly(&predict_one(out, &extra), "would overwrite the input");
+        assert_eq!(
+            std::fs::read(out).unwrap(),
+            kept,
+            "{} is untouched",
+            out.display()
+        );
+    }
+    assert_eq!(std::fs::read(&copy).unwrap(), before);
+    let flat = f.dir.join("flat_gt.json");
+    std::fs::write(
+        &flat,
+        r#"{"cam_R_m2c": [0,0,0,0,0,0,0,0,0], "cam_t_m2c": [0,0,800]}"#,
+    )
+    .unwrap();
+    fails_cleanly(
+        &predict_one(&f.dir.join("o.png"), &["--gt", s(&flat)]),
+        "is not a rotation matrix",
+    );
     // a.png and a.jpg in one folder: both get their own JSON.
     let dir = f.dir.join("same-stem");
     std::fs::create_dir_all(&dir).unwrap();
@@ -644,6 +698,31 @@ fn careless_use_loses_no_file_and_makes_up_no_number() {
             "99",
         ]),
         "no ground-truth instance of object 99",
+    );
+    // A run folder holding a log.csv but no checkpoint: a fresh run would start the log
+    // anew, so it is refused and the file is kept.
+    let theirs = f.dir.join("their-run");
+    std::fs::create_dir_all(&theirs).unwrap();
+    std::fs::write(theirs.join("log.csv"), "my notes").unwrap();
+    fails_cleanly(
+        &dpvl(&[
+            "train",
+            "--data",
+            s(&f.dir.join("train")),
+            "--object",
+            "1",
+            "--out",
+            s(&theirs),
+            "--max-steps",
+            "1",
+            "--batch",
+            "2",
+        ]),
+        "no checkpoint goes with it",
+    );
+    assert_eq!(
+        std::fs::read_to_string(theirs.join("log.csv")).unwrap(),
+        "my notes"
     );
 }
 

@@ -123,5 +123,16 @@ fn eval_scores_an_unreadable_image_as_a_miss() {
         std::fs::write(ds.scenes[0].rgb_path(im).unwrap(), b"").unwrap();
     }
     common::fails_cleanly(&eval("eval_none"), "none of its 3 images");
+    // A rerun into eval's own folder may replace its files (checked before any image is
+    // read); a folder holding the user's own report.json is refused, and the file is kept.
+    common::fails_cleanly(&eval("eval"), "none of its 3 images");
+    let theirs = dir.join("mine");
+    std::fs::create_dir_all(&theirs).unwrap();
+    std::fs::write(theirs.join("report.json"), "{\"my\": \"report\"}").unwrap();
+    common::fails_cleanly(&eval("mine"), "was not written by dpvl eval");
+    assert_eq!(
+        std::fs::read_to_string(theirs.join("report.json")).unwrap(),
+        "{\"my\": \"report\"}"
+    );
     std::fs::remove_dir_all(&dir).unwrap();
 }

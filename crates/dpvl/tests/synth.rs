@@ -241,6 +241,24 @@ fn render_gt_writes_masks_for_lmo() {
     ]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     assert!(std::fs::read(&theirs).unwrap().starts_with(b"\x89PNG"));
+    // A model without triangles would give every instance an empty mask: refused, and the
+    // masks written before stay as they are.
+    let before = std::fs::read(&theirs).unwrap();
+    std::fs::write(
+        bare.join("models/obj_000001.ply"),
+        "ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\nproperty float z\nelement face 0\nproperty list uchar int vertex_indices\nend_header\n0 0 0\n10 0 0\n0 10 0\n",
+    )
+    .unwrap();
+    fails_cleanly(
+        &dpvl(&[
+            "render-gt",
+            "--dataset",
+            bare.to_str().unwrap(),
+            "--overwrite",
+        ]),
+        "the mesh has no triangles",
+    );
+    assert_eq!(std::fs::read(&theirs).unwrap(), before);
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
@@ -292,6 +310,16 @@ fn synth_into_an_existing_folder_destroys_nothing_it_did_not_write() {
     std::fs::write(out.join("notes.txt"), "mine").unwrap();
     fails_cleanly(&args(&["--overwrite"]), "notes.txt");
     assert!(out.join("camera.json").is_file() && out.join("notes.txt").is_file());
+    // Backgrounds inside --out (here the earlier dataset's own images): --overwrite would
+    // clear them halfway through, so it is refused and they are kept.
+    std::fs::remove_file(out.join("notes.txt")).unwrap();
+    let rgb = out.join("train/000000/rgb");
+    let before = tree_bytes(&rgb);
+    fails_cleanly(
+        &args(&["--overwrite", "--backgrounds", rgb.to_str().unwrap()]),
+        "is inside --out",
+    );
+    assert!(tree_bytes(&rgb) == before, "the backgrounds were touched");
     std::fs::remove_dir_all(&dir).unwrap();
 }
 

@@ -174,11 +174,7 @@ pub fn run(a: Args) -> Result<()> {
     let (device, precision) = a.flags.run.resolve()?;
     match (&a.image, &a.images) {
         (Some(image), None) => {
-            let predictor = load_predictor(&a, device, precision)?;
-            let gt = a.gt.as_deref().map(read_pose).transpose()?;
-            let img = read_rgb(image)?;
-            let camera = camera_for(&predictor, a.camera.as_deref(), img.dimensions())?;
-            let p = predictor.predict(&img, &camera, &a.flags.options())?;
+            // Refused before the network runs: a wrong --out should cost no time.
             let overlay_path = a.out.clone().unwrap_or_else(|| {
                 let stem = image.file_stem().unwrap_or_default().to_string_lossy();
                 image.with_file_name(format!("{stem}_dpvl.png"))
@@ -191,6 +187,11 @@ pub fn run(a: Args) -> Result<()> {
             ];
             let inputs: Vec<&Path> = inputs.into_iter().flatten().map(|p| p.as_path()).collect();
             refuse_to_overwrite(&overlay_path, &inputs)?;
+            let predictor = load_predictor(&a, device, precision)?;
+            let gt = a.gt.as_deref().map(read_pose).transpose()?;
+            let img = read_rgb(image)?;
+            let camera = camera_for(&predictor, a.camera.as_deref(), img.dimensions())?;
+            let p = predictor.predict(&img, &camera, &a.flags.options())?;
             write_overlay(&predictor, &img, &camera, &p, gt.as_ref(), &overlay_path)?;
             let mut j = to_json(&predictor, image, &p, &camera, gt.as_ref());
             j.overlay = Some(overlay_path.display().to_string());
