@@ -384,17 +384,27 @@ impl Canvas {
         self.covered[((j - self.rows.0) * cw + (i - self.cols.0)) as usize] = true;
     }
 
+    /// The covered pixels, as (column, row) of the image (possibly outside it).
+    fn covered_pixels(&self) -> impl Iterator<Item = (i64, i64)> + '_ {
+        let cw = (self.cols.1 - self.cols.0 + 1) as usize;
+        self.covered
+            .iter()
+            .enumerate()
+            .filter(|(_, &c)| c)
+            .map(move |(idx, _)| {
+                (
+                    (idx % cw) as i64 + self.cols.0,
+                    (idx / cw) as i64 + self.rows.0,
+                )
+            })
+    }
+
     fn finish(self, cam: &Camera) -> Silhouette {
         let (w, h) = (cam.width as i64, cam.height as i64);
-        let cw = (self.cols.1 - self.cols.0 + 1) as usize;
         let mut mask = vec![false; (w * h) as usize];
         let (mut x0, mut y0, mut x1, mut y1) = (i64::MAX, i64::MAX, i64::MIN, i64::MIN);
         let mut count = 0;
-        for (idx, _) in self.covered.iter().enumerate().filter(|(_, &c)| c) {
-            let (i, j) = (
-                (idx % cw) as i64 + self.cols.0,
-                (idx / cw) as i64 + self.rows.0,
-            );
+        for (i, j) in self.covered_pixels() {
             count += 1;
             x0 = x0.min(i);
             x1 = x1.max(i);
@@ -415,36 +425,32 @@ impl Canvas {
 
 /// The silhouette of one object alone.
 pub fn silhouette(cam: &Camera, mesh: &Mesh, pose: &Pose) -> Silhouette {
+    silhouette_canvas(cam, mesh, pose).map_or_else(|| Silhouette::empty(cam), |c| c.finish(cam))
+}
+
+/// The pixels one object alone covers, on the part of the canvas it can reach (`None` when it
+/// reaches none).
+fn silhouette_canvas(cam: &Camera, mesh: &Mesh, pose: &Pose) -> Option<Canvas> {
     let sv = project_mesh(cam, mesh, pose);
-    let Some(mut canvas) = Canvas::new(cam, &sv, &mesh.faces) else {
-        return Silhouette::empty(cam);
-    };
+    let mut canvas = Canvas::new(cam, &sv, &mesh.faces)?;
     let (cols, rows) = (canvas.cols, canvas.rows);
     for f in mesh.faces.iter().filter(|f| usable(&sv, f)) {
         let [a, b, c] = f.map(|i| &sv[i as usize]);
         rasterise_triangle([a, b, c], cols, rows, |i, j, _, _, _| canvas.mark(i, j));
     }
-    canvas.finish(cam)
+    Some(canvas)
 }
 
 /// How many of the silhouette's pixels inside the image fall inside `mask` (`width * height`,
 /// row-major), and how many outside it: [`silhouette`]'s mask against `mask`, without drawing
 /// the whole image, for searches that render the object many times.
 pub fn silhouette_overlap(cam: &Camera, mesh: &Mesh, pose: &Pose, mask: &[bool]) -> (u64, u64) {
-    let sv = project_mesh(cam, mesh, pose);
-    let Some(mut canvas) = Canvas::new(cam, &sv, &mesh.faces) else {
+    let Some(canvas) = silhouette_canvas(cam, mesh, pose) else {
         return (0, 0);
     };
-    let (cols, rows) = (canvas.cols, canvas.rows);
-    for f in mesh.faces.iter().filter(|f| usable(&sv, f)) {
-        let [a, b, c] = f.map(|i| &sv[i as usize]);
-        rasterise_triangle([a, b, c], cols, rows, |i, j, _, _, _| canvas.mark(i, j));
-    }
     let (w, h) = (cam.width as i64, cam.height as i64);
-    let cw = (cols.1 - cols.0 + 1) as usize;
     let (mut inside, mut outside) = (0, 0);
-    for (idx, _) in canvas.covered.iter().enumerate().filter(|(_, &c)| c) {
-        let (i, j) = ((idx % cw) as i64 + cols.0, (idx / cw) as i64 + rows.0);
+    for (i, j) in canvas.covered_pixels() {
         if (0..w).contains(&i) && (0..h).contains(&j) {
             match mask.get((j * w + i) as usize) {
                 Some(true) => inside += 1,

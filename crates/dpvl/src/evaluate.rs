@@ -232,11 +232,6 @@ impl Scored {
     }
 }
 
-/// [`evaluate_checkpoints`] in `a.options.pnp`, and in each of `other_modes` too: PnP again on
-/// the same voted keypoints (the network and the vote run once per image), each mode's CSV,
-/// table and report in its own folder (overlays only in `a.out`). With the locator, a
-/// candidate's PnP failing in one mode and not in the other can change the winner, so the
-/// other modes' figures may differ from a separate run's in such images.
 /// Marks a folder as `eval`'s own, so that a rerun may replace its outputs.
 const EVAL_MARKER: &str = ".dpvl-eval";
 
@@ -266,6 +261,11 @@ fn claim_output(out: &Path) -> Result<()> {
     .with_context(|| format!("cannot write into {}", out.display()))
 }
 
+/// [`evaluate_checkpoints`] in `a.options.pnp`, and in each of `other_modes` too: PnP again on
+/// the same voted keypoints (the network and the vote run once per image), each mode's CSV,
+/// table and report in its own folder (overlays only in `a.out`). With the locator, a
+/// candidate's PnP failing in one mode and not in the other can change the winner, so the
+/// other modes' figures may differ from a separate run's in such images.
 pub fn evaluate_checkpoints_in_modes(
     a: &EvalArgs,
     other_modes: &[(crate::predict::PnpMode, &Path)],

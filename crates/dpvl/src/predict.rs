@@ -263,6 +263,24 @@ impl Predictor {
     where
         F: Fn(&RgbImage, View) -> Result<NetworkOutputs>,
     {
+        // The silhouette refines the pose that wins, once, not every candidate's: it changes
+        // no candidate's score, so not which one wins.
+        let mut p = self.vote_and_solve_image(image, camera, opts, outputs)?;
+        self.refine_depth_on_silhouette(&mut p, camera, opts);
+        Ok(p)
+    }
+
+    /// [`Predictor::predict_with`] up to PnP's pose.
+    fn vote_and_solve_image<F>(
+        &self,
+        image: &RgbImage,
+        camera: &Camera,
+        opts: &PredictOptions,
+        outputs: F,
+    ) -> Result<Prediction>
+    where
+        F: Fn(&RgbImage, View) -> Result<NetworkOutputs>,
+    {
         let (w, h) = image.dimensions();
         if (w, h) != (camera.width, camera.height) {
             bail!(
@@ -514,8 +532,30 @@ impl Predictor {
         let mut q = p.clone();
         if let Ok(e) = &p.estimate {
             self.solve(&mut q, e.keypoints.clone(), camera, opts);
+            self.refine_depth_on_silhouette(&mut q, camera, opts);
         }
         q
+    }
+
+    /// The found pose moved along its ray to where the object's silhouette fits the predicted
+    /// mask best, when `opts` asks for it and the mesh is known; its time counts as PnP's.
+    fn refine_depth_on_silhouette(
+        &self,
+        prediction: &mut Prediction,
+        camera: &Camera,
+        opts: &PredictOptions,
+    ) {
+        let t = Instant::now();
+        if let (Ok(e), Some(search), Some(mesh)) = (
+            &mut prediction.estimate,
+            &opts.silhouette_depth,
+            &self.silhouette_model,
+        ) {
+            if let Some(pose) = refine_depth(camera, mesh, &e.pose, &prediction.mask, search) {
+                e.pose = pose;
+            }
+            prediction.timings.pnp_ms += ms(t);
+        }
     }
 
     /// EPnP + refinement on image-plane keypoints, into `prediction`.
@@ -532,14 +572,7 @@ impl Predictor {
             PnpMode::Plain => None,
             PnpMode::Uncertainty => Some(keypoints.iter().map(information_matrix).collect()),
         };
-        let mut pose = solve_pnp(&self.keypoints_3d, &points_2d, camera, weights.as_deref());
-        if let (Ok(p), Some(search), Some(mesh)) =
-            (&mut pose, &opts.silhouette_depth, &self.silhouette_model)
-        {
-            if let Some(r) = refine_depth(camera, mesh, p, &prediction.mask, search) {
-                *p = r.pose;
-            }
-        }
+        let pose = solve_pnp(&self.keypoints_3d, &points_2d, camera, weights.as_deref());
         prediction.timings.pnp_ms = ms(t2);
         prediction.estimate = match pose {
             Ok(pose) if pose.is_finite() && pose.t.z > 0.0 => Ok(Estimate {

@@ -7,6 +7,7 @@
 //! the distance along that ray whose rendered silhouette best explains the predicted mask.
 
 use dpvl_data::Mesh;
+use dpvl_geometry::crop::mask_box;
 use dpvl_geometry::{Camera, Pose};
 use dpvl_render::raster::silhouette_overlap;
 use rayon::prelude::*;
@@ -47,13 +48,6 @@ impl Default for DepthSearch {
     }
 }
 
-/// The pose at the distance the silhouette chose, and that distance as a factor of PnP's.
-#[derive(Clone, Copy, Debug)]
-pub struct DepthRefinement {
-    pub pose: Pose,
-    pub factor: f64,
-}
-
 /// How well `mesh` at `pose` explains `mask` (the predicted visible mask, `width * height`):
 /// the silhouette's pixels inside the mask, less `outside_cost` for each outside it.
 pub fn silhouette_agreement(
@@ -75,7 +69,7 @@ pub fn refine_depth(
     pose: &Pose,
     mask: &[bool],
     search: &DepthSearch,
-) -> Option<DepthRefinement> {
+) -> Option<Pose> {
     let pixels = mask.iter().filter(|m| **m).count();
     let (lo, hi) = search.range;
     if mask.len() != (cam.width * cam.height) as usize
@@ -102,10 +96,7 @@ pub fn refine_depth(
         best.0 * (step * u).exp()
     });
     let best = best_of(fine.chain([best.0]), &score)?;
-    Some(DepthRefinement {
-        pose: at(best.0),
-        factor: best.0,
-    })
+    Some(at(best.0))
 }
 
 /// `cam` and `mask` at 1/k of their resolution, k the smallest integer that brings the mask's
@@ -113,13 +104,8 @@ pub fn refine_depth(
 /// (K scaled by 1/k), and it is in the mask when at least half of its block is.
 fn working_resolution(cam: &Camera, mask: &[bool], max_side: u32) -> (Camera, Vec<bool>) {
     let (w, h) = (cam.width as usize, cam.height as usize);
-    let (mut x0, mut y0, mut x1, mut y1) = (usize::MAX, usize::MAX, 0, 0);
-    for (i, _) in mask.iter().enumerate().filter(|(_, m)| **m) {
-        let (x, y) = (i % w, i / w);
-        (x0, y0, x1, y1) = (x0.min(x), y0.min(y), x1.max(x), y1.max(y));
-    }
-    let side = (x1.saturating_sub(x0) + 1).max(y1.saturating_sub(y0) + 1);
-    let k = side.div_ceil(max_side.max(1) as usize).max(1);
+    let side = mask_box(mask, w).map_or(1.0, |b| (b[2] - b[0]).max(b[3] - b[1]));
+    let k = (side as usize).div_ceil(max_side.max(1) as usize).max(1);
     if k == 1 {
         return (*cam, mask.to_vec());
     }
@@ -193,7 +179,7 @@ mod tests {
             };
             let r = refine_depth(&cam, &mesh, &start, &mask, &DepthSearch::default())
                 .expect("a refinement");
-            let z = r.pose.t.z;
+            let z = r.t.z;
             assert!(
                 (z - 800.0).abs() < 0.005 * 800.0,
                 "from {:.0} mm: {z:.1} mm",
@@ -201,7 +187,7 @@ mod tests {
             );
             // Along the ray: the projected centre does not move.
             let c = |p: &Pose| cam.project(&p.t).unwrap();
-            assert!((c(&r.pose) - c(&start)).norm() < 1e-9);
+            assert!((c(&r) - c(&start)).norm() < 1e-9);
         }
     }
 
@@ -226,11 +212,7 @@ mod tests {
             t: truth.t * 1.08,
         };
         let r = refine_depth(&cam, &mesh, &start, &mask, &DepthSearch::default()).unwrap();
-        assert!(
-            (r.pose.t.z - 1000.0).abs() < 0.02 * 1000.0,
-            "{:.1} mm",
-            r.pose.t.z
-        );
+        assert!((r.t.z - 1000.0).abs() < 0.02 * 1000.0, "{:.1} mm", r.t.z);
     }
 
     #[test]

@@ -55,7 +55,7 @@ fn real_visible_masks_bring_a_wrong_distance_back() {
                         t: g.pose.t * off,
                     };
                     let r = refine_depth(&cam, mesh, &start, &mask, &search).expect("refined");
-                    errors.push((r.pose.t.z / g.pose.t.z - 1.0).abs());
+                    errors.push((r.t.z / g.pose.t.z - 1.0).abs());
                 }
             }
         }
