@@ -548,18 +548,20 @@ fn careless_use_loses_no_file_and_makes_up_no_number() {
         args.extend_from_slice(extra);
         dpvl(&args)
     };
-    fails_cleanly(
-        &dpvl(&[
+    let predict_one = |out: &Path, extra: &[&str]| {
+        let mut args = vec![
             "predict",
             "--checkpoint",
             ck,
             "--image",
             s(&copy),
             "--out",
-            s(&copy),
-        ]),
-        "would overwrite the input",
-    );
+            s(out),
+        ];
+        args.extend_from_slice(extra);
+        dpvl(&args)
+    };
+    fails_cleanly(&predict_one(&copy, &[]), "would overwrite the input");
     assert_eq!(
         std::fs::read(&copy).unwrap(),
         before,
@@ -581,19 +583,6 @@ fn careless_use_loses_no_file_and_makes_up_no_number() {
     .unwrap();
     let link = f.dir.join("link.png");
     std::fs::hard_link(&copy, &link).unwrap();
-    let predict_one = |out: &Path, extra: &[&str]| {
-        let mut args = vec![
-            "predict",
-            "--checkpoint",
-            ck,
-            "--image",
-            s(&copy),
-            "--out",
-            s(out),
-        ];
-        args.extend_from_slice(extra);
-        dpvl(&args)
-    };
     for (out, extra) in [
         (&camera, vec!["--camera", s(&camera)]),
         (&gt, vec!["--gt", s(&gt)]),
