@@ -433,8 +433,19 @@ impl BopDataset {
                 .iter()
                 .find(|p| p.file_name().is_some_and(|n| n == "test"))
                 .or(splits.first())
-                .ok_or_else(|| {
-                    DataError::new(path, "no BOP scene (a folder with scene_gt.json) found")
+                .ok_or_else(|| match unfinished_scene(path) {
+                    Some(tmp) => DataError::new(
+                        path,
+                        format!(
+                            "an unfinished dataset: {} is there but no scene_gt.json (the \
+                             `dpvl synth` that wrote it was stopped); make it again with \
+                             `dpvl synth --overwrite`",
+                            tmp.display()
+                        ),
+                    ),
+                    None => {
+                        DataError::new(path, "no BOP scene (a folder with scene_gt.json) found")
+                    }
                 })?
                 .clone();
             (path.to_path_buf(), scene_dirs(&split)?)
@@ -508,6 +519,14 @@ impl BopDataset {
         }
     }
 
+    /// The mesh of every object in `models_info.json`, by id (`models/`).
+    pub fn read_meshes(&self) -> Result<BTreeMap<u32, crate::Mesh>> {
+        self.models_info
+            .keys()
+            .map(|&id| Ok((id, crate::Mesh::read_ply(&self.model_path(id, false)?)?)))
+            .collect()
+    }
+
     /// The camera of an image; the image size comes from `camera.json` or defaults to
     /// 640x480 when the dataset has none.
     pub fn camera(&self, image: &SceneImage) -> Result<Camera> {
@@ -527,4 +546,24 @@ impl BopDataset {
             })
         })
     }
+}
+
+/// The `scene_gt.json.tmp` of a scene whose writer never finished (`BopWriter` renames it
+/// only at the end), in `root` or up to two folders below it (a split, then a scene).
+fn unfinished_scene(root: &Path) -> Option<PathBuf> {
+    let subdirs = |p: &Path| -> Vec<PathBuf> {
+        let mut v: Vec<PathBuf> = std::fs::read_dir(p)
+            .map(|r| r.filter_map(|e| e.ok().map(|e| e.path())).collect())
+            .unwrap_or_default();
+        v.retain(|p| p.is_dir());
+        v.sort();
+        v
+    };
+    let splits = subdirs(root);
+    let scenes = splits.iter().flat_map(|s| subdirs(s));
+    std::iter::once(root.to_path_buf())
+        .chain(splits.clone())
+        .chain(scenes)
+        .map(|d| d.join("scene_gt.json.tmp"))
+        .find(|t| t.is_file())
 }

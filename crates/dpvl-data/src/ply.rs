@@ -242,18 +242,33 @@ fn check_element_counts(bytes: &[u8]) -> std::result::Result<(), String> {
     Ok(())
 }
 
+/// ply-rs's errors are multi-line dumps of its parser's state: one line of at most 200
+/// characters says the same to a user.
+fn one_line(e: &dyn std::fmt::Display) -> String {
+    let words: Vec<String> = e
+        .to_string()
+        .split_whitespace()
+        .map(str::to_string)
+        .collect();
+    let line = words.join(" ");
+    match line.char_indices().nth(200) {
+        Some((cut, _)) => format!("{}...", &line[..cut]),
+        None => line,
+    }
+}
+
 fn read_ply_from(reader: &mut std::io::Cursor<Vec<u8>>) -> std::result::Result<Mesh, String> {
     check_element_counts(reader.get_ref())?;
     let parser = Parser::<Element>::new();
     let header = parser
         .read_header(reader)
-        .map_err(|e| format!("not a valid PLY header: {e}"))?;
+        .map_err(|e| format!("not a valid PLY header: {}", one_line(&e)))?;
     let mut mesh = Mesh::default();
     let mut saw_vertex = false;
     for (name, def) in &header.elements {
         let elems = parser
             .read_payload_for_element(reader, def, &header)
-            .map_err(|e| format!("truncated or corrupt '{name}' data: {e}"))?;
+            .map_err(|e| format!("truncated or corrupt '{name}' data: {}", one_line(&e)))?;
         match name.as_str() {
             "vertex" => {
                 saw_vertex = true;
@@ -436,7 +451,11 @@ mod tests {
         let nan = ASCII.replace("1 1 0 0 0 255", "nan 1 0 0 0 255");
         assert!(parse(nan.as_bytes()).is_err());
         let word = ASCII.replace("1 1 0 0 0 255", "one 1 0 0 0 255");
-        assert!(parse(word.as_bytes()).is_err());
+        let e = parse(word.as_bytes()).unwrap_err();
+        assert!(!e.contains('\n') && e.len() < 300, "one short line: {e}");
+        let bad_header = ASCII.replace("end_header", "bogus\nend_header");
+        let e = parse(bad_header.as_bytes()).unwrap_err();
+        assert!(!e.contains('\n') && e.len() < 300, "one short line: {e}");
         let no_xyz = ASCII.replace("property float z\n", "");
         assert!(parse(no_xyz.as_bytes()).is_err());
         assert!(parse(b"not a ply at all").is_err());

@@ -3,6 +3,7 @@
 //! a byte tensor, so that `predict` needs nothing else and a resumed run continues exactly.
 //! Files are written to a temporary name and renamed, so a killed run never leaves a torn one.
 
+use crate::network::KEYPOINTS;
 use anyhow::{bail, Context, Result};
 use serde::{Deserialize, Serialize};
 use std::collections::HashMap;
@@ -118,5 +119,58 @@ pub fn load(path: &Path) -> Result<(Meta, HashMap<String, Tensor>)> {
             meta.format
         );
     }
+    meta.check()
+        .map_err(|e| anyhow::anyhow!("{}: corrupt checkpoint metadata: {e}", path.display()))?;
     Ok((meta, map))
+}
+
+/// Beyond any object or camera (mm, px): a larger number is an edited or corrupt file, and
+/// would only turn into a "PnP failed" or an absurd window far downstream.
+const LARGEST: f64 = 1e7;
+
+impl Meta {
+    /// What every reader of a checkpoint relies on: 9 finite keypoints, a positive diameter,
+    /// a camera `Camera::from_k` accepts, and an image size.
+    pub fn check(&self) -> std::result::Result<(), String> {
+        let sane = |v: f64| v.is_finite() && v.abs() <= LARGEST;
+        if self.keypoints_3d.len() != KEYPOINTS as usize {
+            return Err(format!(
+                "{} keypoints stored, expected {KEYPOINTS}",
+                self.keypoints_3d.len()
+            ));
+        }
+        if let Some(k) = self
+            .keypoints_3d
+            .iter()
+            .find(|k| !k.iter().all(|&v| sane(v)))
+        {
+            return Err(format!(
+                "keypoint {k:?} is not a position within {LARGEST} mm"
+            ));
+        }
+        if !(sane(self.diameter) && self.diameter > 0.0) {
+            return Err(format!(
+                "diameter {} is not a positive size in mm",
+                self.diameter
+            ));
+        }
+        if let Some(b) = &self.model_box {
+            if !b.iter().flatten().all(|&v| sane(v)) || (0..3).any(|a| b[0][a] > b[1][a]) {
+                return Err(format!("the model box {b:?} is not a box"));
+            }
+        }
+        let (w, h) = self.image_size;
+        if w == 0 || h == 0 || w > 1 << 16 || h > 1 << 16 {
+            return Err(format!("image size {w}x{h}"));
+        }
+        if !self.camera_k.iter().all(|&v| sane(v)) {
+            return Err(format!(
+                "camera K {:?} has entries beyond {LARGEST}",
+                self.camera_k
+            ));
+        }
+        dpvl_geometry::Camera::from_k(&self.camera_k, w, h)
+            .map(|_| ())
+            .map_err(|e| format!("camera: {e}"))
+    }
 }

@@ -7,6 +7,7 @@ use crate::raster::{render, silhouette, Light, RenderInstance};
 use dpvl_data::bop::{write_json, ModelInfo, ModelsInfo};
 use dpvl_data::bop_writer::{encode_image, write_masks, BopWriter, InstanceRecord};
 use dpvl_data::{BopDataset, DataError, GtInfo, Mesh};
+use dpvl_geometry::Camera;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
@@ -56,13 +57,78 @@ pub struct SynthJob<'a> {
     pub backgrounds: &'a Backgrounds,
 }
 
+/// The most images one dataset may hold: BOP names an image with 6 digits.
+pub const MAX_IMAGES: usize = 1_000_000;
+
+/// About how many bytes `count` images take on disk (RGB PNG, masks and annotations), from
+/// `dpvl synth` sets at 640x480: 0.53 of the raw RGB bytes on photos (486 KB an image), 0.22
+/// on procedural backgrounds (204 KB), whose flat regions compress better.
+pub fn estimated_bytes(count: usize, width: u32, height: u32, photos: bool) -> u64 {
+    let raw = width as f64 * height as f64 * 3.0;
+    let share = if photos { 0.53 } else { 0.22 };
+    (count as f64 * raw * share) as u64
+}
+
+/// Refuses a count of images one dataset cannot hold.
+pub fn check_count(count: usize) -> Result<(), String> {
+    if count == 0 || count > MAX_IMAGES {
+        return Err(format!(
+            "{count} images: a dataset holds 1 to {MAX_IMAGES} (BOP's 6-digit names)"
+        ));
+    }
+    Ok(())
+}
+
+/// Refuses `count` images (one dataset or several) that the disk under `out` cannot hold,
+/// before anything is written: a typo in `--count` must not fill the disk and stop
+/// everything else on the machine. A file system that does not say how much is free is not
+/// checked.
+pub fn check_room(
+    out: &Path,
+    count: usize,
+    camera: &Camera,
+    photos: bool,
+) -> Result<(), DataError> {
+    // The nearest folder that exists is where the new one will be made.
+    let existing = out
+        .ancestors()
+        .find(|p| p.is_dir())
+        .unwrap_or(Path::new("."));
+    match fs4::available_space(existing) {
+        Ok(free) => fits(count, camera, photos, free).map_err(|e| DataError::new(out, e)),
+        Err(_) => Ok(()),
+    }
+}
+
+/// Whether `count` images fit in `free` bytes, by [`estimated_bytes`].
+fn fits(count: usize, camera: &Camera, photos: bool, free: u64) -> Result<(), String> {
+    let need = estimated_bytes(count, camera.width, camera.height, photos);
+    if need <= free {
+        return Ok(());
+    }
+    let gb = |b: u64| b as f64 / 1e9;
+    Err(format!(
+        "{count} images need about {:.1} GB, but {:.1} GB is free there; ask for fewer images or choose another --out",
+        gb(need),
+        gb(free)
+    ))
+}
+
 /// Writes the job's images as scene 0 of split `train` under `out`. `progress(done)` is
-/// called after each chunk.
+/// called after each chunk. A job larger than the free disk is refused before anything is
+/// written.
 pub fn write_synthetic_dataset(
     out: &Path,
     job: &SynthJob,
     mut progress: impl FnMut(usize),
 ) -> Result<(), DataError> {
+    check_count(job.count).map_err(|e| DataError::new(out, e))?;
+    check_room(
+        out,
+        job.count,
+        &job.cfg.camera,
+        matches!(job.backgrounds, Backgrounds::Photos(_)),
+    )?;
     let SynthJob {
         cfg,
         count,
@@ -214,4 +280,26 @@ pub fn render_gt(
         }
     }
     Ok(summary)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_dataset_the_disk_cannot_hold_is_refused() {
+        let cam = Camera::LINEMOD;
+        // 4,000 photo composites at 640x480: about 1.95 GB (the study's set is 1.99 GB).
+        let need = estimated_bytes(4000, cam.width, cam.height, true);
+        assert!((1.8e9..2.1e9).contains(&(need as f64)), "{need}");
+        assert!(estimated_bytes(4000, cam.width, cam.height, false) < need / 2);
+        assert!(fits(4000, &cam, true, need).is_ok());
+        let e = fits(4000, &cam, true, need - 1).unwrap_err();
+        assert!(e.contains("4000 images need about 2.0 GB"), "{e}");
+        // More than BOP's names can number, whatever the disk.
+        let e = check_count(MAX_IMAGES + 1).unwrap_err();
+        assert!(e.contains("1 to 1000000"), "{e}");
+        assert!(check_count(0).is_err());
+        assert!(check_count(MAX_IMAGES).is_ok());
+    }
 }

@@ -2,25 +2,15 @@
 //! rendered with its GT pose and the dataset's K.
 
 use dpvl_data::testdata::lmo_dir;
-use dpvl_data::{BopDataset, Mesh};
+use dpvl_data::BopDataset;
 use dpvl_render::compose::gt_info;
 use dpvl_render::{render, silhouette, Light, RenderInstance};
-use std::collections::HashMap;
 
 #[test]
 fn rendered_masks_match_lmo_boxes_and_visible_fractions() {
     let Some(lmo) = lmo_dir() else { return };
     let ds = BopDataset::open(&lmo).unwrap();
-    let meshes: HashMap<u32, Mesh> = ds
-        .models_info
-        .keys()
-        .map(|&id| {
-            (
-                id,
-                Mesh::read_ply(&ds.model_path(id, false).unwrap()).unwrap(),
-            )
-        })
-        .collect();
+    let meshes = ds.read_meshes().unwrap();
     let (mut n, mut bbox_ok, mut visib_ok) = (0, 0, 0);
     let mut worst: Vec<(f64, u32, u32, f64, f64)> = vec![];
     for scene in &ds.scenes {

@@ -18,6 +18,7 @@ pub mod predict;
 pub mod silhouette_depth;
 pub mod synth;
 
+pub use dpvl_data::Mesh;
 pub use dpvl_geometry::{Camera, Pose};
 pub use estimator::{Estimate, Estimator, EstimatorOptions};
 pub use image;

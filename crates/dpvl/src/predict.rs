@@ -3,7 +3,7 @@
 //! turns the keypoints into a pose. Optionally the voting covariances weight the refinement,
 //! as PVNet's uncertainty-driven PnP does.
 
-use crate::silhouette_depth::{refine_depth, DepthSearch};
+use crate::silhouette_depth::{refine_depth, refine_pose, DepthSearch, KeypointFit};
 use anyhow::{bail, Context, Result};
 use dpvl_data::augment::LabelledImage;
 use dpvl_data::Mesh;
@@ -142,14 +142,8 @@ impl Predictor {
     /// Loads a checkpoint to run in `precision` (whatever precision it was trained in: the
     /// weights are stored in fp32).
     pub fn load(path: &Path, device: Device, precision: Precision) -> Result<Predictor> {
+        // `load` checked the keypoints, camera and sizes, naming the file.
         let (meta, tensors) = checkpoint::load(path)?;
-        if meta.keypoints_3d.len() != 9 {
-            bail!(
-                "{}: {} keypoints stored, expected 9",
-                path.display(),
-                meta.keypoints_3d.len()
-            );
-        }
         let mut model = Model::new(device, 0);
         model.set_precision(precision, true);
         model.load_weights(&tensors, path)?;
@@ -553,6 +547,19 @@ impl Predictor {
         ) {
             if let Some(pose) = refine_depth(camera, mesh, &e.pose, &prediction.mask, search) {
                 e.pose = pose;
+            }
+            if let Some(ps) = &search.pose {
+                let image: Vec<Point2<f64>> = e.keypoints.iter().map(|k| k.location).collect();
+                let fit = KeypointFit {
+                    model: &self.keypoints_3d,
+                    image: &image,
+                    centre: self.keypoints_3d[8],
+                };
+                if let Some(pose) =
+                    refine_pose(camera, mesh, &e.pose, &prediction.mask, &fit, search, ps)
+                {
+                    e.pose = pose;
+                }
             }
             prediction.timings.pnp_ms += ms(t);
         }

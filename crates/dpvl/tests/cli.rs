@@ -164,3 +164,29 @@ fn eval_rejects_bad_files() {
     }
     std::fs::remove_dir_all(&d).unwrap();
 }
+
+/// A benchmark of 0 runs has no median and no rate: clap refuses it (exit 2, a usage error)
+/// instead of printing 0 ms or inf. And `bench pnp`'s default cases are found from any folder.
+#[test]
+fn benchmarks_refuse_zero_runs_and_find_their_cases_anywhere() {
+    for args in [
+        &["bench", "pnp", "--repeats", "0"][..],
+        &["bench", "train", "--steps", "0"],
+        &["bench", "train", "--batch", "0"],
+        &["bench", "predict", "--runs", "0"],
+        &["bench", "voting", "--runs", "0"],
+    ] {
+        let o = dpvl(args, "");
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert_eq!(o.status.code(), Some(2), "{args:?}: {err}");
+        assert!(err.contains("must be at least 1"), "{args:?}: {err}");
+    }
+    let o = std::process::Command::new(env!("CARGO_BIN_EXE_dpvl"))
+        .args(["bench", "pnp", "--repeats", "1", "--json"])
+        .current_dir(std::env::temp_dir())
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert!(v["cases"].as_u64().unwrap() > 0, "{v}");
+}

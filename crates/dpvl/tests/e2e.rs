@@ -175,6 +175,24 @@ fn batch_predict_writes_one_json_per_image_and_a_summary() {
         2
     );
     assert_eq!(summary["failed"].as_array().unwrap().len(), 1);
+    // A folder of nothing but broken images is a failure (exit 1), its summary still written.
+    let broken = f.dir.join("batch_broken");
+    std::fs::create_dir_all(&broken).unwrap();
+    std::fs::write(broken.join("a.png"), b"not a png").unwrap();
+    let out = f.dir.join("batch_broken_out");
+    fails_cleanly(
+        &dpvl(&[
+            "predict",
+            "--checkpoint",
+            s(&f.checkpoint),
+            "--images",
+            s(&broken),
+            "--out",
+            s(&out),
+        ]),
+        "none of the 1 images",
+    );
+    assert!(out.join("summary.json").is_file());
 }
 
 #[test]
@@ -301,7 +319,7 @@ fn bad_inputs_are_refused_clearly() {
     .unwrap();
     fails_cleanly(
         &run(&["--image", s(&image), "--camera", s(&cam)]),
-        "the image is 640x480",
+        "000000.png is 640x480, but the camera",
     );
     // The small image with a camera of its size is fine.
     let j = json(&ok(&run(&["--image", s(&small), "--camera", s(&cam)])));
@@ -743,6 +761,25 @@ fn exported_weights_predict_and_warm_start_training() {
         ]),
         "would overwrite",
     );
+    // A hard link is the same file under another name.
+    let link = f.dir.join("checkpoint-link.safetensors");
+    let _ = std::fs::remove_file(&link);
+    std::fs::hard_link(&f.checkpoint, &link).unwrap();
+    let export_to = |out: &Path, overwrite: bool| {
+        let mut args = vec!["export", "--checkpoint", s(&f.checkpoint), "--out", s(out)];
+        if overwrite {
+            args.push("--overwrite");
+        }
+        dpvl(&args)
+    };
+    fails_cleanly(&export_to(&link, true), "would overwrite");
+    // An existing file is replaced only when asked, and only when it is weights itself.
+    fails_cleanly(&export_to(&out, false), "--overwrite");
+    ok(&export_to(&out, true));
+    let notes = f.dir.join("notes.safetensors");
+    std::fs::write(&notes, "my notes").unwrap();
+    fails_cleanly(&export_to(&notes, true), "not one, so it was kept");
+    assert_eq!(std::fs::read_to_string(&notes).unwrap(), "my notes");
     let image = f.test.join("rgb/000000.png");
     let predict = |c: &Path| {
         json(&ok(&dpvl(&[

@@ -458,3 +458,52 @@ fn a_checkpoint_with_an_absurd_crop_rule_is_refused() {
     }
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+/// A checkpoint whose metadata is absurd (edited, or torn in a way safetensors cannot see) is
+/// refused on load with its file named, by predict and by export alike, rather than loading
+/// and failing later as "PnP failed" or an error that names no file.
+#[test]
+fn a_checkpoint_with_absurd_metadata_is_refused_naming_the_file() {
+    use dpvl_net::checkpoint::{self, Meta};
+    let path = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../models/ape.safetensors");
+    let (meta, tensors) = checkpoint::load(&path).unwrap();
+    let named: Vec<(String, tch::Tensor)> = tensors.into_iter().collect();
+    let dir = std::env::temp_dir().join(format!("dpvl-bad-meta-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let out = dir.join("edited.safetensors");
+    type Edit = fn(&mut Meta);
+    let absurd: [(&str, Edit); 8] = [
+        ("8 keypoints", |m| {
+            m.keypoints_3d.pop();
+        }),
+        ("keypoint", |m| m.keypoints_3d[3][1] = 1e308),
+        ("keypoint", |m| m.keypoints_3d[0][0] = -1e9),
+        ("diameter", |m| m.diameter = 0.0),
+        ("camera", |m| m.camera_k = [0.0; 9]),
+        ("image size 0x0", |m| m.image_size = (0, 0)),
+        ("model box", |m| m.model_box = Some([[1.0; 3], [-1.0; 3]])),
+        ("camera K", |m| m.camera_k[2] = 1e12),
+    ];
+    for (what, f) in absurd {
+        let mut bad = meta.clone();
+        f(&mut bad);
+        checkpoint::save(&out, &bad, &named).unwrap();
+        let e = Predictor::load(&out, Device::Cpu, Precision::Fp32)
+            .map(|_| ())
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("edited.safetensors") && e.contains(what),
+            "{what}: {e}"
+        );
+        let e = checkpoint::export_weights(&out, &dir.join("w.safetensors"), tch::Kind::BFloat16)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("edited.safetensors"), "{what}: {e}");
+    }
+    assert!(!dir.join("w.safetensors").exists(), "nothing was exported");
+    // The unedited metadata still loads.
+    checkpoint::save(&out, &meta, &named).unwrap();
+    Predictor::load(&out, Device::Cpu, Precision::Fp32).expect("the intact file loads");
+    std::fs::remove_dir_all(&dir).unwrap();
+}

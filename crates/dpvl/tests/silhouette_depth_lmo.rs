@@ -6,26 +6,16 @@
 
 use dpvl::silhouette_depth::{refine_depth, DepthSearch};
 use dpvl_data::testdata::lmo_dir;
-use dpvl_data::{BopDataset, Mesh};
+use dpvl_data::BopDataset;
 use dpvl_geometry::Pose;
 use dpvl_render::{render, Light, RenderInstance};
-use std::collections::HashMap;
 
 #[test]
 fn real_visible_masks_bring_a_wrong_distance_back() {
     let Some(lmo) = lmo_dir() else { return };
     let ds = BopDataset::open(&lmo).unwrap();
     let search = DepthSearch::default();
-    let meshes: HashMap<u32, Mesh> = ds
-        .models_info
-        .keys()
-        .map(|&id| {
-            (
-                id,
-                Mesh::read_ply(&ds.model_path(id, false).unwrap()).unwrap(),
-            )
-        })
-        .collect();
+    let meshes = ds.read_meshes().unwrap();
     for obj in [1, 8] {
         let mesh = &meshes[&obj];
         let mut errors = vec![];

@@ -152,6 +152,44 @@ fn bad_synth_input_is_an_error() {
         &dpvl(&["synth", "--model", APE, "--out", o, "--count", "0"]),
         "--count",
     );
+    // A count no dataset can hold is refused before --overwrite clears the old dataset.
+    let kept = dir.join("kept");
+    synth(&kept, &[]);
+    let before = tree_bytes(&kept);
+    fails_cleanly(
+        &dpvl(&[
+            "synth",
+            "--model",
+            APE,
+            "--out",
+            kept.to_str().unwrap(),
+            "--overwrite",
+            "--count",
+            "2000000",
+        ]),
+        "1 to 1000000",
+    );
+    assert!(before == tree_bytes(&kept), "the old dataset is intact");
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+/// A synth that was stopped leaves its annotations as `*.json.tmp`: the dataset is then
+/// named as unfinished (not "no scene found"), and `--overwrite` replaces it.
+#[test]
+fn a_stopped_synth_is_named_unfinished_and_made_again_with_overwrite() {
+    let dir = tmp("stopped");
+    let out = dir.join("ds");
+    synth(&out, &[]);
+    let scene = out.join("train/000000");
+    std::fs::rename(scene.join("scene_gt.json"), scene.join("scene_gt.json.tmp")).unwrap();
+    let e = BopDataset::open(&out).map(|_| ()).unwrap_err().to_string();
+    assert!(
+        e.contains("unfinished") && e.contains("scene_gt.json.tmp") && e.contains("--overwrite"),
+        "{e}"
+    );
+    synth(&out, &["--overwrite"]);
+    assert_eq!(BopDataset::open(&out).unwrap().scenes.len(), 1);
+    assert!(!scene.join("scene_gt.json.tmp").exists());
     std::fs::remove_dir_all(&dir).unwrap();
 }
 

@@ -1,33 +1,38 @@
 //! `dpvl bench`: speed benchmarks, each printed with the reference it is measured against (the
 //! measuring is in [`crate::bench`]).
 
-use super::common::{parse_size, resolve_precision};
+use super::common::{parse_count, parse_size, resolve_precision};
 use anyhow::{bail, Result};
 use clap::Subcommand;
 use std::path::PathBuf;
+
+/// OpenCV's EPnP answers, in the source tree (an absolute path, so that the default works
+/// from any folder).
+const PNP_CASES: &str = concat!(
+    env!("CARGO_MANIFEST_DIR"),
+    "/../dpvl-geometry/tests/fixtures/epnp_opencv.json"
+);
 
 #[derive(Subcommand)]
 pub enum Bench {
     /// EPnP (+ refinement) on the OpenCV fixture's cases.
     Pnp {
-        #[arg(
-            long,
-            default_value = "crates/dpvl-geometry/tests/fixtures/epnp_opencv.json"
-        )]
+        /// The cases (default: the fixture of the source tree this binary was built from).
+        #[arg(long, default_value = PNP_CASES)]
         cases: PathBuf,
         /// Passes over all cases; the fastest pass counts (this VM's timings are noisy).
-        #[arg(long, default_value_t = 20)]
+        #[arg(long, default_value_t = 20, value_parser = parse_count)]
         repeats: usize,
         #[arg(long)]
         json: bool,
     },
     /// One training step (forward, losses, backward, Adam) on synthetic tensors.
     Train {
-        #[arg(long, default_value_t = 4)]
+        #[arg(long, default_value_t = 4, value_parser = parse_count)]
         batch: usize,
         #[arg(long, default_value = "128x128")]
         size: String,
-        #[arg(long, default_value_t = 10)]
+        #[arg(long, default_value_t = 10, value_parser = parse_count)]
         steps: usize,
         #[arg(long, default_value_t = 3)]
         warmup: usize,
@@ -48,7 +53,7 @@ pub enum Bench {
         checkpoint: Option<PathBuf>,
         #[arg(long, requires = "checkpoint")]
         image: Option<PathBuf>,
-        #[arg(long, default_value_t = 10)]
+        #[arg(long, default_value_t = 10, value_parser = parse_count)]
         runs: usize,
         #[arg(long, default_value_t = 2)]
         warmup: usize,
@@ -59,6 +64,9 @@ pub enum Bench {
         /// depth refinement.
         #[arg(long, requires = "checkpoint")]
         model: Option<PathBuf>,
+        /// With --model: refine the distance alone, as `predict --no-silhouette-pose`.
+        #[arg(long, requires = "model")]
+        no_silhouette_pose: bool,
         /// Zoom-in: how many of the locator's regions are zoomed in on (as `predict`).
         #[arg(long, default_value_t = 3, value_parser = clap::value_parser!(u16).range(1..=64))]
         locator_candidates: u16,
@@ -77,7 +85,7 @@ pub enum Bench {
     },
     /// RANSAC voting, 9 keypoints, 3,000 foreground pixels.
     Voting {
-        #[arg(long, default_value_t = 31)]
+        #[arg(long, default_value_t = 31, value_parser = parse_count)]
         runs: usize,
         #[arg(long)]
         json: bool,
@@ -117,13 +125,7 @@ pub fn run(which: Bench) -> Result<()> {
             };
             let precision = resolve_precision(precision, tch::Device::Cpu);
             let b = crate::bench::bench_train(
-                batch,
-                h as i64,
-                w as i64,
-                steps.max(1),
-                warmup,
-                precision,
-                !nchw,
+                batch, h as i64, w as i64, steps, warmup, precision, !nchw,
             )?;
             if json {
                 println!("{}", serde_json::to_string_pretty(&b)?);
@@ -142,6 +144,7 @@ pub fn run(which: Bench) -> Result<()> {
             warmup,
             no_zoom,
             model,
+            no_silhouette_pose,
             locator_candidates,
             zoom_refinements,
             precision,
@@ -153,6 +156,10 @@ pub fn run(which: Bench) -> Result<()> {
                 zoom: !no_zoom,
                 locator_candidates: locator_candidates as usize,
                 zoom_refinements: zoom_refinements as usize,
+                silhouette_depth: Some(crate::silhouette_depth::DepthSearch {
+                    pose: (!no_silhouette_pose).then(Default::default),
+                    ..Default::default()
+                }),
                 ..Default::default()
             };
             let b = crate::bench::bench_predict(

@@ -2,11 +2,13 @@
 //! parsing, and the inference flags that `predict`, `eval` and `demo` share. No command module
 //! imports another; they meet here.
 
+use crate::silhouette_depth::{DepthSearch, PoseSearch};
 use anyhow::{bail, Context, Result};
 use dpvl_data::Mesh;
 use dpvl_net::precision::{self, Precision, PrecisionChoice};
 use dpvl_net::samples::BatchSize;
 use indicatif::{ProgressBar, ProgressStyle};
+use std::path::Path;
 use std::time::Duration;
 use tch::Device;
 
@@ -51,6 +53,25 @@ pub fn parse_share(s: &str) -> std::result::Result<f64, String> {
     }
 }
 
+/// A clap parser for a weight: a finite number, 0 or more.
+pub fn parse_weight(s: &str) -> std::result::Result<f64, String> {
+    match s.parse::<f64>() {
+        Ok(v) if v.is_finite() && v >= 0.0 => Ok(v),
+        Ok(v) => Err(format!("{v}: expected a finite number, 0 or more")),
+        Err(e) => Err(e.to_string()),
+    }
+}
+
+/// A clap parser for a count of runs, steps or images that must not be 0 (a benchmark of 0
+/// runs would print a median of nothing as 0 ms, or a rate of infinity).
+pub fn parse_count(s: &str) -> std::result::Result<usize, String> {
+    match s.parse::<usize>() {
+        Ok(0) => Err("must be at least 1".into()),
+        Ok(n) => Ok(n),
+        Err(e) => Err(e.to_string()),
+    }
+}
+
 /// A minutes flag (`flag`, for the message) as a time budget: a positive, finite number, capped at a year so that adding
 /// it to a clock reading cannot overflow.
 pub fn minutes_budget(flag: &str, minutes: f64) -> Result<Duration> {
@@ -86,6 +107,37 @@ pub fn mesh_box(mesh: &Mesh) -> [[f64; 3]; 2] {
         }
     }
     b
+}
+
+/// An error when `output` is one of `inputs` (the same file, however it is spelled, or a hard
+/// link to it).
+pub fn refuse_to_overwrite(output: &Path, inputs: &[&Path]) -> Result<()> {
+    let same = |a: &Path, b: &Path| match (a.canonicalize(), b.canonicalize()) {
+        (Ok(x), Ok(y)) => x == y || same_inode(&x, &y),
+        _ => false,
+    };
+    if let Some(input) = inputs.iter().find(|i| same(output, i)) {
+        bail!(
+            "{} would overwrite the input {}; choose another --out",
+            output.display(),
+            input.display()
+        );
+    }
+    Ok(())
+}
+
+#[cfg(unix)]
+fn same_inode(a: &Path, b: &Path) -> bool {
+    use std::os::unix::fs::MetadataExt;
+    match (a.metadata(), b.metadata()) {
+        (Ok(x), Ok(y)) => x.dev() == y.dev() && x.ino() == y.ino(),
+        _ => false,
+    }
+}
+
+#[cfg(not(unix))]
+fn same_inode(_: &Path, _: &Path) -> bool {
+    false
 }
 
 /// A progress bar for a stage of a long job: position, message, elapsed time and ETA.
@@ -138,6 +190,16 @@ pub struct PredictFlags {
     /// the depth wrong by several percent, which is what fails ADD(-S).
     #[arg(long)]
     pub no_silhouette_depth: bool,
+    /// Keep PnP's rotation: refine the distance alone. By default the object is then also
+    /// turned (and moved along its ray) to where its silhouette fits the mask best, held by
+    /// the keypoints' reprojection error: a local search of 8 renders a round, which corrects
+    /// a third of PnP's rotation error (docs/EXPERIMENTS.md).
+    #[arg(long)]
+    pub no_silhouette_pose: bool,
+    /// The silhouette's pose search: what a squared pixel of keypoint error costs, in
+    /// silhouette pixels (default: `PoseSearch`'s).
+    #[arg(long, value_parser = parse_weight)]
+    pub silhouette_keypoint_weight: Option<f64>,
     #[command(flatten)]
     pub run: RunFlags,
 }
@@ -153,7 +215,18 @@ impl PredictFlags {
             zoom_refinements: self.zoom_refinements as usize,
             locator_scales: self.locator_scales.clone(),
             test_time_windows: self.test_time_windows as usize,
-            silhouette_depth: (!self.no_silhouette_depth).then(Default::default),
+            silhouette_depth: (!self.no_silhouette_depth).then(|| DepthSearch {
+                pose: (!self.no_silhouette_pose).then(|| {
+                    let d = PoseSearch::default();
+                    PoseSearch {
+                        keypoint_weight: self
+                            .silhouette_keypoint_weight
+                            .unwrap_or(d.keypoint_weight),
+                        ..d
+                    }
+                }),
+                ..Default::default()
+            }),
             ..Default::default()
         }
     }
@@ -192,6 +265,17 @@ mod tests {
         for bad in ["NaN", "nan", "-0.1", "1.5", "inf", "x"] {
             assert!(parse_share(bad).is_err(), "{bad}");
         }
+    }
+
+    #[test]
+    fn a_weight_is_finite_and_not_negative_and_a_count_not_zero() {
+        assert_eq!(parse_weight("0.3"), Ok(0.3));
+        assert_eq!(parse_weight("0"), Ok(0.0));
+        for bad in ["NaN", "-0.1", "inf", "x"] {
+            assert!(parse_weight(bad).is_err(), "{bad}");
+        }
+        assert_eq!(parse_count("3"), Ok(3));
+        assert!(parse_count("0").is_err() && parse_count("-1").is_err());
     }
 
     #[test]

@@ -102,6 +102,16 @@ fn demo(
     if a.train_images == 0 || a.test_images == 0 {
         bail!("--train-images and --test-images must be at least 1");
     }
+    // Before the shipped model's evaluation spends minutes: each set within BOP's names, and
+    // both on the disk at once.
+    let camera = SynthConfig::default().camera;
+    for (flag, count) in [
+        ("--train-images", a.train_images),
+        ("--test-images", a.test_images),
+    ] {
+        dpvl_render::dataset::check_count(count).map_err(|e| anyhow::anyhow!("{flag}: {e}"))?;
+    }
+    dpvl_render::dataset::check_room(&a.out, a.train_images + a.test_images, &camera, false)?;
     let budget = minutes_budget("--train-minutes", a.train_minutes)?;
     if !a.model.is_file() {
         bail!(
@@ -356,7 +366,8 @@ fn write_report(
     }
     s += &format!(
         "\n{} images, {} poses, {} not found. Mean time per image: network {:.0} ms (locating \
-         included), voting {:.1} ms, PnP ({}) {:.2} ms. Results in BOP format: \
+         included), voting {:.1} ms, PnP ({}, with the depth refinement on the silhouette) {:.2} ms. \
+         Results in BOP format: \
          `eval/results.csv`.\n\n",
         e.images,
         e.estimates,

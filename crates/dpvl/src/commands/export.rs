@@ -1,6 +1,8 @@
-//! `dpvl export`: a checkpoint's weights alone, as bf16, fp16 or fp32: the file to ship.
+//! `dpvl export`: a checkpoint's weights alone, as bf16, fp16 or fp32: the file to ship. It
+//! never replaces its checkpoint, and replaces another file only when asked and only when that
+//! file is weights too.
 
-use anyhow::{bail, Result};
+use anyhow::{bail, Context, Result};
 use std::path::PathBuf;
 
 /// `dpvl export`'s arguments.
@@ -8,8 +10,13 @@ use std::path::PathBuf;
 pub struct Args {
     #[arg(long)]
     pub checkpoint: PathBuf,
+    /// The weights file to write: a new file, unless --overwrite.
     #[arg(long)]
     pub out: PathBuf,
+    /// Replace --out when it is an earlier export or checkpoint (re-training overwrites the
+    /// shipped file); any other file is refused.
+    #[arg(long)]
+    pub overwrite: bool,
     /// bf16, fp16 or fp32.
     #[arg(long, default_value = "bf16")]
     pub dtype: String,
@@ -22,6 +29,22 @@ pub fn run(a: Args) -> Result<()> {
         "fp32" => tch::Kind::Float,
         other => bail!("--dtype '{other}': expected bf16, fp16 or fp32"),
     };
+    super::common::refuse_to_overwrite(&a.out, &[&a.checkpoint])?;
+    if a.out.exists() {
+        if !a.overwrite {
+            bail!(
+                "{} exists; pass --overwrite to replace it, or choose another --out",
+                a.out.display()
+            );
+        }
+        // Only a file that is itself weights may go: a typo must not cost a photo or a log.
+        dpvl_net::checkpoint::load(&a.out).with_context(|| {
+            format!(
+                "--overwrite replaces only an earlier export or checkpoint; {} is not one, so it was kept",
+                a.out.display()
+            )
+        })?;
+    }
     let n = dpvl_net::checkpoint::export_weights(&a.checkpoint, &a.out, kind)?;
     let mb = std::fs::metadata(&a.out)
         .map(|m| m.len() as f64 / 1e6)

@@ -1,7 +1,7 @@
 //! `dpvl predict`: one image (pose JSON on stdout and an overlay PNG), or a folder of images
 //! (one JSON per image, a summary, a progress bar).
 
-use super::common::{bar, PredictFlags};
+use super::common::{bar, refuse_to_overwrite, PredictFlags};
 use crate::overlay::write_overlay;
 use crate::predict::{read_camera, read_pose, Prediction, Predictor};
 use anyhow::{bail, Context, Result};
@@ -113,23 +113,30 @@ pub fn to_json(
 }
 
 /// The camera of an image: `--camera`, or the training camera when the sizes agree.
-fn camera_for(predictor: &Predictor, camera: Option<&Path>, size: (u32, u32)) -> Result<Camera> {
-    match camera {
-        Some(c) => read_camera(c, size),
-        None => {
-            let cam = predictor.training_camera()?;
-            if (cam.width, cam.height) != size {
-                bail!(
-                    "the image is {}x{}, but the checkpoint's camera is for {}x{} images; pass this image's camera with --camera K.json",
-                    size.0,
-                    size.1,
-                    cam.width,
-                    cam.height
-                );
-            }
-            Ok(cam)
-        }
+fn camera_for(
+    predictor: &Predictor,
+    camera: Option<&Path>,
+    image: &Path,
+    size: (u32, u32),
+) -> Result<Camera> {
+    let (cam, whose) = match camera {
+        Some(c) => (read_camera(c, size)?, format!("the camera {}", c.display())),
+        None => (
+            predictor.training_camera()?,
+            "the checkpoint's camera".to_string(),
+        ),
+    };
+    if (cam.width, cam.height) != size {
+        bail!(
+            "{} is {}x{}, but {whose} is for {}x{} images; pass this image's camera with --camera K.json",
+            image.display(),
+            size.0,
+            size.1,
+            cam.width,
+            cam.height
+        );
     }
+    Ok(cam)
 }
 
 /// `dpvl predict`'s arguments.
@@ -190,7 +197,7 @@ pub fn run(a: Args) -> Result<()> {
             let predictor = load_predictor(&a, device, precision)?;
             let gt = a.gt.as_deref().map(read_pose).transpose()?;
             let img = read_rgb(image)?;
-            let camera = camera_for(&predictor, a.camera.as_deref(), img.dimensions())?;
+            let camera = camera_for(&predictor, a.camera.as_deref(), image, img.dimensions())?;
             let p = predictor.predict(&img, &camera, &a.flags.options())?;
             write_overlay(&predictor, &img, &camera, &p, gt.as_ref(), &overlay_path)?;
             let mut j = to_json(&predictor, image, &p, &camera, gt.as_ref());
@@ -210,37 +217,6 @@ pub fn run(a: Args) -> Result<()> {
 
 /// Marks a folder as `predict --images`'s own, so that a rerun may replace its outputs.
 const PREDICTIONS_MARKER: &str = ".dpvl-predictions";
-
-/// An error when `output` is one of `inputs` (the same file, however it is spelled, or a hard
-/// link to it).
-pub fn refuse_to_overwrite(output: &Path, inputs: &[&Path]) -> Result<()> {
-    let same = |a: &Path, b: &Path| match (a.canonicalize(), b.canonicalize()) {
-        (Ok(x), Ok(y)) => x == y || same_inode(&x, &y),
-        _ => false,
-    };
-    if let Some(input) = inputs.iter().find(|i| same(output, i)) {
-        bail!(
-            "{} would overwrite the input {}; choose another --out",
-            output.display(),
-            input.display()
-        );
-    }
-    Ok(())
-}
-
-#[cfg(unix)]
-fn same_inode(a: &Path, b: &Path) -> bool {
-    use std::os::unix::fs::MetadataExt;
-    match (a.metadata(), b.metadata()) {
-        (Ok(x), Ok(y)) => x.dev() == y.dev() && x.ino() == y.ino(),
-        _ => false,
-    }
-}
-
-#[cfg(not(unix))]
-fn same_inode(_: &Path, _: &Path) -> bool {
-    false
-}
 
 /// The names of each image's outputs: its file stem, or its whole file name (`a_png`,
 /// `a_jpg`) where two images share a stem, then `_2`, `_3`... where a name is still taken
@@ -362,7 +338,7 @@ fn predict_folder(
         // One bad file is reported in the summary; the others still run.
         let one = || -> Result<PredictionJson> {
             let img = read_rgb(f)?;
-            let camera = camera_for(&predictor, a.camera.as_deref(), img.dimensions())?;
+            let camera = camera_for(&predictor, a.camera.as_deref(), f, img.dimensions())?;
             let p = predictor.predict(&img, &camera, &a.flags.options())?;
             let overlay_path = out.join(format!("{stem}_overlay.png"));
             write_overlay(&predictor, &img, &camera, &p, None, &overlay_path)?;
@@ -412,6 +388,14 @@ fn predict_folder(
     );
     for (f, e) in &summary.failed {
         eprintln!("{f}: {e}");
+    }
+    // A batch in which nothing could even be tried is a failure, for scripts that check.
+    if summary.failed.len() == summary.images {
+        bail!(
+            "none of the {} images could be predicted on (each error is above and in {})",
+            summary.images,
+            out.join("summary.json").display()
+        );
     }
     Ok(())
 }
