@@ -366,7 +366,7 @@ fn write_report(
     }
     s += &format!(
         "\n{} images, {} poses, {} not found. Mean time per image: network {:.0} ms (locating \
-         included), voting {:.1} ms, PnP ({}, with the depth refinement on the silhouette) {:.2} ms. \
+         included), voting {:.1} ms, PnP ({}, with the distance and rotation refined on the silhouette) {:.2} ms. \
          Results in BOP format: \
          `eval/results.csv`.\n\n",
         e.images,
