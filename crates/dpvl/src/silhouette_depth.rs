@@ -112,15 +112,9 @@ pub fn refine_depth(
     mask: &[bool],
     search: &DepthSearch,
 ) -> Option<Pose> {
-    let pixels = mask.iter().filter(|m| **m).count();
     let (lo, hi) = search.range;
-    if mask.len() != (cam.width * cam.height) as usize
-        || pixels < search.min_mask_pixels.max(1)
-        || !(lo > 0.0 && lo < 1.0 && hi > 1.0 && hi.is_finite())
-        || search.coarse < 2
-        || !pose.is_finite()
-        || pose.t.z <= 0.0
-    {
+    let range_ok = lo > 0.0 && lo < 1.0 && hi > 1.0 && hi.is_finite();
+    if !(range_ok && search.coarse >= 2 && can_refine(cam, pose, mask, search)) {
         return None;
     }
     let at = |f: f64| Pose {
@@ -128,16 +122,16 @@ pub fn refine_depth(
         t: pose.t * f,
     };
     let (cam, mask) = working_resolution(cam, mask, search.max_side);
-    let score = |f: f64| silhouette_agreement(&cam, mesh, &at(f), &mask, search.outside_cost);
+    let score = |f: &f64| silhouette_agreement(&cam, mesh, &at(*f), &mask, search.outside_cost);
     let step = (hi / lo).ln() / (search.coarse - 1) as f64;
     let coarse = (0..search.coarse).map(|i| lo * (step * i as f64).exp());
     // PnP's own distance is a candidate too, so the search never makes the fit worse.
-    let best = best_of(coarse.chain([1.0]), &score)?;
+    let best = best_of(coarse.chain([1.0]).collect(), &score)?;
     let fine = (0..search.fine).map(|i| {
         let u = -1.0 + 2.0 * (i as f64 + 0.5) / search.fine as f64;
         best.0 * (step * u).exp()
     });
-    let best = best_of(fine.chain([best.0]), &score)?;
+    let best = best_of(fine.chain([best.0]).collect(), &score)?;
     Some(at(best.0))
 }
 
@@ -165,13 +159,7 @@ pub fn refine_pose(
     search: &DepthSearch,
     ps: &PoseSearch,
 ) -> Option<Pose> {
-    let pixels = mask.iter().filter(|m| **m).count();
-    if mask.len() != (cam.width * cam.height) as usize
-        || pixels < search.min_mask_pixels.max(1)
-        || !pose.is_finite()
-        || pose.t.z <= 0.0
-        || keypoints.model.len() != keypoints.image.len()
-    {
+    if !can_refine(cam, pose, mask, search) || keypoints.model.len() != keypoints.image.len() {
         return None;
     }
     let (small, small_mask) = working_resolution(cam, mask, search.max_side);
@@ -217,20 +205,24 @@ pub fn refine_pose(
                 }
             })
             .collect();
-        let scores: Vec<f64> = neighbours.par_iter().map(score).collect();
-        let (i, s) =
-            scores
-                .iter()
-                .enumerate()
-                .fold((0, f64::MIN), |b, (i, &s)| if s > b.1 { (i, s) } else { b });
-        if s > best.1 {
-            best = (neighbours[i], s);
-        } else {
-            turn /= 2.0;
-            depth /= 2.0;
+        match best_of(neighbours, &score) {
+            Some(n) if n.1 > best.1 => best = n,
+            _ => {
+                turn /= 2.0;
+                depth /= 2.0;
+            }
         }
     }
     Some(best.0)
+}
+
+/// Whether `mask` (the camera's size) has pixels enough to judge a silhouette by, and `pose`
+/// is a finite pose in front of the camera: what both searches need.
+fn can_refine(cam: &Camera, pose: &Pose, mask: &[bool], search: &DepthSearch) -> bool {
+    mask.len() == (cam.width * cam.height) as usize
+        && mask.iter().filter(|m| **m).count() >= search.min_mask_pixels.max(1)
+        && pose.is_finite()
+        && pose.t.z > 0.0
 }
 
 /// `pose` turned by the axis-angle `v` (camera frame) about the model point `centre`.
@@ -276,18 +268,14 @@ fn working_resolution(cam: &Camera, mask: &[bool], max_side: u32) -> (Camera, Ve
     (small_cam, small)
 }
 
-/// The factor with the highest score (the first of equals). The renders run in parallel:
+/// The candidate with the highest score (the first of equals). The renders run in parallel:
 /// this runs after the network, whose threads are idle by then.
-fn best_of(
-    factors: impl Iterator<Item = f64>,
-    score: &(impl Fn(f64) -> f64 + Sync),
-) -> Option<(f64, f64)> {
-    let factors: Vec<f64> = factors.collect();
-    let scores: Vec<f64> = factors.par_iter().map(|&f| score(f)).collect();
-    factors
+fn best_of<T: Sync>(candidates: Vec<T>, score: &(impl Fn(&T) -> f64 + Sync)) -> Option<(T, f64)> {
+    let scores: Vec<f64> = candidates.par_iter().map(score).collect();
+    candidates
         .into_iter()
         .zip(scores)
-        .fold(None, |best: Option<(f64, f64)>, c| match best {
+        .fold(None, |best: Option<(T, f64)>, c| match best {
             Some(b) if b.1 >= c.1 => Some(b),
             _ => Some(c),
         })
