@@ -241,10 +241,7 @@ pub fn render_with_silhouettes(
             }
             let [ia, ib, ic] = f.map(|i| i as usize);
             let (a, b, c) = (&sv[ia], &sv[ib], &sv[ic]);
-            // Outward-wound triangles that face the camera have a negative signed area on
-            // screen (x right, y down); the others are back faces.
-            if inst.cull_back_faces && (b.x - a.x) * (c.y - a.y) - (b.y - a.y) * (c.x - a.x) >= 0.0
-            {
+            if inst.cull_back_faces && faces_away(a, b, c) {
                 continue;
             }
             let (pa, pb, pc) = (a.p, b.p, c.p);
@@ -425,27 +422,50 @@ impl Canvas {
 
 /// The silhouette of one object alone.
 pub fn silhouette(cam: &Camera, mesh: &Mesh, pose: &Pose) -> Silhouette {
-    silhouette_canvas(cam, mesh, pose).map_or_else(|| Silhouette::empty(cam), |c| c.finish(cam))
+    silhouette_canvas(cam, mesh, pose, false)
+        .map_or_else(|| Silhouette::empty(cam), |c| c.finish(cam))
 }
 
 /// The pixels one object alone covers, on the part of the canvas it can reach (`None` when it
 /// reaches none).
-fn silhouette_canvas(cam: &Camera, mesh: &Mesh, pose: &Pose) -> Option<Canvas> {
+fn silhouette_canvas(
+    cam: &Camera,
+    mesh: &Mesh,
+    pose: &Pose,
+    cull_back_faces: bool,
+) -> Option<Canvas> {
     let sv = project_mesh(cam, mesh, pose);
     let mut canvas = Canvas::new(cam, &sv, &mesh.faces)?;
     let (cols, rows) = (canvas.cols, canvas.rows);
     for f in mesh.faces.iter().filter(|f| usable(&sv, f)) {
         let [a, b, c] = f.map(|i| &sv[i as usize]);
+        if cull_back_faces && faces_away(a, b, c) {
+            continue;
+        }
         rasterise_triangle([a, b, c], cols, rows, |i, j, _, _, _| canvas.mark(i, j));
     }
     Some(canvas)
 }
 
+/// Whether an outward-wound triangle faces away from the camera: its signed area on screen
+/// (x right, y down) is not negative.
+fn faces_away(a: &ScreenVertex, b: &ScreenVertex, c: &ScreenVertex) -> bool {
+    (b.x - a.x) * (c.y - a.y) - (b.y - a.y) * (c.x - a.x) >= 0.0
+}
+
 /// How many of the silhouette's pixels inside the image fall inside `mask` (`width * height`,
 /// row-major), and how many outside it: [`silhouette`]'s mask against `mask`, without drawing
-/// the whole image, for searches that render the object many times.
-pub fn silhouette_overlap(cam: &Camera, mesh: &Mesh, pose: &Pose, mask: &[bool]) -> (u64, u64) {
-    let Some(canvas) = silhouette_canvas(cam, mesh, pose) else {
+/// the whole image, for searches that render the object many times. `cull_back_faces` skips
+/// the triangles facing away, which halves the work and changes nothing where
+/// [`closed_and_outward`] holds: a closed surface's front faces alone cover its outline.
+pub fn silhouette_overlap(
+    cam: &Camera,
+    mesh: &Mesh,
+    pose: &Pose,
+    mask: &[bool],
+    cull_back_faces: bool,
+) -> (u64, u64) {
+    let Some(canvas) = silhouette_canvas(cam, mesh, pose, cull_back_faces) else {
         return (0, 0);
     };
     let (w, h) = (cam.width as i64, cam.height as i64);
@@ -542,12 +562,45 @@ mod tests {
             .collect();
         let inside = s.mask.iter().zip(&half).filter(|(a, b)| **a && **b).count() as u64;
         assert!(inside > 0 && inside < n);
-        assert_eq!(
-            silhouette_overlap(&cam, &m, &p, &half),
-            (inside, n - inside)
-        );
-        // A mask of the wrong size never panics: what it lacks counts as outside.
-        assert_eq!(silhouette_overlap(&cam, &m, &p, &[]), (0, n));
+        for cull in [false, true] {
+            assert_eq!(
+                silhouette_overlap(&cam, &m, &p, &half, cull),
+                (inside, n - inside)
+            );
+            // A mask of the wrong size never panics: what it lacks counts as outside.
+            assert_eq!(silhouette_overlap(&cam, &m, &p, &[], cull), (0, n));
+        }
+    }
+
+    #[test]
+    fn culling_back_faces_changes_no_overlap_of_a_closed_mesh_and_would_of_an_open_one() {
+        let m = ape();
+        let cam = Camera::LINEMOD;
+        let mask: Vec<bool> = (0..cam.width * cam.height)
+            .map(|i| (i % cam.width) % 7 < 4)
+            .collect();
+        // Without the faces on one side the mesh is open: culling then leaves holes where
+        // its inside shows, which is why the searches cull only where closed_and_outward holds.
+        let mut open = m.clone();
+        open.faces.retain(|f| m.vertices[f[0] as usize][2] < 0.0);
+        assert!(!closed_and_outward(&open));
+        // Views from all sides, so that every part of the mesh is a back face in some.
+        let mut open_differs = 0;
+        for k in 0..12 {
+            let a = k as f64 * 0.55;
+            let mut p = pose();
+            p.r = nalgebra::Rotation3::from_euler_angles(a, 2.0 * a, -a).into_inner();
+            let all = silhouette_overlap(&cam, &m, &p, &mask, false);
+            assert!(all.0 + all.1 > 1000, "{all:?}");
+            assert_eq!(
+                silhouette_overlap(&cam, &m, &p, &mask, true),
+                all,
+                "view {k}"
+            );
+            let culled = silhouette_overlap(&cam, &open, &p, &mask, true);
+            open_differs += (culled != silhouette_overlap(&cam, &open, &p, &mask, false)) as usize;
+        }
+        assert!(open_differs > 0);
     }
 
     #[test]

@@ -2,9 +2,12 @@
 //!
 //! - `pnp`: EPnP and EPnP + refinement on the OpenCV fixture's cases, with their accuracy;
 //!   `bench/epnp_opencv.py --compare` times OpenCV on the same cases and prints the ratio.
+//! - `silhouette`: one render of the silhouette searches (`silhouette_depth`), the front
+//!   faces alone against all faces, at the searches' working resolution.
 //! - `voting`: RANSAC voting for 9 keypoints from 3,000 foreground pixels at 640x480, on all
 //!   cores against one core, and against the 5 ms target (PVNet's CUDA kernel: 14 ms).
 
+use crate::silhouette_depth::SilhouetteModel;
 use anyhow::{Context, Result};
 use dpvl_geometry::voting::{vote_keypoints, VectorField, VoteConfig};
 use dpvl_geometry::{epnp, solve_pnp, Camera, Pose};
@@ -216,6 +219,69 @@ pub fn bench_voting(runs: usize) -> Result<VotingBench> {
 }
 
 #[derive(Debug, Serialize)]
+pub struct SilhouetteBench {
+    pub triangles: usize,
+    /// Closed and wound outwards: the searches cull its back faces.
+    pub closed: bool,
+    pub side_px: f64,
+    pub views: usize,
+    pub ms_all_faces: f64,
+    pub ms_front_faces: f64,
+    pub speedup: f64,
+    /// Whether the two counted the same pixels in every view (they must, for a closed mesh).
+    pub same_counts: bool,
+}
+
+/// One silhouette render as the searches do it (`silhouette_overlap` against a mask), with
+/// every face against the front faces alone, the object `side_px` across (its diameter) in
+/// 640x480 views from 8 directions; the median over `runs` of the mean per view.
+pub fn bench_silhouette(mesh: &dpvl_data::Mesh, side_px: f64, runs: usize) -> SilhouetteBench {
+    use dpvl_render::raster::{closed_and_outward, silhouette_overlap};
+    let cam = Camera::LINEMOD;
+    let z = cam.fx * mesh.diameter() / side_px.max(1.0);
+    let centre = mesh
+        .vertices_f64()
+        .iter()
+        .fold(Vector3::zeros(), |s, v| s + v)
+        / mesh.vertices.len().max(1) as f64;
+    let views: Vec<Pose> = (0..8)
+        .map(|k| {
+            let a = k as f64 * 0.8;
+            let r = nalgebra::Rotation3::from_euler_angles(a, 2.0 * a + 0.3, -a).into_inner();
+            Pose {
+                r,
+                t: Vector3::new(0.0, 0.0, z) - r * centre,
+            }
+        })
+        .collect();
+    let mask: Vec<bool> = (0..cam.width * cam.height)
+        .map(|i| i % cam.width < cam.width / 2)
+        .collect();
+    let counts = |cull: bool| -> Vec<(u64, u64)> {
+        views
+            .iter()
+            .map(|p| silhouette_overlap(&cam, mesh, p, &mask, cull))
+            .collect()
+    };
+    let time = |cull: bool| {
+        median_ms(runs, || {
+            std::hint::black_box(counts(cull));
+        }) / views.len() as f64
+    };
+    let (all, front) = (time(false), time(true));
+    SilhouetteBench {
+        triangles: mesh.faces.len(),
+        closed: closed_and_outward(mesh),
+        side_px,
+        views: views.len(),
+        ms_all_faces: all,
+        ms_front_faces: front,
+        speedup: all / front,
+        same_counts: counts(false) == counts(true),
+    }
+}
+
+#[derive(Debug, Serialize)]
 pub struct TrainBench {
     pub batch: usize,
     pub height: i64,
@@ -346,7 +412,7 @@ pub fn bench_predict(
             let mut p = Predictor::load(c, tch::Device::Cpu, precision)?;
             p.set_channels_last(channels_last);
             if let Some(m) = model {
-                p.silhouette_model = Some(dpvl_data::Mesh::read_ply(m)?);
+                p.silhouette_model = Some(SilhouetteModel::new(dpvl_data::Mesh::read_ply(m)?));
             }
             let img = dpvl_data::bop::read_rgb(i)?;
             let cam = p.training_camera()?;

@@ -16,6 +16,7 @@
 //! ```
 
 use crate::predict::{PnpMode, PredictOptions, Predictor, Timings};
+use crate::silhouette_depth::SilhouetteModel;
 use anyhow::Result;
 use dpvl_geometry::voting::{VoteConfig, VotedKeypoint};
 use dpvl_geometry::{Camera, Pose};
@@ -112,7 +113,7 @@ impl Estimator {
         let (precision, _) =
             precision::resolve(options.precision, device, precision::cpu_has_bf16());
         let mut predictor = Predictor::load(path.as_ref(), device, precision)?;
-        predictor.silhouette_model = options.silhouette_model;
+        predictor.silhouette_model = options.silhouette_model.map(SilhouetteModel::new);
         let options = PredictOptions {
             pnp: options.pnp,
             vote: options.vote,

@@ -6,6 +6,7 @@
 use crate::eval::{evaluate, format_table, EvalReport};
 use crate::overlay::write_overlay;
 use crate::predict::{PredictOptions, Predictor};
+use crate::silhouette_depth::SilhouetteModel;
 use anyhow::{bail, Context, Result};
 use dpvl_data::bop::read_rgb;
 use dpvl_data::{BopDataset, BopResult};
@@ -277,7 +278,7 @@ pub fn evaluate_checkpoints_in_modes(
         if a.options.silhouette_depth.is_some() {
             // The dataset's own mesh of the object, when it has one.
             if let Ok(path) = ds.model_path(p.meta.obj_id, false) {
-                p.silhouette_model = Some(dpvl_data::Mesh::read_ply(&path)?);
+                p.silhouette_model = Some(SilhouetteModel::new(dpvl_data::Mesh::read_ply(&path)?));
             }
         }
         if a.objects.is_none_or(|o| o.contains(&p.meta.obj_id)) {

@@ -3,10 +3,11 @@
 //! turns the keypoints into a pose. Optionally the voting covariances weight the refinement,
 //! as PVNet's uncertainty-driven PnP does.
 
-use crate::silhouette_depth::{refine_depth, refine_pose, DepthSearch, KeypointFit};
+use crate::silhouette_depth::{
+    refine_depth, refine_pose, DepthSearch, KeypointFit, SilhouetteModel,
+};
 use anyhow::{bail, Context, Result};
 use dpvl_data::augment::LabelledImage;
-use dpvl_data::Mesh;
 use dpvl_geometry::crop::{box_iou, mask_box, BoxPx, Crop, CropRule};
 use dpvl_geometry::pnp::solve_pnp;
 use dpvl_geometry::voting::{vote_keypoints, VectorField, VoteConfig, VotedKeypoint};
@@ -134,8 +135,8 @@ pub struct Predictor {
     pub keypoints_3d: Vec<Vector3<f64>>,
     /// The zoom-in rule the network was trained with, if it was.
     pub zoom: Option<CropRule>,
-    /// The object's mesh, for the silhouette's depth refinement.
-    pub silhouette_model: Option<Mesh>,
+    /// The object's mesh, for the silhouette's depth and pose refinement.
+    pub silhouette_model: Option<SilhouetteModel>,
 }
 
 impl Predictor {
@@ -540,12 +541,12 @@ impl Predictor {
         opts: &PredictOptions,
     ) {
         let t = Instant::now();
-        if let (Ok(e), Some(search), Some(mesh)) = (
+        if let (Ok(e), Some(search), Some(model)) = (
             &mut prediction.estimate,
             &opts.silhouette_depth,
             &self.silhouette_model,
         ) {
-            if let Some(pose) = refine_depth(camera, mesh, &e.pose, &prediction.mask, search) {
+            if let Some(pose) = refine_depth(camera, model, &e.pose, &prediction.mask, search) {
                 e.pose = pose;
             }
             if let Some(ps) = &search.pose {
@@ -556,7 +557,7 @@ impl Predictor {
                     centre: self.keypoints_3d[8],
                 };
                 if let Some(pose) =
-                    refine_pose(camera, mesh, &e.pose, &prediction.mask, &fit, search, ps)
+                    refine_pose(camera, model, &e.pose, &prediction.mask, &fit, search, ps)
                 {
                     e.pose = pose;
                 }

@@ -12,9 +12,29 @@
 use dpvl_data::Mesh;
 use dpvl_geometry::crop::mask_box;
 use dpvl_geometry::{Camera, Pose};
-use dpvl_render::raster::silhouette_overlap;
+use dpvl_render::raster::{closed_and_outward, silhouette_overlap};
 use nalgebra::{Point2, Rotation3, Vector3};
 use rayon::prelude::*;
+
+/// The object's mesh as the searches render it: with whether its back faces may be skipped,
+/// decided once, because each search renders it hundreds of times.
+#[derive(Clone, Debug)]
+pub struct SilhouetteModel {
+    pub mesh: Mesh,
+    /// The mesh is closed and wound outwards ([`closed_and_outward`]), so that its front faces
+    /// alone cover its outline: each render then does half the work.
+    pub cull_back_faces: bool,
+}
+
+impl SilhouetteModel {
+    pub fn new(mesh: Mesh) -> SilhouetteModel {
+        let cull_back_faces = closed_and_outward(&mesh);
+        SilhouetteModel {
+            mesh,
+            cull_back_faces,
+        }
+    }
+}
 
 /// How far (as a factor of PnP's distance) the search looks, and how finely.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -90,16 +110,16 @@ impl Default for DepthSearch {
     }
 }
 
-/// How well `mesh` at `pose` explains `mask` (the predicted visible mask, `width * height`):
-/// the silhouette's pixels inside the mask, less `outside_cost` for each outside it.
+/// How well the object at `pose` explains `mask` (the predicted visible mask, `width *
+/// height`): the silhouette's pixels inside the mask, less `outside_cost` for each outside it.
 pub fn silhouette_agreement(
     cam: &Camera,
-    mesh: &Mesh,
+    model: &SilhouetteModel,
     pose: &Pose,
     mask: &[bool],
     outside_cost: f64,
 ) -> f64 {
-    let (inside, outside) = silhouette_overlap(cam, mesh, pose, mask);
+    let (inside, outside) = silhouette_overlap(cam, &model.mesh, pose, mask, model.cull_back_faces);
     inside as f64 - outside_cost * outside as f64
 }
 
@@ -107,7 +127,7 @@ pub fn silhouette_agreement(
 /// `None` when the mask is too small to say, or `mask` is not the camera's size.
 pub fn refine_depth(
     cam: &Camera,
-    mesh: &Mesh,
+    model: &SilhouetteModel,
     pose: &Pose,
     mask: &[bool],
     search: &DepthSearch,
@@ -122,7 +142,7 @@ pub fn refine_depth(
         t: pose.t * f,
     };
     let (cam, mask) = working_resolution(cam, mask, search.max_side);
-    let score = |f: &f64| silhouette_agreement(&cam, mesh, &at(*f), &mask, search.outside_cost);
+    let score = |f: &f64| silhouette_agreement(&cam, model, &at(*f), &mask, search.outside_cost);
     let step = (hi / lo).ln() / (search.coarse - 1) as f64;
     let coarse = (0..search.coarse).map(|i| lo * (step * i as f64).exp());
     // PnP's own distance is a candidate too, so the search never makes the fit worse.
@@ -152,7 +172,7 @@ pub struct KeypointFit<'a> {
 /// gives.
 pub fn refine_pose(
     cam: &Camera,
-    mesh: &Mesh,
+    model: &SilhouetteModel,
     pose: &Pose,
     mask: &[bool],
     keypoints: &KeypointFit,
@@ -167,7 +187,7 @@ pub fn refine_pose(
     let area = (cam.width as f64 / small.width as f64).powi(2);
     let cap = ps.keypoint_cap_px.powi(2);
     let score = |p: &Pose| -> f64 {
-        let outline = silhouette_agreement(&small, mesh, p, &small_mask, search.outside_cost);
+        let outline = silhouette_agreement(&small, model, p, &small_mask, search.outside_cost);
         let reprojection: f64 = keypoints
             .model
             .iter()
@@ -291,6 +311,13 @@ mod tests {
         crate::assets::ape_mesh()
     }
 
+    fn ape_model() -> SilhouetteModel {
+        let m = SilhouetteModel::new(ape());
+        // The embedded ape is closed: the searches below run with back faces culled.
+        assert!(m.cull_back_faces);
+        m
+    }
+
     fn pose(z: f64) -> Pose {
         Pose {
             r: *Rotation3::from_euler_angles(2.0, 0.4, -0.3).matrix(),
@@ -301,7 +328,7 @@ mod tests {
     #[test]
     fn a_pose_too_far_or_too_near_comes_back_to_the_silhouettes_distance() {
         let cam = Camera::LINEMOD;
-        let mesh = ape();
+        let (mesh, model) = (ape(), ape_model());
         let truth = pose(800.0);
         let mask = silhouette(&cam, &mesh, &truth).mask;
         for off in [0.9, 0.95, 1.06, 1.15] {
@@ -309,7 +336,7 @@ mod tests {
                 r: truth.r,
                 t: truth.t * off,
             };
-            let r = refine_depth(&cam, &mesh, &start, &mask, &DepthSearch::default())
+            let r = refine_depth(&cam, &model, &start, &mask, &DepthSearch::default())
                 .expect("a refinement");
             let z = r.t.z;
             assert!(
@@ -328,7 +355,7 @@ mod tests {
         // A third of the silhouette hidden (its left part): the mask is smaller, but a pixel
         // of silhouette outside it costs no more than one inside gains, so the distance holds.
         let cam = Camera::LINEMOD;
-        let mesh = ape();
+        let (mesh, model) = (ape(), ape_model());
         let truth = pose(1000.0);
         let s = silhouette(&cam, &mesh, &truth);
         let [x0, _, w, _] = s.bbox.unwrap();
@@ -343,7 +370,7 @@ mod tests {
             r: truth.r,
             t: truth.t * 1.08,
         };
-        let r = refine_depth(&cam, &mesh, &start, &mask, &DepthSearch::default()).unwrap();
+        let r = refine_depth(&cam, &model, &start, &mask, &DepthSearch::default()).unwrap();
         assert!((r.t.z - 1000.0).abs() < 0.02 * 1000.0, "{:.1} mm", r.t.z);
     }
 
@@ -356,7 +383,7 @@ mod tests {
     #[test]
     fn a_turned_pose_comes_back_to_the_silhouette_and_keypoints() {
         let cam = Camera::LINEMOD;
-        let mesh = ape();
+        let (mesh, sm) = (ape(), ape_model());
         let truth = pose(800.0);
         let mask = silhouette(&cam, &mesh, &truth).mask;
         let model = dpvl_geometry::object_keypoints(&mesh.vertices_f64())
@@ -380,7 +407,7 @@ mod tests {
         };
         assert!(degrees_apart(&start, &truth) > 4.0);
         let s = DepthSearch::default();
-        let r = refine_pose(&cam, &mesh, &start, &mask, &fit, &s, &PoseSearch::default())
+        let r = refine_pose(&cam, &sm, &start, &mask, &fit, &s, &PoseSearch::default())
             .expect("a refinement");
         let (deg, dz) = (degrees_apart(&r, &truth), (r.t.z / truth.t.z - 1.0).abs());
         assert!(
@@ -397,17 +424,17 @@ mod tests {
     #[test]
     fn a_tiny_or_misshapen_mask_is_left_to_pnp() {
         let cam = Camera::LINEMOD;
-        let mesh = ape();
+        let model = ape_model();
         let mut mask = vec![false; (cam.width * cam.height) as usize];
         mask[1000] = true;
         let s = DepthSearch::default();
-        assert!(refine_depth(&cam, &mesh, &pose(800.0), &mask, &s).is_none());
-        assert!(refine_depth(&cam, &mesh, &pose(800.0), &[true; 10], &s).is_none());
+        assert!(refine_depth(&cam, &model, &pose(800.0), &mask, &s).is_none());
+        assert!(refine_depth(&cam, &model, &pose(800.0), &[true; 10], &s).is_none());
         let behind = Pose {
             r: Matrix3::identity(),
             t: Vector3::new(0.0, 0.0, -500.0),
         };
         let full = vec![true; mask.len()];
-        assert!(refine_depth(&cam, &mesh, &behind, &full, &s).is_none());
+        assert!(refine_depth(&cam, &model, &behind, &full, &s).is_none());
     }
 }

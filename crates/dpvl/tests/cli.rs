@@ -175,6 +175,7 @@ fn benchmarks_refuse_zero_runs_and_find_their_cases_anywhere() {
         &["bench", "train", "--batch", "0"],
         &["bench", "predict", "--runs", "0"],
         &["bench", "voting", "--runs", "0"],
+        &["bench", "silhouette", "--model", "m.ply", "--runs", "0"],
     ] {
         let o = dpvl(args, "");
         let err = String::from_utf8_lossy(&o.stderr);
@@ -189,4 +190,29 @@ fn benchmarks_refuse_zero_runs_and_find_their_cases_anywhere() {
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
     assert!(v["cases"].as_u64().unwrap() > 0, "{v}");
+    // The silhouette benchmark on the embedded ape: closed, so culled, and culling must count
+    // the very same pixels; an object 0 px across is refused.
+    let ape = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/../../assets/models/obj_000001.ply"
+    );
+    let o = dpvl(
+        &[
+            "bench",
+            "silhouette",
+            "--model",
+            ape,
+            "--runs",
+            "1",
+            "--json",
+        ],
+        "",
+    );
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(v["closed"], true, "{v}");
+    assert_eq!(v["same_counts"], true, "{v}");
+    assert_eq!(v["triangles"], 11678, "{v}");
+    let o = dpvl(&["bench", "silhouette", "--model", ape, "--side", "0"], "");
+    assert_eq!(o.status.code(), Some(2));
 }

@@ -4,7 +4,7 @@
 //! PnP's depth error typically is (docs/EXPERIMENTS.md). The refinement must bring the
 //! distance back.
 
-use dpvl::silhouette_depth::{refine_depth, DepthSearch};
+use dpvl::silhouette_depth::{refine_depth, DepthSearch, SilhouetteModel};
 use dpvl_data::testdata::lmo_dir;
 use dpvl_data::BopDataset;
 use dpvl_geometry::Pose;
@@ -17,7 +17,9 @@ fn real_visible_masks_bring_a_wrong_distance_back() {
     let search = DepthSearch::default();
     let meshes = ds.read_meshes().unwrap();
     for obj in [1, 8] {
-        let mesh = &meshes[&obj];
+        // Both meshes are closed, so the search renders front faces only (as in predict).
+        let model = SilhouetteModel::new(meshes[&obj].clone());
+        assert!(model.cull_back_faces, "object {obj}");
         let mut errors = vec![];
         let mut n = 0;
         for scene in &ds.scenes {
@@ -44,7 +46,7 @@ fn real_visible_masks_bring_a_wrong_distance_back() {
                         r: g.pose.r,
                         t: g.pose.t * off,
                     };
-                    let r = refine_depth(&cam, mesh, &start, &mask, &search).expect("refined");
+                    let r = refine_depth(&cam, &model, &start, &mask, &search).expect("refined");
                     errors.push((r.t.z / g.pose.t.z - 1.0).abs());
                 }
             }

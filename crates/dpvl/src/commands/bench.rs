@@ -13,6 +13,16 @@ const PNP_CASES: &str = concat!(
     "/../dpvl-geometry/tests/fixtures/epnp_opencv.json"
 );
 
+/// A clap parser for an object's size in the image: 1 to 4,096 px (larger would put the
+/// camera inside the object).
+fn parse_side(s: &str) -> std::result::Result<f64, String> {
+    match s.parse::<f64>() {
+        Ok(v) if (1.0..=4096.0).contains(&v) => Ok(v),
+        Ok(v) => Err(format!("{v}: expected a size from 1 to 4096 px")),
+        Err(e) => Err(e.to_string()),
+    }
+}
+
 #[derive(Subcommand)]
 pub enum Bench {
     /// EPnP (+ refinement) on the OpenCV fixture's cases.
@@ -80,6 +90,19 @@ pub enum Bench {
         /// Keep the NCHW memory layout instead of channels-last.
         #[arg(long)]
         nchw: bool,
+        #[arg(long)]
+        json: bool,
+    },
+    /// One render of the silhouette searches, front faces alone against all faces.
+    Silhouette {
+        /// The object's mesh (PLY, mm).
+        #[arg(long)]
+        model: PathBuf,
+        /// The object's size in the image (px): the searches render at up to 128.
+        #[arg(long, default_value_t = 128.0, value_parser = parse_side)]
+        side: f64,
+        #[arg(long, default_value_t = 31, value_parser = parse_count)]
+        runs: usize,
         #[arg(long)]
         json: bool,
     },
@@ -188,6 +211,31 @@ pub fn run(which: Bench) -> Result<()> {
                     b.voting_ms,
                     b.pnp_ms,
                     b.total_ms
+                );
+            }
+            Ok(())
+        }
+        Bench::Silhouette {
+            model,
+            side,
+            runs,
+            json,
+        } => {
+            let mesh = dpvl_data::Mesh::read_ply(&model)?;
+            let b = crate::bench::bench_silhouette(&mesh, side, runs);
+            if json {
+                println!("{}", serde_json::to_string_pretty(&b)?);
+            } else {
+                println!(
+                    "silhouette render, {} triangles ({}), {:.0} px across, mean of {} views, median of {runs}: all faces {:.3} ms, front faces {:.3} ms ({:.2}x){}",
+                    b.triangles,
+                    if b.closed { "closed: the searches cull" } else { "open: the searches render all faces" },
+                    b.side_px,
+                    b.views,
+                    b.ms_all_faces,
+                    b.ms_front_faces,
+                    b.speedup,
+                    if b.same_counts { ", the same pixels" } else { ", DIFFERENT pixels" }
                 );
             }
             Ok(())

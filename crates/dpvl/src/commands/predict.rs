@@ -4,6 +4,7 @@
 use super::common::{bar, refuse_to_overwrite, PredictFlags};
 use crate::overlay::write_overlay;
 use crate::predict::{read_camera, read_pose, Prediction, Predictor};
+use crate::silhouette_depth::SilhouetteModel;
 use anyhow::{bail, Context, Result};
 use dpvl_data::bop::read_rgb;
 use dpvl_data::Mesh;
@@ -172,7 +173,7 @@ pub struct Args {
 fn load_predictor(a: &Args, device: tch::Device, precision: Precision) -> Result<Predictor> {
     let mut predictor = Predictor::load(&a.checkpoint, device, precision)?;
     if let Some(path) = &a.model {
-        predictor.silhouette_model = Some(Mesh::read_ply(path)?);
+        predictor.silhouette_model = Some(SilhouetteModel::new(Mesh::read_ply(path)?));
     }
     Ok(predictor)
 }
