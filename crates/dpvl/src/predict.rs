@@ -4,7 +4,7 @@
 //! as PVNet's uncertainty-driven PnP does.
 
 use crate::silhouette_depth::{
-    refine_depth, refine_pose, DepthSearch, KeypointFit, SilhouetteModel,
+    refine_depth, refine_pose, DepthSearch, KeypointFit, PoseFit, SilhouetteModel,
 };
 use anyhow::{bail, Context, Result};
 use dpvl_data::augment::LabelledImage;
@@ -546,20 +546,32 @@ impl Predictor {
             &opts.silhouette_depth,
             &self.silhouette_model,
         ) {
-            if let Some(pose) = refine_depth(camera, model, &e.pose, &prediction.mask, search) {
-                e.pose = pose;
-            }
-            if let Some(ps) = &search.pose {
-                let image: Vec<Point2<f64>> = e.keypoints.iter().map(|k| k.location).collect();
-                let fit = KeypointFit {
-                    model: &self.keypoints_3d,
-                    image: &image,
-                    centre: self.keypoints_3d[8],
-                };
-                if let Some(pose) =
-                    refine_pose(camera, model, &e.pose, &prediction.mask, &fit, search, ps)
-                {
-                    e.pose = pose;
+            let mask = &prediction.mask;
+            let at_depth = |p: &Pose| refine_depth(camera, model, p, mask, search).unwrap_or(*p);
+            match &search.pose {
+                None => e.pose = at_depth(&e.pose),
+                Some(ps) => {
+                    let image: Vec<Point2<f64>> = e.keypoints.iter().map(|k| k.location).collect();
+                    let fit = KeypointFit {
+                        model: &self.keypoints_3d,
+                        image: &image,
+                        centre: self.keypoints_3d[8],
+                    };
+                    let mut starts = vec![e.pose];
+                    if ps.from_both_pnp_modes {
+                        starts.extend(self.pnp(&e.keypoints, camera, opts.pnp.other()).ok());
+                    }
+                    // The first start wins ties, so that one start gives what it always gave.
+                    let best = starts
+                        .iter()
+                        .filter_map(|s| {
+                            refine_pose(camera, model, &at_depth(s), mask, &fit, search, ps)
+                        })
+                        .fold(None, |best: Option<PoseFit>, f| match best {
+                            Some(b) if b.score >= f.score => Some(b),
+                            _ => Some(f),
+                        });
+                    e.pose = best.map_or_else(|| at_depth(&e.pose), |f| f.pose);
                 }
             }
             prediction.timings.pnp_ms += ms(t);
@@ -575,22 +587,32 @@ impl Predictor {
         opts: &PredictOptions,
     ) {
         let t2 = Instant::now();
+        let pose = self.pnp(&keypoints, camera, opts.pnp);
+        prediction.timings.pnp_ms = ms(t2);
+        prediction.estimate = pose.map(|pose| Estimate {
+            pose,
+            score: keypoints.iter().map(|k| k.inlier_ratio).sum::<f64>() / 9.0,
+            keypoints,
+        });
+    }
+
+    /// EPnP + refinement in `mode`: a pose in front of the camera, or why there is none.
+    fn pnp(
+        &self,
+        keypoints: &[VotedKeypoint],
+        camera: &Camera,
+        mode: PnpMode,
+    ) -> std::result::Result<Pose, String> {
         let points_2d: Vec<Point2<f64>> = keypoints.iter().map(|k| k.location).collect();
-        let weights: Option<Vec<Matrix2<f64>>> = match opts.pnp {
+        let weights: Option<Vec<Matrix2<f64>>> = match mode {
             PnpMode::Plain => None,
             PnpMode::Uncertainty => Some(keypoints.iter().map(information_matrix).collect()),
         };
-        let pose = solve_pnp(&self.keypoints_3d, &points_2d, camera, weights.as_deref());
-        prediction.timings.pnp_ms = ms(t2);
-        prediction.estimate = match pose {
-            Ok(pose) if pose.is_finite() && pose.t.z > 0.0 => Ok(Estimate {
-                pose,
-                score: keypoints.iter().map(|k| k.inlier_ratio).sum::<f64>() / 9.0,
-                keypoints,
-            }),
+        match solve_pnp(&self.keypoints_3d, &points_2d, camera, weights.as_deref()) {
+            Ok(pose) if pose.is_finite() && pose.t.z > 0.0 => Ok(pose),
             Ok(_) => Err("object not found: PnP put the object behind the camera".into()),
             Err(e) => Err(format!("object not found: PnP failed ({e})")),
-        };
+        }
     }
 }
 

@@ -77,12 +77,20 @@ pub struct PoseSearch {
     pub keypoint_cap_px: f64,
     /// At most this many rounds of 8 renders.
     pub max_rounds: usize,
+    /// Search from the pose of each PnP mode (plain and uncertainty), keeping the better fit,
+    /// rather than from the asked mode's alone: where they disagree, one of them is often
+    /// nearer the truth, and the fit tells which (docs/EXPERIMENTS.md).
+    pub from_both_pnp_modes: bool,
 }
 
 impl Default for PoseSearch {
     fn default() -> Self {
         PoseSearch {
-            rotation_step_deg: (4.0, 0.25),
+            // Halving down to 0.5 degrees (0.25 before): the same scores for a seventh fewer
+            // renders (docs/EXPERIMENTS.md, "Two starts"). Capping the rounds at 15 scored
+            // the same on the held-out sets but stopped short of the truth in this module's
+            // test of a clean turned pose, so the cap stays at 30.
+            rotation_step_deg: (4.0, 0.5),
             depth_step: 0.02,
             // Tuned on the first 50 upright held-out apes (plain / uncertainty PnP's ADD(-S)
             // and 2D projection, docs/EXPERIMENTS.md): a plateau from 0.03 to 0.3, 1 and 3
@@ -90,6 +98,7 @@ impl Default for PoseSearch {
             keypoint_weight: 0.1,
             keypoint_cap_px: 20.0,
             max_rounds: 30,
+            from_both_pnp_modes: true,
         }
     }
 }
@@ -165,6 +174,14 @@ pub struct KeypointFit<'a> {
     pub centre: Vector3<f64>,
 }
 
+/// A pose from [`refine_pose`], with its score: the silhouette's agreement less the keypoints'
+/// cost, comparable between searches on the same mask and keypoints.
+#[derive(Clone, Copy, Debug)]
+pub struct PoseFit {
+    pub pose: Pose,
+    pub score: f64,
+}
+
 /// `pose` (already at its silhouette's distance, [`refine_depth`]) turned and moved along its
 /// ray to where the silhouette explains `mask` best, less what the keypoints' reprojection
 /// error costs; `None` when the mask is too small to say. PnP's rotation is 11-12 degrees off
@@ -178,7 +195,7 @@ pub fn refine_pose(
     keypoints: &KeypointFit,
     search: &DepthSearch,
     ps: &PoseSearch,
-) -> Option<Pose> {
+) -> Option<PoseFit> {
     if !can_refine(cam, pose, mask, search) || keypoints.model.len() != keypoints.image.len() {
         return None;
     }
@@ -233,7 +250,10 @@ pub fn refine_pose(
             }
         }
     }
-    Some(best.0)
+    Some(PoseFit {
+        pose: best.0,
+        score: best.1,
+    })
 }
 
 /// Whether `mask` (the camera's size) has pixels enough to judge a silhouette by, and `pose`
@@ -408,7 +428,8 @@ mod tests {
         assert!(degrees_apart(&start, &truth) > 4.0);
         let s = DepthSearch::default();
         let r = refine_pose(&cam, &sm, &start, &mask, &fit, &s, &PoseSearch::default())
-            .expect("a refinement");
+            .expect("a refinement")
+            .pose;
         let (deg, dz) = (degrees_apart(&r, &truth), (r.t.z / truth.t.z - 1.0).abs());
         assert!(
             deg < 1.0 && dz < 0.005,
@@ -419,6 +440,47 @@ mod tests {
         let v = Vector3::new(0.3, 0.2, -0.1);
         let c = |p: &Pose| p.transform(&model[8]);
         assert!((c(&turn_about(&truth, &model[8], &v)) - c(&truth)).norm() < 1e-9);
+    }
+
+    #[test]
+    fn of_two_starts_the_one_that_ends_nearer_the_truth_scores_higher() {
+        // What the predictor's two starts (plain and uncertainty PnP) rely on: the score ranks
+        // the searches' ends, so that keeping the higher one keeps the better pose. One start
+        // 6 degrees off, one 92 degrees off (beyond what the local search recovers from).
+        let cam = Camera::LINEMOD;
+        let (mesh, sm) = (ape(), ape_model());
+        let truth = pose(700.0);
+        let mask = silhouette(&cam, &mesh, &truth).mask;
+        let model = dpvl_geometry::object_keypoints(&mesh.vertices_f64())
+            .unwrap()
+            .to_vec();
+        let image: Vec<Point2<f64>> = model
+            .iter()
+            .map(|x| cam.project(&truth.transform(x)).unwrap())
+            .collect();
+        let fit = KeypointFit {
+            model: &model,
+            image: &image,
+            centre: model[8],
+        };
+        let (s, ps) = (DepthSearch::default(), PoseSearch::default());
+        let end = |v: Vector3<f64>| {
+            let start = turn_about(&truth, &model[8], &v);
+            refine_pose(&cam, &sm, &start, &mask, &fit, &s, &ps).unwrap()
+        };
+        let near = end(Vector3::new(0.08, 0.06, 0.0));
+        let far = end(Vector3::new(0.0, 1.6, 0.0));
+        let (dn, df) = (
+            degrees_apart(&near.pose, &truth),
+            degrees_apart(&far.pose, &truth),
+        );
+        assert!(dn < 1.0 && df > 5.0, "{dn:.2} and {df:.2} deg");
+        assert!(
+            near.score > far.score,
+            "{} against {}",
+            near.score,
+            far.score
+        );
     }
 
     #[test]

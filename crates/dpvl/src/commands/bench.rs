@@ -77,6 +77,10 @@ pub enum Bench {
         /// With --model: refine the distance alone, as `predict --no-silhouette-pose`.
         #[arg(long, requires = "model")]
         no_silhouette_pose: bool,
+        /// With --model: search the pose from plain PnP's alone, as `predict
+        /// --silhouette-one-start`.
+        #[arg(long, requires = "model")]
+        silhouette_one_start: bool,
         /// Zoom-in: how many of the locator's regions are zoomed in on (as `predict`).
         #[arg(long, default_value_t = 3, value_parser = clap::value_parser!(u16).range(1..=64))]
         locator_candidates: u16,
@@ -168,6 +172,7 @@ pub fn run(which: Bench) -> Result<()> {
             no_zoom,
             model,
             no_silhouette_pose,
+            silhouette_one_start,
             locator_candidates,
             zoom_refinements,
             precision,
@@ -180,7 +185,10 @@ pub fn run(which: Bench) -> Result<()> {
                 locator_candidates: locator_candidates as usize,
                 zoom_refinements: zoom_refinements as usize,
                 silhouette_depth: Some(crate::silhouette_depth::DepthSearch {
-                    pose: (!no_silhouette_pose).then(Default::default),
+                    pose: (!no_silhouette_pose).then(|| crate::silhouette_depth::PoseSearch {
+                        from_both_pnp_modes: !silhouette_one_start,
+                        ..Default::default()
+                    }),
                     ..Default::default()
                 }),
                 ..Default::default()

@@ -200,6 +200,10 @@ pub struct PredictFlags {
     /// silhouette pixels (default: `PoseSearch`'s).
     #[arg(long, value_parser = parse_weight)]
     pub silhouette_keypoint_weight: Option<f64>,
+    /// The silhouette's pose search: start from --pnp's pose alone. By default it also starts
+    /// from the other PnP mode's pose and keeps the better fit (twice the renders).
+    #[arg(long)]
+    pub silhouette_one_start: bool,
     #[command(flatten)]
     pub run: RunFlags,
 }
@@ -222,6 +226,7 @@ impl PredictFlags {
                         keypoint_weight: self
                             .silhouette_keypoint_weight
                             .unwrap_or(d.keypoint_weight),
+                        from_both_pnp_modes: !self.silhouette_one_start,
                         ..d
                     }
                 }),
