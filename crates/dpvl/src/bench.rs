@@ -12,6 +12,7 @@ use anyhow::{Context, Result};
 use dpvl_geometry::voting::{vote_keypoints, VectorField, VoteConfig};
 use dpvl_geometry::{epnp, solve_pnp, Camera, Pose};
 use dpvl_net::precision::Precision;
+use dpvl_render::raster::{closed_and_outward, silhouette_overlap};
 use nalgebra::{Point2, Vector3};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -218,6 +219,8 @@ pub fn bench_voting(runs: usize) -> Result<VotingBench> {
     })
 }
 
+/// What `dpvl bench silhouette` measured: one render of the silhouette searches, with and
+/// without back-face culling.
 #[derive(Debug, Serialize)]
 pub struct SilhouetteBench {
     pub triangles: usize,
@@ -236,7 +239,6 @@ pub struct SilhouetteBench {
 /// every face against the front faces alone, the object `side_px` across (its diameter) in
 /// 640x480 views from 8 directions; the median over `runs` of the mean per view.
 pub fn bench_silhouette(mesh: &dpvl_data::Mesh, side_px: f64, runs: usize) -> SilhouetteBench {
-    use dpvl_render::raster::{closed_and_outward, silhouette_overlap};
     let cam = Camera::LINEMOD;
     let z = cam.fx * mesh.diameter() / side_px.max(1.0);
     let centre = mesh

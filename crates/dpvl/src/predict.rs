@@ -4,7 +4,7 @@
 //! as PVNet's uncertainty-driven PnP does.
 
 use crate::silhouette_depth::{
-    refine_depth, refine_pose, DepthSearch, KeypointFit, PoseFit, SilhouetteModel,
+    best_fit, refine_depth, refine_pose, DepthSearch, KeypointFit, SilhouetteModel,
 };
 use anyhow::{bail, Context, Result};
 use dpvl_data::augment::LabelledImage;
@@ -533,7 +533,9 @@ impl Predictor {
     }
 
     /// The found pose moved along its ray to where the object's silhouette fits the predicted
-    /// mask best, when `opts` asks for it and the mesh is known; its time counts as PnP's.
+    /// mask best, then turned where it fits better still (searched from both PnP modes' poses,
+    /// the better fit kept), when `opts` asks for it and the mesh is known; its time counts
+    /// as PnP's.
     fn refine_depth_on_silhouette(
         &self,
         prediction: &mut Prediction,
@@ -561,16 +563,10 @@ impl Predictor {
                     if ps.from_both_pnp_modes {
                         starts.extend(self.pnp(&e.keypoints, camera, opts.pnp.other()).ok());
                     }
-                    // The first start wins ties, so that one start gives what it always gave.
-                    let best = starts
-                        .iter()
-                        .filter_map(|s| {
-                            refine_pose(camera, model, &at_depth(s), mask, &fit, search, ps)
-                        })
-                        .fold(None, |best: Option<PoseFit>, f| match best {
-                            Some(b) if b.score >= f.score => Some(b),
-                            _ => Some(f),
-                        });
+                    let best = best_fit(starts.iter().filter_map(|s| {
+                        refine_pose(camera, model, &at_depth(s), mask, &fit, search, ps)
+                    }));
+                    // No search ran (too small a mask): the distance alone, as without turns.
                     e.pose = best.map_or_else(|| at_depth(&e.pose), |f| f.pose);
                 }
             }

@@ -6,8 +6,8 @@
 //! keeps PnP's rotation and the direction of its translation (the projected centre), and picks
 //! the distance along that ray whose rendered silhouette best explains the predicted mask
 //! ([`refine_depth`]); then it turns the object and moves it along its ray where the
-//! silhouette fits better still, held by the keypoints ([`refine_pose`]), which corrects a
-//! third of PnP's rotation error.
+//! silhouette fits better still, held by the keypoints ([`refine_pose`]), which corrects
+//! about half of PnP's rotation error (searched from both PnP modes' poses, [`best_fit`]).
 
 use dpvl_data::Mesh;
 use dpvl_geometry::crop::mask_box;
@@ -256,6 +256,15 @@ pub fn refine_pose(
     })
 }
 
+/// The best of several searches' ends (one per start): the highest score, the earliest of
+/// equals, so that the asked PnP mode's start, which comes first, keeps its pose on a tie.
+pub fn best_fit(fits: impl IntoIterator<Item = PoseFit>) -> Option<PoseFit> {
+    fits.into_iter().fold(None, |best, f| match best {
+        Some(b) if b.score >= f.score => Some(b),
+        _ => Some(f),
+    })
+}
+
 /// Whether `mask` (the camera's size) has pixels enough to judge a silhouette by, and `pose`
 /// is a finite pose in front of the camera: what both searches need.
 fn can_refine(cam: &Camera, pose: &Pose, mask: &[bool], search: &DepthSearch) -> bool {
@@ -481,6 +490,22 @@ mod tests {
             near.score,
             far.score
         );
+    }
+
+    #[test]
+    fn the_best_fit_is_the_highest_score_and_the_first_of_equals() {
+        let at = |z: f64, score: f64| PoseFit {
+            pose: pose(z),
+            score,
+        };
+        let z = |f: Option<PoseFit>| f.map(|f| f.pose.t.z);
+        assert_eq!(
+            z(best_fit([at(1.0, 5.0), at(2.0, 7.0), at(3.0, 6.0)])),
+            Some(2.0)
+        );
+        assert_eq!(z(best_fit([at(1.0, 5.0), at(2.0, 5.0)])), Some(1.0));
+        assert_eq!(z(best_fit([at(1.0, 5.0)])), Some(1.0));
+        assert_eq!(z(best_fit([])), None);
     }
 
     #[test]

@@ -216,3 +216,49 @@ fn benchmarks_refuse_zero_runs_and_find_their_cases_anywhere() {
     let o = dpvl(&["bench", "silhouette", "--model", ape, "--side", "0"], "");
     assert_eq!(o.status.code(), Some(2));
 }
+
+/// A silhouette search setting given with the search turned off would be silently ignored:
+/// clap refuses the pair instead (exit 2), and names both flags.
+#[test]
+fn silhouette_settings_with_the_search_off_are_refused() {
+    for (set, off) in [
+        (&["--silhouette-one-start"][..], "--no-silhouette-pose"),
+        (&["--silhouette-one-start"], "--no-silhouette-depth"),
+        (
+            &["--silhouette-keypoint-weight", "0.3"],
+            "--no-silhouette-pose",
+        ),
+    ] {
+        let mut args = vec![
+            "predict",
+            "--checkpoint",
+            "m.safetensors",
+            "--image",
+            "i.png",
+        ];
+        args.extend_from_slice(set);
+        args.push(off);
+        let o = dpvl(&args, "");
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert_eq!(o.status.code(), Some(2), "{args:?}: {err}");
+        assert!(err.contains(set[0]) && err.contains(off), "{args:?}: {err}");
+    }
+    // Alone, the flag parses: the run then fails on the missing checkpoint, not on usage.
+    let o = dpvl(
+        &[
+            "predict",
+            "--checkpoint",
+            "/no/m.safetensors",
+            "--image",
+            "/no/i.png",
+            "--silhouette-one-start",
+        ],
+        "",
+    );
+    assert_eq!(
+        o.status.code(),
+        Some(1),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+}

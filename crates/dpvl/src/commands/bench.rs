@@ -13,12 +13,13 @@ const PNP_CASES: &str = concat!(
     "/../dpvl-geometry/tests/fixtures/epnp_opencv.json"
 );
 
-/// A clap parser for an object's size in the image: 1 to 4,096 px (larger would put the
-/// camera inside the object).
+/// A clap parser for an object's size in the image: 1 to 1,024 px. The object's diameter spans
+/// it at a distance of fx x diameter / size, and from about 2 fx (1,145 px for LINEMOD's
+/// camera) the camera is within the object's reach and its near faces are dropped.
 fn parse_side(s: &str) -> std::result::Result<f64, String> {
     match s.parse::<f64>() {
-        Ok(v) if (1.0..=4096.0).contains(&v) => Ok(v),
-        Ok(v) => Err(format!("{v}: expected a size from 1 to 4096 px")),
+        Ok(v) if (1.0..=1024.0).contains(&v) => Ok(v),
+        Ok(v) => Err(format!("{v}: expected a size from 1 to 1024 px")),
         Err(e) => Err(e.to_string()),
     }
 }
@@ -79,7 +80,7 @@ pub enum Bench {
         no_silhouette_pose: bool,
         /// With --model: search the pose from plain PnP's alone, as `predict
         /// --silhouette-one-start`.
-        #[arg(long, requires = "model")]
+        #[arg(long, requires = "model", conflicts_with = "no_silhouette_pose")]
         silhouette_one_start: bool,
         /// Zoom-in: how many of the locator's regions are zoomed in on (as `predict`).
         #[arg(long, default_value_t = 3, value_parser = clap::value_parser!(u16).range(1..=64))]
@@ -102,7 +103,8 @@ pub enum Bench {
         /// The object's mesh (PLY, mm).
         #[arg(long)]
         model: PathBuf,
-        /// The object's size in the image (px): the searches render at up to 128.
+        /// The object's diameter in the image (px). The searches render at up to 128 px for
+        /// the mask's box, whose longer side is somewhat less than the diameter.
         #[arg(long, default_value_t = 128.0, value_parser = parse_side)]
         side: f64,
         #[arg(long, default_value_t = 31, value_parser = parse_count)]

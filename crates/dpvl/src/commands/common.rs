@@ -193,16 +193,16 @@ pub struct PredictFlags {
     /// Keep PnP's rotation: refine the distance alone. By default the object is then also
     /// turned (and moved along its ray) to where its silhouette fits the mask best, held by
     /// the keypoints' reprojection error: a local search of 8 renders a round, which corrects
-    /// a third of PnP's rotation error (docs/EXPERIMENTS.md).
+    /// about half of PnP's rotation error (docs/EXPERIMENTS.md).
     #[arg(long)]
     pub no_silhouette_pose: bool,
     /// The silhouette's pose search: what a squared pixel of keypoint error costs, in
     /// silhouette pixels (default: `PoseSearch`'s).
-    #[arg(long, value_parser = parse_weight)]
+    #[arg(long, value_parser = parse_weight, conflicts_with_all = ["no_silhouette_pose", "no_silhouette_depth"])]
     pub silhouette_keypoint_weight: Option<f64>,
     /// The silhouette's pose search: start from --pnp's pose alone. By default it also starts
     /// from the other PnP mode's pose and keeps the better fit (twice the renders).
-    #[arg(long)]
+    #[arg(long, conflicts_with_all = ["no_silhouette_pose", "no_silhouette_depth"])]
     pub silhouette_one_start: bool,
     #[command(flatten)]
     pub run: RunFlags,
