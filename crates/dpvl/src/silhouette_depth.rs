@@ -409,19 +409,29 @@ mod tests {
         c.clamp(-1.0, 1.0).acos().to_degrees()
     }
 
+    /// The mesh's 9 keypoints and where `truth` puts them in the image: perfect votes.
+    fn keypoints_seen(
+        cam: &Camera,
+        mesh: &Mesh,
+        truth: &Pose,
+    ) -> (Vec<Vector3<f64>>, Vec<Point2<f64>>) {
+        let model = dpvl_geometry::object_keypoints(&mesh.vertices_f64())
+            .unwrap()
+            .to_vec();
+        let image = model
+            .iter()
+            .map(|x| cam.project(&truth.transform(x)).unwrap())
+            .collect();
+        (model, image)
+    }
+
     #[test]
     fn a_turned_pose_comes_back_to_the_silhouette_and_keypoints() {
         let cam = Camera::LINEMOD;
         let (mesh, sm) = (ape(), ape_model());
         let truth = pose(800.0);
         let mask = silhouette(&cam, &mesh, &truth).mask;
-        let model = dpvl_geometry::object_keypoints(&mesh.vertices_f64())
-            .unwrap()
-            .to_vec();
-        let mut image: Vec<Point2<f64>> = model
-            .iter()
-            .map(|x| cam.project(&truth.transform(x)).unwrap())
-            .collect();
+        let (model, mut image) = keypoints_seen(&cam, &mesh, &truth);
         // One vote far off: capped, it must not pull the pose.
         image[2].x += 60.0;
         let fit = KeypointFit {
@@ -460,13 +470,7 @@ mod tests {
         let (mesh, sm) = (ape(), ape_model());
         let truth = pose(700.0);
         let mask = silhouette(&cam, &mesh, &truth).mask;
-        let model = dpvl_geometry::object_keypoints(&mesh.vertices_f64())
-            .unwrap()
-            .to_vec();
-        let image: Vec<Point2<f64>> = model
-            .iter()
-            .map(|x| cam.project(&truth.transform(x)).unwrap())
-            .collect();
+        let (model, image) = keypoints_seen(&cam, &mesh, &truth);
         let fit = KeypointFit {
             model: &model,
             image: &image,
