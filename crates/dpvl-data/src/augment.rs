@@ -1,7 +1,9 @@
 //! Training augmentation as clean-pvnet does it (REFERENCE.md): rotation within +/-30 degrees
 //! about the mask centroid, crop-resize by 0.8 to 1.2 that keeps the object, a given output
 //! size (multiples of 8, chosen per batch by the loader), Gaussian blur half of the time, and
-//! colour jitter. One affine warp moves the image (bilinear), the mask (nearest) and the 2D
+//! colour jitter; optionally (off by default, so that PVNet's recipe and earlier runs are
+//! unchanged) per-channel gains and sensor noise, for the gap between renders and a real
+//! camera. One affine warp moves the image (bilinear), the mask (nearest) and the 2D
 //! keypoints together, so that the vector-field targets computed afterwards stay exact.
 
 use dpvl_geometry::crop::{mask_box, Crop, CropRule};
@@ -24,6 +26,12 @@ pub struct AugmentConfig {
     pub contrast: f32,
     pub saturation: f32,
     pub hue: f32,
+    /// Each colour channel is scaled by its own factor in 1 +/- this (a camera's white
+    /// balance; the hue rotation keeps the grey axis, a colour cast does not).
+    pub channel_gain: f32,
+    /// Gaussian sensor noise: each image draws a sigma in [0, this] (8-bit levels) and adds
+    /// independent noise of that sigma to every pixel and channel.
+    pub noise: f32,
 }
 
 impl Default for AugmentConfig {
@@ -38,6 +46,8 @@ impl Default for AugmentConfig {
             contrast: 0.1,
             saturation: 0.05,
             hue: 0.05,
+            channel_gain: 0.0,
+            noise: 0.0,
         }
     }
 }
@@ -213,13 +223,41 @@ pub fn warp(
     }
 }
 
-/// Blur half of the time (per `cfg`), then colour jitter.
+/// Blur half of the time (per `cfg`), then colour jitter, then (where `cfg` asks) channel
+/// gains and sensor noise. The last two draw from `rng` only when they are on, so that a run
+/// without them draws exactly what it did before they existed.
 fn photometric<R: Rng>(rng: &mut R, image: &mut RgbImage, cfg: &AugmentConfig) {
     if rng.gen_bool(cfg.blur_probability) {
         let sigma = [0.8f32, 1.1, 1.4, 1.7][rng.gen_range(0..4)];
         *image = image::imageops::blur(image, sigma);
     }
     color_jitter(rng, image, cfg);
+    if cfg.channel_gain > 0.0 {
+        let g = cfg.channel_gain;
+        let gains: [f32; 3] = std::array::from_fn(|_| 1.0 + rng.gen_range(-g..=g));
+        for p in image.pixels_mut() {
+            *p = image::Rgb(std::array::from_fn(|k| {
+                (p[k] as f32 * gains[k]).round().clamp(0.0, 255.0) as u8
+            }));
+        }
+    }
+    if cfg.noise > 0.0 {
+        let sigma = rng.gen_range(0.0..=cfg.noise);
+        for p in image.pixels_mut() {
+            *p = image::Rgb(std::array::from_fn(|k| {
+                (p[k] as f32 + sigma * standard_normal(rng))
+                    .round()
+                    .clamp(0.0, 255.0) as u8
+            }));
+        }
+    }
+}
+
+/// One draw of N(0, 1) by Box-Muller (one of the pair; the noise is not worth a dependency).
+fn standard_normal<R: Rng>(rng: &mut R) -> f32 {
+    let u1: f32 = rng.gen_range(f32::EPSILON..1.0);
+    let u2: f32 = rng.gen();
+    (-2.0 * u1.ln()).sqrt() * (std::f32::consts::TAU * u2).cos()
 }
 
 /// A zoom-in training sample (CDPN's dynamic zoom-in): a square window on the visible box,
@@ -593,6 +631,73 @@ mod tests {
         assert_eq!(a.image, b.image);
         assert_eq!(a.mask, b.mask);
         assert_eq!(a.keypoints, b.keypoints);
+    }
+
+    /// Only the given photometric settings, nothing geometric or random besides.
+    fn photometric_only(channel_gain: f32, noise: f32) -> AugmentConfig {
+        AugmentConfig {
+            blur_probability: 0.0,
+            brightness: 0.0,
+            contrast: 0.0,
+            saturation: 0.0,
+            hue: 0.0,
+            channel_gain,
+            noise,
+            ..Default::default()
+        }
+    }
+
+    fn channel_means(img: &RgbImage) -> [f64; 3] {
+        let n = (img.width() * img.height()) as f64;
+        std::array::from_fn(|k| img.pixels().map(|p| p[k] as f64).sum::<f64>() / n)
+    }
+
+    #[test]
+    fn channel_gains_cast_a_colour_within_their_range_and_off_leave_the_image() {
+        let grey = RgbImage::from_pixel(32, 32, image::Rgb([100, 100, 100]));
+        let mut spread = 0.0f64;
+        for seed in 0..40 {
+            let mut rng = ChaCha8Rng::seed_from_u64(seed);
+            let mut img = grey.clone();
+            photometric(&mut rng, &mut img, &photometric_only(0.3, 0.0));
+            let m = channel_means(&img);
+            for v in m {
+                assert!((69.0..=131.0).contains(&v), "seed {seed}: {m:?}");
+            }
+            spread = spread.max(m[0].max(m[1]).max(m[2]) - m[0].min(m[1]).min(m[2]));
+            let mut off = grey.clone();
+            photometric(&mut rng, &mut off, &photometric_only(0.0, 0.0));
+            assert_eq!(off, grey);
+        }
+        // A cast, not a brightness change: the channels part from each other.
+        assert!(spread > 30.0, "largest spread between channels {spread}");
+    }
+
+    #[test]
+    fn sensor_noise_has_the_drawn_spread_and_no_bias() {
+        let grey = RgbImage::from_pixel(64, 64, image::Rgb([128, 128, 128]));
+        let (mut sds, mut means) = (Vec::new(), Vec::new());
+        for seed in 0..60 {
+            let mut img = grey.clone();
+            photometric(
+                &mut ChaCha8Rng::seed_from_u64(seed),
+                &mut img,
+                &photometric_only(0.0, 20.0),
+            );
+            let v: Vec<f64> = img.pixels().flat_map(|p| p.0).map(|x| x as f64).collect();
+            let mean = v.iter().sum::<f64>() / v.len() as f64;
+            let sd = (v.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / v.len() as f64).sqrt();
+            assert!(sd <= 20.5, "seed {seed}: sd {sd} above the largest sigma");
+            sds.push(sd);
+            means.push(mean);
+        }
+        // Sigma is uniform in [0, 20]: the spreads average about 10 and cover the range.
+        let avg = sds.iter().sum::<f64>() / sds.len() as f64;
+        assert!((7.5..=12.5).contains(&avg), "mean sd {avg}");
+        assert!(sds.iter().any(|&s| s < 4.0) && sds.iter().any(|&s| s > 16.0));
+        for m in means {
+            assert!((m - 128.0).abs() < 0.5, "mean {m}");
+        }
     }
 
     #[test]

@@ -59,6 +59,57 @@ pub struct TrainConfig {
     /// steps instead of PVNet's epoch decay.
     #[serde(default)]
     pub cosine_steps: Option<usize>,
+    /// Colour jitter, channel gains and sensor noise (runs from before it have PVNet's jitter
+    /// and neither of the others).
+    #[serde(default)]
+    pub photometric: Photometric,
+}
+
+/// The photometric augmentation of a run: torchvision-style colour jitter (PVNet's 0.1, 0.1,
+/// 0.05, 0.05 by default), then per-channel gains and Gaussian sensor noise (off by default),
+/// which stand in for a real camera's colour cast and noise that the renders lack.
+#[derive(Clone, Copy, Debug, Serialize, Deserialize, PartialEq)]
+pub struct Photometric {
+    pub brightness: f32,
+    pub contrast: f32,
+    pub saturation: f32,
+    pub hue: f32,
+    #[serde(default)]
+    pub channel_gain: f32,
+    #[serde(default)]
+    pub noise: f32,
+}
+
+impl Default for Photometric {
+    fn default() -> Self {
+        let a = AugmentConfig::default();
+        Photometric {
+            brightness: a.brightness,
+            contrast: a.contrast,
+            saturation: a.saturation,
+            hue: a.hue,
+            channel_gain: a.channel_gain,
+            noise: a.noise,
+        }
+    }
+}
+
+impl Photometric {
+    /// An error naming the first setting out of its range.
+    pub fn check(&self) -> Result<()> {
+        let within = |name: &str, v: f32, hi: f32| -> Result<()> {
+            if !(v.is_finite() && (0.0..=hi).contains(&v)) {
+                bail!("{name} must be in [0, {hi}], got {v}");
+            }
+            Ok(())
+        };
+        within("the brightness jitter", self.brightness, 0.95)?;
+        within("the contrast jitter", self.contrast, 0.95)?;
+        within("the saturation jitter", self.saturation, 1.0)?;
+        within("the hue jitter", self.hue, 0.5)?;
+        within("the channel gain", self.channel_gain, 0.95)?;
+        within("the noise sigma", self.noise, 64.0)
+    }
 }
 
 impl TrainConfig {
@@ -136,6 +187,7 @@ impl Default for TrainConfig {
             vector_loss: true,
             warmup_steps: 0,
             cosine_steps: None,
+            photometric: Photometric::default(),
         }
     }
 }
@@ -547,6 +599,7 @@ pub fn train(
             cfg.background_crops
         );
     }
+    cfg.photometric.check()?;
     if !(cfg.lr.is_finite() && cfg.lr > 0.0) {
         bail!("--lr must be a positive number, got {}", cfg.lr);
     }
@@ -696,8 +749,15 @@ pub fn train(
     }
     let mut log_file = std::fs::OpenOptions::new().append(true).open(&log)?;
 
+    let p = cfg.photometric;
     let aug = cfg.augment.then(|| AugmentConfig {
         background_crops: cfg.background_crops,
+        brightness: p.brightness,
+        contrast: p.contrast,
+        saturation: p.saturation,
+        hue: p.hue,
+        channel_gain: p.channel_gain,
+        noise: p.noise,
         ..Default::default()
     });
     let save =

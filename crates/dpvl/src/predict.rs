@@ -4,7 +4,8 @@
 //! as PVNet's uncertainty-driven PnP does.
 
 use crate::silhouette_depth::{
-    best_fit, refine_depth, refine_pose, DepthSearch, KeypointFit, SilhouetteModel,
+    best_fit, leave_one_out_poses, refine_depth, refine_pose, screen_starts, DepthSearch,
+    KeypointFit, PoseObjective, SilhouetteModel,
 };
 use anyhow::{bail, Context, Result};
 use dpvl_data::augment::LabelledImage;
@@ -559,15 +560,28 @@ impl Predictor {
                         image: &image,
                         centre: self.keypoints_3d[8],
                     };
-                    let mut starts = vec![e.pose];
+                    let mut candidates = vec![e.pose];
                     if ps.from_both_pnp_modes {
-                        starts.extend(self.pnp(&e.keypoints, camera, opts.pnp.other()).ok());
+                        candidates.extend(self.pnp(&e.keypoints, camera, opts.pnp.other()).ok());
                     }
-                    let best = best_fit(starts.iter().filter_map(|s| {
-                        refine_pose(camera, model, &at_depth(s), mask, &fit, search, ps)
+                    if ps.leave_one_out {
+                        candidates.extend(leave_one_out_poses(&self.keypoints_3d, &image, camera));
+                    }
+                    // The asked mode's pose at its distance: the screen's depth, and the first
+                    // start's own, so that it is searched once.
+                    let first = at_depth(&e.pose);
+                    let objective = PoseObjective::new(camera, model, mask, &fit, search, ps);
+                    let chosen = screen_starts(&objective, &candidates, first.t.z, ps.starts);
+                    let best = best_fit(chosen.iter().filter_map(|&i| {
+                        let start = if i == 0 {
+                            first
+                        } else {
+                            at_depth(&candidates[i])
+                        };
+                        refine_pose(camera, model, &start, mask, &fit, search, ps)
                     }));
                     // No search ran (too small a mask): the distance alone, as without turns.
-                    e.pose = best.map_or_else(|| at_depth(&e.pose), |f| f.pose);
+                    e.pose = best.map_or(first, |f| f.pose);
                 }
             }
             prediction.timings.pnp_ms += ms(t);

@@ -7,10 +7,13 @@
 //! the distance along that ray whose rendered silhouette best explains the predicted mask
 //! ([`refine_depth`]); then it turns the object and moves it along its ray where the
 //! silhouette fits better still, held by the keypoints ([`refine_pose`]), which corrects
-//! about half of PnP's rotation error (searched from both PnP modes' poses, [`best_fit`]).
+//! about half of PnP's rotation error. Its starts are screened ([`screen_starts`]) from both
+//! PnP modes' poses and those with one keypoint left out ([`leave_one_out_poses`]), and the
+//! best of their searches is kept ([`best_fit`]).
 
 use dpvl_data::Mesh;
 use dpvl_geometry::crop::mask_box;
+use dpvl_geometry::pnp::solve_pnp;
 use dpvl_geometry::{Camera, Pose};
 use dpvl_render::raster::{closed_and_outward, silhouette_overlap};
 use nalgebra::{Point2, Rotation3, Vector3};
@@ -81,6 +84,14 @@ pub struct PoseSearch {
     /// rather than from the asked mode's alone: where they disagree, one of them is often
     /// nearer the truth, and the fit tells which (docs/EXPERIMENTS.md).
     pub from_both_pnp_modes: bool,
+    /// Also consider PnP's poses with each of the 9 keypoints left out in turn: where one vote
+    /// is far off (a part of the object hidden or mistaken), the pose without it is often the
+    /// one to start from.
+    pub leave_one_out: bool,
+    /// Search from this many of the candidate starts (the PnP modes' poses, then the
+    /// leave-one-out ones), the ones the objective ranks highest at PnP's distance
+    /// ([`screen_starts`]); the best fit of their searches is kept.
+    pub starts: usize,
 }
 
 impl Default for PoseSearch {
@@ -99,6 +110,24 @@ impl Default for PoseSearch {
             keypoint_cap_px: 20.0,
             max_rounds: 30,
             from_both_pnp_modes: true,
+            // Screening 11 candidates for 2 searches: the ape 48 -> 53% ADD(-S), the driller
+            // 62 -> 69% and 69 -> 74% 2D projection on the upright held-out photos, at the
+            // cost of two searches as before (docs/EXPERIMENTS.md, "Leave-one-out starts").
+            leave_one_out: true,
+            starts: 2,
+        }
+    }
+}
+
+impl PoseSearch {
+    /// The search from the asked PnP mode's pose alone: no other candidates, one search (the
+    /// fastest; `--silhouette-one-start`).
+    pub fn one_start(self) -> PoseSearch {
+        PoseSearch {
+            from_both_pnp_modes: false,
+            leave_one_out: false,
+            starts: 1,
+            ..self
         }
     }
 }
@@ -182,6 +211,62 @@ pub struct PoseFit {
     pub score: f64,
 }
 
+/// What [`refine_pose`] maximises on one mask and one set of voted keypoints: the
+/// silhouette's agreement with the mask (in full-resolution pixels, whatever resolution it is
+/// rendered at) less `keypoint_weight` times the keypoints' squared reprojection errors, each
+/// capped so that one badly voted keypoint cannot outweigh the outline.
+pub struct PoseObjective<'a> {
+    cam: Camera,
+    mask: Vec<bool>,
+    model: &'a SilhouetteModel,
+    keypoints: &'a KeypointFit<'a>,
+    full: Camera,
+    area: f64,
+    cap: f64,
+    outside_cost: f64,
+    keypoint_weight: f64,
+}
+
+impl<'a> PoseObjective<'a> {
+    pub fn new(
+        cam: &Camera,
+        model: &'a SilhouetteModel,
+        mask: &[bool],
+        keypoints: &'a KeypointFit<'a>,
+        search: &DepthSearch,
+        ps: &PoseSearch,
+    ) -> Self {
+        let (small, small_mask) = working_resolution(cam, mask, search.max_side);
+        PoseObjective {
+            area: (cam.width as f64 / small.width as f64).powi(2),
+            cam: small,
+            mask: small_mask,
+            model,
+            keypoints,
+            full: *cam,
+            cap: ps.keypoint_cap_px.powi(2),
+            outside_cost: search.outside_cost,
+            keypoint_weight: ps.keypoint_weight,
+        }
+    }
+
+    pub fn score(&self, p: &Pose) -> f64 {
+        let outline = silhouette_agreement(&self.cam, self.model, p, &self.mask, self.outside_cost);
+        let reprojection: f64 = self
+            .keypoints
+            .model
+            .iter()
+            .zip(self.keypoints.image)
+            .map(|(x, u)| {
+                self.full
+                    .project(&p.transform(x))
+                    .map_or(self.cap, |q| (q - u).norm_squared().min(self.cap))
+            })
+            .sum();
+        outline * self.area - self.keypoint_weight * reprojection
+    }
+}
+
 /// `pose` (already at its silhouette's distance, [`refine_depth`]) turned and moved along its
 /// ray to where the silhouette explains `mask` best, less what the keypoints' reprojection
 /// error costs; `None` when the mask is too small to say. PnP's rotation is 11-12 degrees off
@@ -199,23 +284,8 @@ pub fn refine_pose(
     if !can_refine(cam, pose, mask, search) || keypoints.model.len() != keypoints.image.len() {
         return None;
     }
-    let (small, small_mask) = working_resolution(cam, mask, search.max_side);
-    // The silhouette's counts in full-resolution pixels, whatever resolution it is searched at.
-    let area = (cam.width as f64 / small.width as f64).powi(2);
-    let cap = ps.keypoint_cap_px.powi(2);
-    let score = |p: &Pose| -> f64 {
-        let outline = silhouette_agreement(&small, model, p, &small_mask, search.outside_cost);
-        let reprojection: f64 = keypoints
-            .model
-            .iter()
-            .zip(keypoints.image)
-            .map(|(x, u)| {
-                cam.project(&p.transform(x))
-                    .map_or(cap, |q| (q - u).norm_squared().min(cap))
-            })
-            .sum();
-        outline * area - ps.keypoint_weight * reprojection
-    };
+    let objective = PoseObjective::new(cam, model, mask, keypoints, search, ps);
+    let score = |p: &Pose| objective.score(p);
     let (mut turn, min_turn) = (
         ps.rotation_step_deg.0.to_radians(),
         ps.rotation_step_deg.1.to_radians(),
@@ -254,6 +324,58 @@ pub fn refine_pose(
         pose: best.0,
         score: best.1,
     })
+}
+
+/// Plain PnP's pose on each `model.len() - 1` of the keypoints (one left out in turn), those
+/// in front of the camera: candidate starts for [`refine_pose`] where one vote is far off.
+pub fn leave_one_out_poses(
+    model: &[Vector3<f64>],
+    image: &[Point2<f64>],
+    cam: &Camera,
+) -> Vec<Pose> {
+    (0..model.len().min(image.len()))
+        .filter_map(|out| {
+            let (m, i): (Vec<Vector3<f64>>, Vec<Point2<f64>>) = model
+                .iter()
+                .zip(image)
+                .enumerate()
+                .filter(|(k, _)| *k != out)
+                .map(|(_, (x, u))| (*x, *u))
+                .unzip();
+            solve_pnp(&m, &i, cam, None)
+                .ok()
+                .filter(|p| p.is_finite() && p.t.z > 0.0)
+        })
+        .collect()
+}
+
+/// Which of `candidates` to search from: the indices of the `keep` that `objective` ranks
+/// highest once each is moved along its own ray to `depth` (mm, the first candidate's distance
+/// on the silhouette), the earlier of equals first; all of them, in order, when there are no
+/// more than `keep`. Scoring a start costs one render, a search a few hundred.
+pub fn screen_starts(
+    objective: &PoseObjective,
+    candidates: &[Pose],
+    depth: f64,
+    keep: usize,
+) -> Vec<usize> {
+    if candidates.len() <= keep {
+        return (0..candidates.len()).collect();
+    }
+    let mut scored: Vec<(usize, f64)> = candidates
+        .iter()
+        .enumerate()
+        .map(|(i, p)| {
+            let moved = Pose {
+                r: p.r,
+                t: p.t * (depth / p.t.z),
+            };
+            (i, objective.score(&moved))
+        })
+        .collect();
+    // Stable: on a tie the earlier candidate (the asked PnP mode's) stays ahead.
+    scored.sort_by(|a, b| b.1.total_cmp(&a.1));
+    scored.into_iter().take(keep).map(|(i, _)| i).collect()
 }
 
 /// The best of several searches' ends (one per start): the highest score, the earliest of
@@ -493,6 +615,57 @@ mod tests {
             "{} against {}",
             near.score,
             far.score
+        );
+    }
+
+    #[test]
+    fn a_vote_far_off_is_left_out_by_one_start_and_the_screen_keeps_that_one() {
+        let cam = Camera::LINEMOD;
+        let (mesh, sm) = (ape(), ape_model());
+        let truth = pose(700.0);
+        let mask = silhouette(&cam, &mesh, &truth).mask;
+        let (model, mut image) = keypoints_seen(&cam, &mesh, &truth);
+        let bad = 3;
+        image[bad] += nalgebra::Vector2::new(18.0, -14.0);
+        let all = solve_pnp(&model, &image, &cam, None).unwrap();
+        let starts = leave_one_out_poses(&model, &image, &cam);
+        assert_eq!(starts.len(), 9);
+        // Without the bad vote PnP is exact; with it, it is off.
+        let without = &starts[bad];
+        assert!(degrees_apart(without, &truth) < 1e-6);
+        assert!((without.t - truth.t).norm() < 1e-6);
+        let off = degrees_apart(&all, &truth);
+        assert!(off > 2.0, "PnP on all 9 only {off:.2} deg off");
+        // The screen, at the distance of the first (all-9) start, keeps the start without the
+        // bad vote among 2 of the 10.
+        let fit = KeypointFit {
+            model: &model,
+            image: &image,
+            centre: model[8],
+        };
+        let (s, ps) = (DepthSearch::default(), PoseSearch::default());
+        let objective = PoseObjective::new(&cam, &sm, &mask, &fit, &s, &ps);
+        let first = refine_depth(&cam, &sm, &all, &mask, &s).unwrap();
+        let mut candidates = vec![all];
+        candidates.extend(starts.iter().copied());
+        let kept = screen_starts(&objective, &candidates, first.t.z, 2);
+        assert!(kept.contains(&(1 + bad)), "kept {kept:?}");
+        // And the search from it ends nearer the truth than the search from PnP's pose.
+        let end = |p: &Pose| {
+            let p = refine_depth(&cam, &sm, p, &mask, &s).unwrap();
+            refine_pose(&cam, &sm, &p, &mask, &fit, &s, &ps).unwrap()
+        };
+        let (from_all, from_without) = (end(&all), end(without));
+        let (da, dw) = (
+            degrees_apart(&from_all.pose, &truth),
+            degrees_apart(&from_without.pose, &truth),
+        );
+        assert!(dw < 1.0 && dw < da, "{dw:.2} against {da:.2} deg");
+        assert!(best_fit([from_all, from_without]).unwrap().score == from_without.score);
+        // With no more candidates than starts, all are kept, in order.
+        assert_eq!(
+            screen_starts(&objective, &candidates[..2], first.t.z, 2),
+            [0, 1]
         );
     }
 

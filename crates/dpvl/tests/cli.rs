@@ -228,6 +228,8 @@ fn silhouette_settings_with_the_search_off_are_refused() {
             &["--silhouette-keypoint-weight", "0.3"],
             "--no-silhouette-pose",
         ),
+        (&["--silhouette-no-leave-one-out"], "--no-silhouette-pose"),
+        (&["--silhouette-no-leave-one-out"], "--silhouette-one-start"),
     ] {
         let mut args = vec![
             "predict",

@@ -225,6 +225,23 @@ fn bad_train_settings_are_errors() {
     ] {
         fails_cleanly(&dpvl(&base(&[m])), "--minutes must be");
     }
+    // Photometric settings out of range, before any data is read.
+    for (flag, needle) in [
+        ("--jitter=0.1,0.1,0.05,0.9", "the hue jitter"),
+        ("--jitter=1.5,0.1,0.05,0.05", "the brightness jitter"),
+        ("--channel-gain=-0.1", "the channel gain"),
+        ("--noise=nan", "the noise sigma"),
+        ("--noise=100", "the noise sigma"),
+    ] {
+        fails_cleanly(&dpvl(&base(&[flag])), needle);
+    }
+    // Not four numbers: a usage error from the parser.
+    for bad in ["--jitter=0.1,0.1", "--jitter=0.1,a,0.1,0.1"] {
+        let o = dpvl(&base(&[bad]));
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert_eq!(o.status.code(), Some(2), "{bad}: {err}");
+        assert!(err.contains("--jitter"), "{bad}: {err}");
+    }
     // A folder that is not a BOP dataset.
     fails_cleanly(&dpvl(&base(&[])), "no BOP scene");
     std::fs::remove_dir_all(&dir).unwrap();
@@ -298,5 +315,11 @@ fn the_default_recipe_is_zoom96_with_a_tenth_of_negative_windows() {
         other => panic!("the default size is {other:?}"),
     }
     assert_eq!(meta.config["background_crops"].as_f64(), Some(0.1));
+    // PVNet's colour jitter, and no channel gains or noise unless asked for.
+    let p: dpvl_net::train::Photometric =
+        serde_json::from_value(meta.config["photometric"].clone()).unwrap();
+    assert_eq!((p.brightness, p.contrast), (0.1, 0.1));
+    assert_eq!((p.saturation, p.hue), (0.05, 0.05));
+    assert_eq!((p.channel_gain, p.noise), (0.0, 0.0));
     std::fs::remove_dir_all(&dir).unwrap();
 }

@@ -82,6 +82,10 @@ pub enum Bench {
         /// --silhouette-one-start`.
         #[arg(long, requires = "model", conflicts_with = "no_silhouette_pose")]
         silhouette_one_start: bool,
+        /// With --model: rank the two PnP modes' poses alone, as `predict
+        /// --silhouette-no-leave-one-out`.
+        #[arg(long, requires = "model", conflicts_with_all = ["no_silhouette_pose", "silhouette_one_start"])]
+        silhouette_no_leave_one_out: bool,
         /// Zoom-in: how many of the locator's regions are zoomed in on (as `predict`).
         #[arg(long, default_value_t = 3, value_parser = clap::value_parser!(u16).range(1..=64))]
         locator_candidates: u16,
@@ -175,6 +179,7 @@ pub fn run(which: Bench) -> Result<()> {
             model,
             no_silhouette_pose,
             silhouette_one_start,
+            silhouette_no_leave_one_out,
             locator_candidates,
             zoom_refinements,
             precision,
@@ -187,9 +192,16 @@ pub fn run(which: Bench) -> Result<()> {
                 locator_candidates: locator_candidates as usize,
                 zoom_refinements: zoom_refinements as usize,
                 silhouette_depth: Some(crate::silhouette_depth::DepthSearch {
-                    pose: (!no_silhouette_pose).then(|| crate::silhouette_depth::PoseSearch {
-                        from_both_pnp_modes: !silhouette_one_start,
-                        ..Default::default()
+                    pose: (!no_silhouette_pose).then(|| {
+                        let ps = crate::silhouette_depth::PoseSearch {
+                            leave_one_out: !silhouette_no_leave_one_out,
+                            ..Default::default()
+                        };
+                        if silhouette_one_start {
+                            ps.one_start()
+                        } else {
+                            ps
+                        }
                     }),
                     ..Default::default()
                 }),

@@ -200,10 +200,15 @@ pub struct PredictFlags {
     /// silhouette pixels (default: `PoseSearch`'s).
     #[arg(long, value_parser = parse_weight, conflicts_with_all = ["no_silhouette_pose", "no_silhouette_depth"])]
     pub silhouette_keypoint_weight: Option<f64>,
-    /// The silhouette's pose search: start from --pnp's pose alone. By default it also starts
-    /// from the other PnP mode's pose and keeps the better fit (twice the renders).
+    /// The silhouette's pose search: start from --pnp's pose alone. By default it ranks the
+    /// PnP modes' poses and the 9 with one keypoint left out, searches from the best 2 and
+    /// keeps the better fit (twice the renders).
     #[arg(long, conflicts_with_all = ["no_silhouette_pose", "no_silhouette_depth"])]
     pub silhouette_one_start: bool,
+    /// The silhouette's pose search: rank the two PnP modes' poses alone, without the ones
+    /// with a keypoint left out (the twelfth session's default, for comparison).
+    #[arg(long, conflicts_with_all = ["no_silhouette_pose", "no_silhouette_depth", "silhouette_one_start"])]
+    pub silhouette_no_leave_one_out: bool,
     #[command(flatten)]
     pub run: RunFlags,
 }
@@ -222,12 +227,17 @@ impl PredictFlags {
             silhouette_depth: (!self.no_silhouette_depth).then(|| DepthSearch {
                 pose: (!self.no_silhouette_pose).then(|| {
                     let d = PoseSearch::default();
-                    PoseSearch {
+                    let ps = PoseSearch {
                         keypoint_weight: self
                             .silhouette_keypoint_weight
                             .unwrap_or(d.keypoint_weight),
-                        from_both_pnp_modes: !self.silhouette_one_start,
+                        leave_one_out: !self.silhouette_no_leave_one_out,
                         ..d
+                    };
+                    if self.silhouette_one_start {
+                        ps.one_start()
+                    } else {
+                        ps
                     }
                 }),
                 ..Default::default()

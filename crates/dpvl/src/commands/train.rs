@@ -8,7 +8,7 @@ use dpvl_data::bop::read_models_info;
 use dpvl_data::{BopDataset, Mesh};
 use dpvl_geometry::object_keypoints;
 use dpvl_net::samples::{BatchSize, TrainingSet};
-use dpvl_net::train::{train, ObjectSpec, RunOptions, TrainConfig};
+use dpvl_net::train::{train, ObjectSpec, Photometric, RunOptions, TrainConfig};
 use std::path::PathBuf;
 use std::time::Instant;
 
@@ -109,6 +109,17 @@ pub struct Args {
     /// Default: 0.1 with zoomN (the shipped models' recipe), 0.25 otherwise.
     #[arg(long, alias = "negatives")]
     pub background_crops: Option<f64>,
+    /// Colour jitter as brightness,contrast,saturation,hue (torchvision's ColorJitter ranges;
+    /// PVNet's by default). Larger ranges, with --channel-gain and --noise, are for the gap
+    /// between renders and a real camera.
+    #[arg(long, default_value = "0.1,0.1,0.05,0.05", value_parser = parse_jitter)]
+    pub jitter: [f32; 4],
+    /// Scale each colour channel by its own factor in 1 +/- G (a camera's colour cast).
+    #[arg(long, default_value_t = 0.0)]
+    pub channel_gain: f32,
+    /// Gaussian sensor noise: each sample draws a sigma in [0, SIGMA] 8-bit levels.
+    #[arg(long, default_value_t = 0.0)]
+    pub noise: f32,
     /// Task balancing between segmentation and the vector field (with DPVL): fixed
     /// weights of 1, or GradNorm's learnable weights (paper Sec. 3.3).
     #[arg(long, default_value = "fixed")]
@@ -146,6 +157,22 @@ pub struct Args {
     pub val_count: usize,
 }
 
+/// `--jitter`'s four comma-separated numbers (their ranges are checked with the rest of the
+/// run's settings).
+fn parse_jitter(s: &str) -> Result<[f32; 4], String> {
+    let v: Vec<f32> = s
+        .split(',')
+        .map(|x| x.trim().parse::<f32>())
+        .collect::<Result<_, _>>()
+        .map_err(|e| format!("'{s}': {e}"))?;
+    v.try_into().map_err(|v: Vec<f32>| {
+        format!(
+            "'{s}': expected 4 numbers (brightness,contrast,saturation,hue), got {}",
+            v.len()
+        )
+    })
+}
+
 pub fn run(a: Args) -> Result<()> {
     let size = parse_size(&a.size)?;
     let background_crops = a.background_crops.unwrap_or(match size {
@@ -169,8 +196,17 @@ pub fn run(a: Args) -> Result<()> {
         warmup_steps: a.warmup_steps,
         cosine_steps: a.cosine_steps,
         lr_min: a.lr_min,
+        photometric: Photometric {
+            brightness: a.jitter[0],
+            contrast: a.jitter[1],
+            saturation: a.jitter[2],
+            hue: a.jitter[3],
+            channel_gain: a.channel_gain,
+            noise: a.noise,
+        },
         ..Default::default()
     };
+    config.photometric.check()?;
     if !a.val.is_empty() && a.val_count == 0 {
         bail!("--val-count must be at least 1 when --val is given");
     }
