@@ -44,6 +44,7 @@ HELD_OCCLUDERS=("$D/obj_000006.ply" "$D/obj_000011.ply")
 # The 5:1 split of the photos, by sorted name: every 6th is held out.
 B=$ROOT/bg
 if [ ! -d "$B/held" ]; then
+    rm -rf "$B/train.part" "$B/held.part" # a killed split's, never a finished one
     mkdir -p "$B/train.part" "$B/held.part"
     find "$P" -maxdepth 1 -type f -printf '%f\n' | sort \
         | awk '{print (NR % 6 == 0 ? "held" : "train"), $0}' \
@@ -52,7 +53,7 @@ if [ ! -d "$B/held" ]; then
     mv "$B/held.part" "$B/held"
 fi
 
-make() { # set name, seed, count, then synth's own flags
+make_set() { # set name, seed, count, then synth's own flags
     local out=$ROOT/$PREFIX$1$SUFFIX seed=$2 count=$3
     shift 3
     [ -d "$out" ] && { echo "make_data.sh: $out exists, skipped"; return 0; }
@@ -67,10 +68,10 @@ WANT=("$@")
 [ ${#WANT[@]} -gt 0 ] || WANT=(train train_proc held held_proc)
 for set in "${WANT[@]}"; do
     case $set in
-    train) make train "${SEEDS[0]}" $((4000 / SCALE)) --distractors "${OCCLUDERS[@]}" --backgrounds "$B/train" ;;
-    train_proc) make train_proc "${SEEDS[1]}" $((2000 / SCALE)) --distractors "${OCCLUDERS[@]}" ;;
-    held) make held "${SEEDS[2]}" 100 --distractors "${HELD_OCCLUDERS[@]}" --backgrounds "$B/held" ;;
-    held_proc) make held_proc "${SEEDS[3]}" 100 --distractors "${HELD_OCCLUDERS[@]}" ;;
+    train) make_set train "${SEEDS[0]}" $((4000 / SCALE)) --distractors "${OCCLUDERS[@]}" --backgrounds "$B/train" ;;
+    train_proc) make_set train_proc "${SEEDS[1]}" $((2000 / SCALE)) --distractors "${OCCLUDERS[@]}" ;;
+    held) make_set held "${SEEDS[2]}" 100 --distractors "${HELD_OCCLUDERS[@]}" --backgrounds "$B/held" ;;
+    held_proc) make_set held_proc "${SEEDS[3]}" 100 --distractors "${HELD_OCCLUDERS[@]}" ;;
     *) echo "make_data.sh: no set $set (train, train_proc, held, held_proc)" >&2; exit 2 ;;
     esac
 done

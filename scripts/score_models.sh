@@ -20,6 +20,9 @@ DPVL=${DPVL:-$REPO/target/release/dpvl}
 SHARED=${SHARED:-$REPO/../shared}
 SETS=${SETS:-ape_held ape_proc ape_lmo drill_held drill_proc drill_lmo}
 mkdir -p "$OUT"
+rm -f "$OUT/summary.txt"
+first=plain # eval's first table is --pnp's mode
+[[ " $* " == *" --pnp uncertainty "* || " $* " == *" --pnp=uncertainty "* ]] && first=uncertainty
 export DPVL SHARED
 for set in $SETS; do
     case $set in
@@ -28,18 +31,20 @@ for set in $SETS; do
     *) echo "score_models.sh: no set $set" >&2; exit 2 ;;
     esac
     case $set in
-    *_held) data=$ROOT/${prefix}held_upright objects=() ;;
-    *_proc) data=$ROOT/${prefix}held_proc_upright objects=() ;;
-    *_lmo) data=$SHARED/data/lmo objects=(--objects "$obj") ;;
+    *_held) data=$ROOT/${prefix}held_upright objects=() made=held ;;
+    *_proc) data=$ROOT/${prefix}held_proc_upright objects=() made=held_proc ;;
+    *_lmo) data=$SHARED/data/lmo objects=(--objects "$obj") made= ;;
     esac
     if [ ! -d "$data" ]; then
-        "$REPO/scripts/make_data.sh" "$data_obj" "$ROOT" upright "${set#*_}" > /dev/null
+        [ -n "$made" ] || { echo "score_models.sh: no LM-O at $data (set SHARED)" >&2; exit 1; }
+        "$REPO/scripts/make_data.sh" "$data_obj" "$ROOT" upright "$made" > /dev/null
     fi
     log=$OUT/$set.log
     "$DPVL" eval --checkpoint "$model" --dataset "$data" "${objects[@]}" --out "$OUT/$set" \
         --both-pnp "$@" > "$log" 2>&1 || { echo "score_models.sh: $set failed, see $log" >&2; exit 1; }
-    # The table's object rows: the first for plain PnP, the second for uncertainty.
-    grep -E '^(ape|driller) ' "$log" | awk -v s="$set" 'NR == 1 {m = "plain"} NR == 2 {m = "uncertainty"}
-        {printf "%-11s %-12s instances %s, estimated %s, ADD(-S) %s%%, 2D projection %s%%\n", s, m, $2, $3, $4, $5}' \
-        | tee -a "$OUT/summary.txt"
+    # The table's object rows: the first for --pnp's mode, the second for the other, which
+    # eval names in the line before its table ("the same votes, uncertainty PnP:").
+    awk -v s="$set" -v m="$first" '/^the same votes, / {m = $4} /^(ape|driller) / {
+            printf "%-11s %-12s instances %s, estimated %s, ADD(-S) %s%%, 2D projection %s%%\n", s, m, $2, $3, $4, $5
+        }' "$log" | tee -a "$OUT/summary.txt"
 done

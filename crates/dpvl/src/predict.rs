@@ -534,9 +534,10 @@ impl Predictor {
     }
 
     /// The found pose moved along its ray to where the object's silhouette fits the predicted
-    /// mask best, then turned where it fits better still (searched from both PnP modes' poses,
-    /// the better fit kept), when `opts` asks for it and the mesh is known; its time counts
-    /// as PnP's.
+    /// mask best, then turned where it fits better still, when `opts` asks for it and the mesh
+    /// is known. The turns are searched from the best starts of several (both PnP modes' poses
+    /// and those with one keypoint left out, [`screen_starts`]) and the best fit is kept; the
+    /// time counts as PnP's.
     fn refine_depth_on_silhouette(
         &self,
         prediction: &mut Prediction,
@@ -567,11 +568,14 @@ impl Predictor {
                     if ps.leave_one_out {
                         candidates.extend(leave_one_out_poses(&self.keypoints_3d, &image, camera));
                     }
-                    // The asked mode's pose at its distance: the screen's depth, and the first
-                    // start's own, so that it is searched once.
+                    // The asked mode's pose at its distance: the depth the screen moves every
+                    // candidate to, and that start's own, so that its distance is searched once.
                     let first = at_depth(&e.pose);
-                    let objective = PoseObjective::new(camera, model, mask, &fit, search, ps);
-                    let chosen = screen_starts(&objective, &candidates, first.t.z, ps.starts);
+                    let chosen = match PoseObjective::new(camera, model, mask, &fit, search, ps) {
+                        Some(o) => screen_starts(&o, &candidates, first.t.z, ps.starts),
+                        // Too small a mask to judge by: no search could run either.
+                        None => Vec::new(),
+                    };
                     let best = best_fit(chosen.iter().filter_map(|&i| {
                         let start = if i == 0 {
                             first

@@ -80,17 +80,17 @@ pub struct PoseSearch {
     pub keypoint_cap_px: f64,
     /// At most this many rounds of 8 renders.
     pub max_rounds: usize,
-    /// Search from the pose of each PnP mode (plain and uncertainty), keeping the better fit,
-    /// rather than from the asked mode's alone: where they disagree, one of them is often
-    /// nearer the truth, and the fit tells which (docs/EXPERIMENTS.md).
+    /// Also consider the other PnP mode's pose (plain or uncertainty) as a start: where the
+    /// two disagree, one of them is often nearer the truth, and the fit tells which
+    /// (docs/EXPERIMENTS.md, "Two starts").
     pub from_both_pnp_modes: bool,
     /// Also consider PnP's poses with each of the 9 keypoints left out in turn: where one vote
     /// is far off (a part of the object hidden or mistaken), the pose without it is often the
     /// one to start from.
     pub leave_one_out: bool,
     /// Search from this many of the candidate starts (the PnP modes' poses, then the
-    /// leave-one-out ones), the ones the objective ranks highest at PnP's distance
-    /// ([`screen_starts`]); the best fit of their searches is kept.
+    /// leave-one-out ones), the ones the objective ranks highest at the asked pose's distance
+    /// on the silhouette ([`screen_starts`]); the best fit of their searches is kept.
     pub starts: usize,
 }
 
@@ -110,9 +110,9 @@ impl Default for PoseSearch {
             keypoint_cap_px: 20.0,
             max_rounds: 30,
             from_both_pnp_modes: true,
-            // Screening 11 candidates for 2 searches: the ape 48 -> 53% ADD(-S), the driller
-            // 62 -> 69% and 69 -> 74% 2D projection on the upright held-out photos, at the
-            // cost of two searches as before (docs/EXPERIMENTS.md, "Leave-one-out starts").
+            // Screening 11 candidates for 2 searches: the ape 48 -> 52% ADD(-S), the driller
+            // 62 -> 69% and 69 -> 73% 2D projection on the upright held-out photos, for longer
+            // searches (docs/EXPERIMENTS.md, "Leave-one-out starts").
             leave_one_out: true,
             starts: 2,
         }
@@ -228,6 +228,8 @@ pub struct PoseObjective<'a> {
 }
 
 impl<'a> PoseObjective<'a> {
+    /// The objective on `mask` (the camera's size), at the working resolution `search` asks
+    /// for; `None` when the mask is not the camera's size or too small to judge a silhouette by.
     pub fn new(
         cam: &Camera,
         model: &'a SilhouetteModel,
@@ -235,9 +237,12 @@ impl<'a> PoseObjective<'a> {
         keypoints: &'a KeypointFit<'a>,
         search: &DepthSearch,
         ps: &PoseSearch,
-    ) -> Self {
+    ) -> Option<Self> {
+        if !mask_can_judge(cam, mask, search) {
+            return None;
+        }
         let (small, small_mask) = working_resolution(cam, mask, search.max_side);
-        PoseObjective {
+        Some(PoseObjective {
             area: (cam.width as f64 / small.width as f64).powi(2),
             cam: small,
             mask: small_mask,
@@ -247,9 +252,10 @@ impl<'a> PoseObjective<'a> {
             cap: ps.keypoint_cap_px.powi(2),
             outside_cost: search.outside_cost,
             keypoint_weight: ps.keypoint_weight,
-        }
+        })
     }
 
+    /// Higher is better: comparable between poses on the same mask and keypoints.
     pub fn score(&self, p: &Pose) -> f64 {
         let outline = silhouette_agreement(&self.cam, self.model, p, &self.mask, self.outside_cost);
         let reprojection: f64 = self
@@ -284,7 +290,7 @@ pub fn refine_pose(
     if !can_refine(cam, pose, mask, search) || keypoints.model.len() != keypoints.image.len() {
         return None;
     }
-    let objective = PoseObjective::new(cam, model, mask, keypoints, search, ps);
+    let objective = PoseObjective::new(cam, model, mask, keypoints, search, ps)?;
     let score = |p: &Pose| objective.score(p);
     let (mut turn, min_turn) = (
         ps.rotation_step_deg.0.to_radians(),
@@ -379,7 +385,7 @@ pub fn screen_starts(
 }
 
 /// The best of several searches' ends (one per start): the highest score, the earliest of
-/// equals, so that the asked PnP mode's start, which comes first, keeps its pose on a tie.
+/// equals, so that on a tie the start given first (the one the screen ranked highest) wins.
 pub fn best_fit(fits: impl IntoIterator<Item = PoseFit>) -> Option<PoseFit> {
     fits.into_iter().fold(None, |best, f| match best {
         Some(b) if b.score >= f.score => Some(b),
@@ -390,10 +396,13 @@ pub fn best_fit(fits: impl IntoIterator<Item = PoseFit>) -> Option<PoseFit> {
 /// Whether `mask` (the camera's size) has pixels enough to judge a silhouette by, and `pose`
 /// is a finite pose in front of the camera: what both searches need.
 fn can_refine(cam: &Camera, pose: &Pose, mask: &[bool], search: &DepthSearch) -> bool {
+    mask_can_judge(cam, mask, search) && pose.is_finite() && pose.t.z > 0.0
+}
+
+/// Whether `mask` is the camera's size and has pixels enough to judge a silhouette by.
+fn mask_can_judge(cam: &Camera, mask: &[bool], search: &DepthSearch) -> bool {
     mask.len() == (cam.width * cam.height) as usize
         && mask.iter().filter(|m| **m).count() >= search.min_mask_pixels.max(1)
-        && pose.is_finite()
-        && pose.t.z > 0.0
 }
 
 /// `pose` turned by the axis-angle `v` (camera frame) about the model point `centre`.
@@ -644,7 +653,11 @@ mod tests {
             centre: model[8],
         };
         let (s, ps) = (DepthSearch::default(), PoseSearch::default());
-        let objective = PoseObjective::new(&cam, &sm, &mask, &fit, &s, &ps);
+        let objective = PoseObjective::new(&cam, &sm, &mask, &fit, &s, &ps).expect("a mask");
+        // A mask too small to judge by, or not the camera's size, has no objective.
+        let empty = vec![false; mask.len()];
+        assert!(PoseObjective::new(&cam, &sm, &empty, &fit, &s, &ps).is_none());
+        assert!(PoseObjective::new(&cam, &sm, &mask[1..], &fit, &s, &ps).is_none());
         let first = refine_depth(&cam, &sm, &all, &mask, &s).unwrap();
         let mut candidates = vec![all];
         candidates.extend(starts.iter().copied());

@@ -200,13 +200,13 @@ pub struct PredictFlags {
     /// silhouette pixels (default: `PoseSearch`'s).
     #[arg(long, value_parser = parse_weight, conflicts_with_all = ["no_silhouette_pose", "no_silhouette_depth"])]
     pub silhouette_keypoint_weight: Option<f64>,
-    /// The silhouette's pose search: start from --pnp's pose alone. By default it ranks the
-    /// PnP modes' poses and the 9 with one keypoint left out, searches from the best 2 and
-    /// keeps the better fit (twice the renders).
+    /// The silhouette's pose search: start from --pnp's pose alone (the fastest). By default
+    /// it ranks the PnP modes' poses and the 9 with one keypoint left out, searches from the
+    /// best 2 and keeps the better fit (2.5x the time of one start, docs/BENCHMARKS.md).
     #[arg(long, conflicts_with_all = ["no_silhouette_pose", "no_silhouette_depth"])]
     pub silhouette_one_start: bool,
-    /// The silhouette's pose search: rank the two PnP modes' poses alone, without the ones
-    /// with a keypoint left out (the twelfth session's default, for comparison).
+    /// The silhouette's pose search: search from the two PnP modes' poses alone, without the
+    /// ones with a keypoint left out (the search before those, for comparison).
     #[arg(long, conflicts_with_all = ["no_silhouette_pose", "no_silhouette_depth", "silhouette_one_start"])]
     pub silhouette_no_leave_one_out: bool,
     #[command(flatten)]
