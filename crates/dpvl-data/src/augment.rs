@@ -10,6 +10,7 @@ use dpvl_geometry::crop::{mask_box, Crop, CropRule};
 use image::RgbImage;
 use nalgebra::{Matrix3, Point2, Vector3};
 use rand::Rng;
+use serde::{Deserialize, Serialize};
 
 #[derive(Clone, Debug)]
 pub struct AugmentConfig {
@@ -22,16 +23,68 @@ pub struct AugmentConfig {
     /// background, and on whole images it then fires on them.
     pub background_crops: f64,
     pub blur_probability: f64,
+    pub photometric: Photometric,
+}
+
+/// The colour part of the augmentation, as a training run records it: torchvision-style
+/// colour jitter (PVNet's 0.1, 0.1, 0.05, 0.05 by default), then per-channel gains and
+/// Gaussian sensor noise (off by default), which stand in for a real camera's colour cast and
+/// noise that the renders lack.
+#[derive(Clone, Copy, Debug, Serialize, Deserialize, PartialEq)]
+pub struct Photometric {
     pub brightness: f32,
     pub contrast: f32,
     pub saturation: f32,
     pub hue: f32,
     /// Each colour channel is scaled by its own factor in 1 +/- this (a camera's white
     /// balance; the hue rotation keeps the grey axis, a colour cast does not).
+    #[serde(default)]
     pub channel_gain: f32,
     /// Gaussian sensor noise: each image draws a sigma in [0, this] (8-bit levels) and adds
     /// independent noise of that sigma to every pixel and channel.
+    #[serde(default)]
     pub noise: f32,
+}
+
+impl Photometric {
+    /// No colour change at all.
+    pub const NONE: Photometric = Photometric {
+        brightness: 0.0,
+        contrast: 0.0,
+        saturation: 0.0,
+        hue: 0.0,
+        channel_gain: 0.0,
+        noise: 0.0,
+    };
+
+    /// A message naming the first setting out of its range.
+    pub fn check(&self) -> Result<(), String> {
+        let within = |name: &str, v: f32, hi: f32| -> Result<(), String> {
+            if !(v.is_finite() && (0.0..=hi).contains(&v)) {
+                return Err(format!("{name} must be in [0, {hi}], got {v}"));
+            }
+            Ok(())
+        };
+        within("the brightness jitter", self.brightness, 0.95)?;
+        within("the contrast jitter", self.contrast, 0.95)?;
+        within("the saturation jitter", self.saturation, 1.0)?;
+        within("the hue jitter", self.hue, 0.5)?;
+        within("the channel gain", self.channel_gain, 0.95)?;
+        within("the noise sigma", self.noise, 64.0)
+    }
+}
+
+impl Default for Photometric {
+    fn default() -> Self {
+        Photometric {
+            brightness: 0.1,
+            contrast: 0.1,
+            saturation: 0.05,
+            hue: 0.05,
+            channel_gain: 0.0,
+            noise: 0.0,
+        }
+    }
 }
 
 impl Default for AugmentConfig {
@@ -42,12 +95,7 @@ impl Default for AugmentConfig {
             min_overlap: 0.8,
             background_crops: 0.0,
             blur_probability: 0.5,
-            brightness: 0.1,
-            contrast: 0.1,
-            saturation: 0.05,
-            hue: 0.05,
-            channel_gain: 0.0,
-            noise: 0.0,
+            photometric: Photometric::default(),
         }
     }
 }
@@ -231,9 +279,10 @@ fn photometric<R: Rng>(rng: &mut R, image: &mut RgbImage, cfg: &AugmentConfig) {
         let sigma = [0.8f32, 1.1, 1.4, 1.7][rng.gen_range(0..4)];
         *image = image::imageops::blur(image, sigma);
     }
-    color_jitter(rng, image, cfg);
-    if cfg.channel_gain > 0.0 {
-        let g = cfg.channel_gain;
+    let p = &cfg.photometric;
+    color_jitter(rng, image, p);
+    if p.channel_gain > 0.0 {
+        let g = p.channel_gain;
         let gains: [f32; 3] = std::array::from_fn(|_| 1.0 + rng.gen_range(-g..=g));
         for p in image.pixels_mut() {
             *p = image::Rgb(std::array::from_fn(|k| {
@@ -241,8 +290,8 @@ fn photometric<R: Rng>(rng: &mut R, image: &mut RgbImage, cfg: &AugmentConfig) {
             }));
         }
     }
-    if cfg.noise > 0.0 {
-        let sigma = rng.gen_range(0.0..=cfg.noise);
+    if p.noise > 0.0 {
+        let sigma = rng.gen_range(0.0..=p.noise);
         for p in image.pixels_mut() {
             *p = image::Rgb(std::array::from_fn(|k| {
                 (p[k] as f32 + sigma * standard_normal(rng))
@@ -367,7 +416,7 @@ fn bilinear(img: &RgbImage, x: f64, y: f64) -> image::Rgb<u8> {
 
 /// torchvision-style jitter: brightness and contrast scale, saturation blends with the grey
 /// value, hue rotates the colour about the grey axis.
-fn color_jitter<R: Rng>(rng: &mut R, img: &mut RgbImage, cfg: &AugmentConfig) {
+fn color_jitter<R: Rng>(rng: &mut R, img: &mut RgbImage, cfg: &Photometric) {
     let b = 1.0 + rng.gen_range(-cfg.brightness..=cfg.brightness);
     let c = 1.0 + rng.gen_range(-cfg.contrast..=cfg.contrast);
     let s = 1.0 + rng.gen_range(-cfg.saturation..=cfg.saturation);
@@ -637,12 +686,11 @@ mod tests {
     fn photometric_only(channel_gain: f32, noise: f32) -> AugmentConfig {
         AugmentConfig {
             blur_probability: 0.0,
-            brightness: 0.0,
-            contrast: 0.0,
-            saturation: 0.0,
-            hue: 0.0,
-            channel_gain,
-            noise,
+            photometric: Photometric {
+                channel_gain,
+                noise,
+                ..Photometric::NONE
+            },
             ..Default::default()
         }
     }
@@ -781,10 +829,7 @@ mod tests {
         // Geometry only: no blur or colour jitter, which move no pixel.
         let cfg = AugmentConfig {
             blur_probability: 0.0,
-            brightness: 0.0,
-            contrast: 0.0,
-            saturation: 0.0,
-            hue: 0.0,
+            photometric: Photometric::NONE,
             ..Default::default()
         };
         let rule = CropRule {

@@ -7,6 +7,7 @@
 use anyhow::{bail, Context, Result};
 use dpvl_data::augment::{
     augment, augment_zoom, random_batch_size, vector_targets, AugmentConfig, LabelledImage,
+    Photometric,
 };
 use dpvl_data::bop::read_rgb;
 use dpvl_data::BopDataset;
@@ -214,10 +215,7 @@ pub fn make_batch(
         rotation_deg: 0.0,
         scale: (1.0, 1.0),
         blur_probability: 0.0,
-        brightness: 0.0,
-        contrast: 0.0,
-        saturation: 0.0,
-        hue: 0.0,
+        photometric: Photometric::NONE,
         ..Default::default()
     });
     let picks: Vec<usize> = (0..batch)

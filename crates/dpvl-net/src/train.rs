@@ -14,6 +14,7 @@ use crate::samples::{
 };
 use anyhow::{bail, Context, Result};
 use dpvl_data::augment::AugmentConfig;
+pub use dpvl_data::augment::Photometric;
 use serde::{Deserialize, Serialize};
 use std::io::Write;
 use std::path::{Path, PathBuf};
@@ -63,53 +64,6 @@ pub struct TrainConfig {
     /// and neither of the others).
     #[serde(default)]
     pub photometric: Photometric,
-}
-
-/// The photometric augmentation of a run: torchvision-style colour jitter (PVNet's 0.1, 0.1,
-/// 0.05, 0.05 by default), then per-channel gains and Gaussian sensor noise (off by default),
-/// which stand in for a real camera's colour cast and noise that the renders lack.
-#[derive(Clone, Copy, Debug, Serialize, Deserialize, PartialEq)]
-pub struct Photometric {
-    pub brightness: f32,
-    pub contrast: f32,
-    pub saturation: f32,
-    pub hue: f32,
-    #[serde(default)]
-    pub channel_gain: f32,
-    #[serde(default)]
-    pub noise: f32,
-}
-
-impl Default for Photometric {
-    fn default() -> Self {
-        let a = AugmentConfig::default();
-        Photometric {
-            brightness: a.brightness,
-            contrast: a.contrast,
-            saturation: a.saturation,
-            hue: a.hue,
-            channel_gain: a.channel_gain,
-            noise: a.noise,
-        }
-    }
-}
-
-impl Photometric {
-    /// An error naming the first setting out of its range.
-    pub fn check(&self) -> Result<()> {
-        let within = |name: &str, v: f32, hi: f32| -> Result<()> {
-            if !(v.is_finite() && (0.0..=hi).contains(&v)) {
-                bail!("{name} must be in [0, {hi}], got {v}");
-            }
-            Ok(())
-        };
-        within("the brightness jitter", self.brightness, 0.95)?;
-        within("the contrast jitter", self.contrast, 0.95)?;
-        within("the saturation jitter", self.saturation, 1.0)?;
-        within("the hue jitter", self.hue, 0.5)?;
-        within("the channel gain", self.channel_gain, 0.95)?;
-        within("the noise sigma", self.noise, 64.0)
-    }
 }
 
 impl TrainConfig {
@@ -599,7 +553,7 @@ pub fn train(
             cfg.background_crops
         );
     }
-    cfg.photometric.check()?;
+    cfg.photometric.check().map_err(anyhow::Error::msg)?;
     if !(cfg.lr.is_finite() && cfg.lr > 0.0) {
         bail!("--lr must be a positive number, got {}", cfg.lr);
     }
@@ -749,15 +703,9 @@ pub fn train(
     }
     let mut log_file = std::fs::OpenOptions::new().append(true).open(&log)?;
 
-    let p = cfg.photometric;
     let aug = cfg.augment.then(|| AugmentConfig {
         background_crops: cfg.background_crops,
-        brightness: p.brightness,
-        contrast: p.contrast,
-        saturation: p.saturation,
-        hue: p.hue,
-        channel_gain: p.channel_gain,
-        noise: p.noise,
+        photometric: cfg.photometric,
         ..Default::default()
     });
     let save =

@@ -206,7 +206,7 @@ pub fn run(a: Args) -> Result<()> {
         },
         ..Default::default()
     };
-    config.photometric.check()?;
+    config.photometric.check().map_err(anyhow::Error::msg)?;
     if !a.val.is_empty() && a.val_count == 0 {
         bail!("--val-count must be at least 1 when --val is given");
     }
