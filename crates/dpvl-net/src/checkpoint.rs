@@ -60,10 +60,18 @@ pub fn save(path: &Path, meta: &Meta, named: &[(String, Tensor)]) -> Result<()> 
     Ok(())
 }
 
+/// The largest finite fp16 value: a weight beyond it would be stored as infinity.
+const FP16_MAX: f64 = 65504.0;
+
 /// Writes the weights of checkpoint `src` alone (no optimiser state), stored as `kind` (bf16
 /// or fp16 halve them: about 26 MB for PVNet), with the same metadata, so that the file
 /// predicts, evaluates and warm-starts a training as the checkpoint does. Refuses to write
-/// over `src`.
+/// over `src`, and refuses fp16 for a tensor beyond fp16's range (bf16 keeps fp32's range).
+///
+/// fp16 is what to ship: its 11-bit significand rounds 8 times finer than bf16's 8 bits at
+/// the same size. ADD(-S)'s 10% bar is a few millimetres from many poses, so rounding moves
+/// single images across it: one ape scored 49% in bf16 and 57% in fp16 (as in fp32) on one
+/// held-out set, 2 points apart over 600 images (docs/EXPERIMENTS.md, "Shipping in fp16").
 pub fn export_weights(src: &Path, dst: &Path, kind: Kind) -> Result<usize> {
     if dst.exists() && dst.canonicalize().ok() == src.canonicalize().ok() {
         bail!(
@@ -87,6 +95,19 @@ pub fn export_weights(src: &Path, dst: &Path, kind: Kind) -> Result<usize> {
         .collect();
     if named.is_empty() {
         bail!("{}: no weights to export", src.display());
+    }
+    if kind == Kind::Half {
+        if let Some((n, _)) = named.iter().find(|(_, t)| {
+            t.is_floating_point() && t.numel() > 0 && {
+                let m = t.to_kind(Kind::Double).abs().max().double_value(&[]);
+                !m.is_finite() || m > FP16_MAX
+            }
+        }) {
+            bail!(
+                "{}: tensor {n} holds values beyond fp16's range ({FP16_MAX}); export it with --dtype bf16 or fp32",
+                src.display()
+            );
+        }
     }
     named.sort_by(|a, b| a.0.cmp(&b.0));
     let n = named.len();
@@ -172,5 +193,75 @@ impl Meta {
         dpvl_geometry::Camera::from_k(&self.camera_k, w, h)
             .map(|_| ())
             .map_err(|e| format!("camera: {e}"))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn meta() -> Meta {
+        Meta {
+            format: FORMAT.to_string(),
+            obj_id: 1,
+            keypoints_3d: vec![[1.0, 2.0, 3.0]; KEYPOINTS as usize],
+            diameter: 100.0,
+            symmetric: false,
+            model_box: None,
+            camera_k: [572.4, 0.0, 325.3, 0.0, 573.6, 242.0, 0.0, 0.0, 1.0],
+            image_size: (640, 480),
+            config: serde_json::json!({}),
+            step: 0,
+            adam_t: 0,
+            gradnorm: None,
+            precision: Default::default(),
+        }
+    }
+
+    fn max_relative_error(exported: &Path, want: &Tensor) -> f64 {
+        let (_, t) = load(exported).unwrap();
+        let got = t["model.w"].to_kind(Kind::Double);
+        let want = want.to_kind(Kind::Double);
+        ((got - &want).abs() / want.abs()).max().double_value(&[])
+    }
+
+    /// fp16 keeps a weight to 2^-11 of itself and bf16 to 2^-8, at the same size: the
+    /// reason fp16 is the default. A weight fp16 cannot hold is refused, never stored as inf.
+    #[test]
+    fn fp16_rounds_finer_than_bf16_and_refuses_what_it_cannot_hold() {
+        let dir = std::env::temp_dir().join(format!("dpvl-export-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let ckpt = dir.join("checkpoint.safetensors");
+        // Weights away from zero, so that the relative error is rounding's alone.
+        let w = Tensor::randn([1000], (Kind::Float, tch::Device::Cpu)).abs() + 0.01;
+        let count = Tensor::from_slice(&[7i64]);
+        let named = vec![
+            ("model.w".to_string(), w.shallow_clone()),
+            ("model.bn.num_batches_tracked".to_string(), count),
+            ("adam.m.w".to_string(), w.zeros_like()),
+        ];
+        save(&ckpt, &meta(), &named).unwrap();
+        let (half, bf16) = (dir.join("half.safetensors"), dir.join("bf16.safetensors"));
+        assert_eq!(export_weights(&ckpt, &half, Kind::Half).unwrap(), 2);
+        export_weights(&ckpt, &bf16, Kind::BFloat16).unwrap();
+        let (e16, eb16) = (max_relative_error(&half, &w), max_relative_error(&bf16, &w));
+        assert!(e16 <= 2f64.powi(-11) * 1.001, "fp16 error {e16}");
+        assert!(eb16 > 4.0 * e16, "bf16 {eb16} against fp16 {e16}");
+        let (_, t) = load(&half).unwrap();
+        assert_eq!(t["model.w"].kind(), Kind::Half);
+        assert_eq!(t["model.bn.num_batches_tracked"].int64_value(&[0]), 7);
+        assert!(!t.contains_key("adam.m.w"), "no optimiser state");
+
+        let big = w.copy();
+        let _ = big.get(3).fill_(1e5);
+        save(&ckpt, &meta(), &[("model.w".to_string(), big)]).unwrap();
+        let out = dir.join("refused.safetensors");
+        let e = export_weights(&ckpt, &out, Kind::Half)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("model.w") && e.contains("--dtype bf16"), "{e}");
+        assert!(!out.exists(), "nothing written");
+        export_weights(&ckpt, &out, Kind::BFloat16).expect("bf16 holds it");
+        std::fs::remove_dir_all(&dir).unwrap();
     }
 }

@@ -733,8 +733,9 @@ fn careless_use_loses_no_file_and_makes_up_no_number() {
     );
 }
 
-/// `export` writes the weights alone in bf16, about a quarter of the checkpoint; they predict
-/// as the checkpoint does (to bf16's rounding) and warm-start a training with `--init`.
+/// `export` writes the weights alone in fp16 (its default), about a quarter of the
+/// checkpoint; they predict as the checkpoint does (to fp16's rounding) and warm-start a
+/// training with `--init`.
 #[test]
 fn exported_weights_predict_and_warm_start_training() {
     let f = fixture();
@@ -751,6 +752,14 @@ fn exported_weights_predict_and_warm_start_training() {
         std::fs::metadata(&out).unwrap().len(),
     );
     assert!(small * 5 < full * 2, "{small} bytes against {full}");
+    let (_, stored) = dpvl_net::checkpoint::load(&out).unwrap();
+    assert!(
+        stored
+            .values()
+            .filter(|t| t.is_floating_point())
+            .all(|t| t.kind() == tch::Kind::Half),
+        "fp16 unless asked otherwise"
+    );
     fails_cleanly(
         &dpvl(&[
             "export",

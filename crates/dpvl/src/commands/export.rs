@@ -1,4 +1,4 @@
-//! `dpvl export`: a checkpoint's weights alone, as bf16, fp16 or fp32: the file to ship. It
+//! `dpvl export`: a checkpoint's weights alone, as fp16, bf16 or fp32: the file to ship. It
 //! never replaces its checkpoint, and replaces another file only when asked and only when that
 //! file is weights too.
 
@@ -17,8 +17,9 @@ pub struct Args {
     /// shipped file); any other file is refused.
     #[arg(long)]
     pub overwrite: bool,
-    /// bf16, fp16 or fp32.
-    #[arg(long, default_value = "bf16")]
+    /// fp16, bf16 or fp32. fp16 rounds 8 times finer than bf16 at the same size, and is
+    /// refused only for weights beyond its range (65504).
+    #[arg(long, default_value = "fp16")]
     pub dtype: String,
 }
 
