@@ -41,6 +41,11 @@ pub struct Meta {
     /// either precision). Checkpoints from before it was stored were trained in fp32.
     #[serde(default)]
     pub precision: crate::precision::Precision,
+    /// The zoom-in window's side at inference, where it is not the training input (`dpvl
+    /// export --zoom-input`): the shipped driller, trained at 96 pixels, is placed better
+    /// at 128 (docs/EXPERIMENTS.md, "A larger window at inference"). None: the training input.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub zoom_input: Option<u32>,
 }
 
 /// Writes `path` atomically: `named` tensors plus the meta.
@@ -72,14 +77,25 @@ const FP16_MAX: f64 = 65504.0;
 /// the same size. ADD(-S)'s 10% bar is a few millimetres from many poses, so rounding moves
 /// single images across it: one ape scored 49% in bf16 and 57% in fp16 (as in fp32) on one
 /// held-out set, 2 points apart over 600 images (docs/EXPERIMENTS.md, "Shipping in fp16").
-pub fn export_weights(src: &Path, dst: &Path, kind: Kind) -> Result<usize> {
+/// `zoom_input`, when given, is stored as the file's [`Meta::zoom_input`]; else the
+/// checkpoint's is kept.
+pub fn export_weights(
+    src: &Path,
+    dst: &Path,
+    kind: Kind,
+    zoom_input: Option<u32>,
+) -> Result<usize> {
     if dst.exists() && dst.canonicalize().ok() == src.canonicalize().ok() {
         bail!(
             "{} would overwrite the checkpoint it exports",
             dst.display()
         );
     }
-    let (meta, tensors) = load(src)?;
+    let (mut meta, tensors) = load(src)?;
+    if zoom_input.is_some() {
+        meta.zoom_input = zoom_input;
+        meta.check().map_err(anyhow::Error::msg)?;
+    }
     let mut named: Vec<(String, Tensor)> = tensors
         .into_iter()
         .filter(|(n, _)| n.starts_with("model."))
@@ -190,6 +206,13 @@ impl Meta {
                 self.camera_k
             ));
         }
+        if let Some(n) = self.zoom_input {
+            if !(8..=1024).contains(&n) || !n.is_multiple_of(8) {
+                return Err(format!(
+                    "zoom input {n}: expected a multiple of 8 from 8 to 1024"
+                ));
+            }
+        }
         dpvl_geometry::Camera::from_k(&self.camera_k, w, h)
             .map(|_| ())
             .map_err(|e| format!("camera: {e}"))
@@ -215,6 +238,7 @@ mod tests {
             adam_t: 0,
             gradnorm: None,
             precision: Default::default(),
+            zoom_input: None,
         }
     }
 
@@ -242,8 +266,8 @@ mod tests {
         ];
         save(&ckpt, &meta(), &named).unwrap();
         let (half, bf16) = (dir.join("half.safetensors"), dir.join("bf16.safetensors"));
-        assert_eq!(export_weights(&ckpt, &half, Kind::Half).unwrap(), 2);
-        export_weights(&ckpt, &bf16, Kind::BFloat16).unwrap();
+        assert_eq!(export_weights(&ckpt, &half, Kind::Half, None).unwrap(), 2);
+        export_weights(&ckpt, &bf16, Kind::BFloat16, None).unwrap();
         let (e16, eb16) = (max_relative_error(&half, &w), max_relative_error(&bf16, &w));
         assert!(e16 <= 2f64.powi(-11) * 1.001, "fp16 error {e16}");
         assert!(eb16 > 4.0 * e16, "bf16 {eb16} against fp16 {e16}");
@@ -256,12 +280,12 @@ mod tests {
         let _ = big.get(3).fill_(1e5);
         save(&ckpt, &meta(), &[("model.w".to_string(), big)]).unwrap();
         let out = dir.join("refused.safetensors");
-        let e = export_weights(&ckpt, &out, Kind::Half)
+        let e = export_weights(&ckpt, &out, Kind::Half, None)
             .unwrap_err()
             .to_string();
         assert!(e.contains("model.w") && e.contains("--dtype bf16"), "{e}");
         assert!(!out.exists(), "nothing written");
-        export_weights(&ckpt, &out, Kind::BFloat16).expect("bf16 holds it");
+        export_weights(&ckpt, &out, Kind::BFloat16, None).expect("bf16 holds it");
         std::fs::remove_dir_all(&dir).unwrap();
     }
 }

@@ -734,6 +734,7 @@ pub fn train(
                 adam_t: adam.t,
                 gradnorm: gradnorm.clone(),
                 precision: opts.precision,
+                zoom_input: None,
             };
             checkpoint::save(&ckpt, &meta, &named)
         };

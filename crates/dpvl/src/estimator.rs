@@ -49,6 +49,8 @@ pub struct EstimatorOptions {
     pub zoom_refinements: usize,
     /// For zoom-in models: the image scales the locator looks at (empty: the model's own).
     pub locator_scales: Vec<f64>,
+    /// For zoom-in models: the window's side in pixels (none: the model file's).
+    pub zoom_input: Option<u32>,
     /// For zoom-in models: how many more windows on the found object (other scales and
     /// rotations) join the vote, 0 to 6.
     pub test_time_windows: usize,
@@ -70,6 +72,7 @@ impl Default for EstimatorOptions {
             locator_candidates: p.locator_candidates,
             zoom_refinements: p.zoom_refinements,
             locator_scales: p.locator_scales,
+            zoom_input: p.zoom_input,
             test_time_windows: p.test_time_windows,
             silhouette_model: None,
         }
@@ -123,6 +126,7 @@ impl Estimator {
             locator_candidates: options.locator_candidates,
             zoom_refinements: options.zoom_refinements,
             locator_scales: options.locator_scales,
+            zoom_input: options.zoom_input,
             test_time_windows: options.test_time_windows,
             ..Default::default()
         };

@@ -73,6 +73,10 @@ pub struct PredictOptions {
     pub zoom_refinements: usize,
     /// Zoom-in: the scales of the image the locator looks at (none: the checkpoint's own).
     pub locator_scales: Vec<f64>,
+    /// Zoom-in: the window's side in pixels (none: the checkpoint's). The window covers the
+    /// same part of the image at any side, so a larger one shows the object at more detail
+    /// than the network was trained on.
+    pub zoom_input: Option<u32>,
     /// Zoom-in: how many more windows on the found object, at other scales and rotations,
     /// join the vote (test-time augmentation; 0: the one window).
     pub test_time_windows: usize,
@@ -92,6 +96,7 @@ impl Default for PredictOptions {
             locator_candidates: 3,
             zoom_refinements: 2,
             locator_scales: Vec::new(),
+            zoom_input: None,
             test_time_windows: 0,
             silhouette_depth: Some(DepthSearch::default()),
         }
@@ -134,7 +139,8 @@ pub struct Predictor {
     model: Model,
     pub meta: Meta,
     pub keypoints_3d: Vec<Vector3<f64>>,
-    /// The zoom-in rule the network was trained with, if it was.
+    /// The zoom-in rule the network was trained with, if it was, at the file's inference
+    /// input where it stores one.
     pub zoom: Option<CropRule>,
     /// The object's mesh, for the silhouette's depth and pose refinement.
     pub silhouette_model: Option<SilhouetteModel>,
@@ -158,7 +164,10 @@ impl Predictor {
         // we cannot read must not quietly fall back to whole-image inference, which a zoom-in
         // network was never trained for and which scores near 0%.
         let zoom = match meta.config.get("size").cloned().map(serde_json::from_value) {
-            Some(Ok(BatchSize::Zoom(rule))) => Some(rule),
+            Some(Ok(BatchSize::Zoom(rule))) => Some(CropRule {
+                input: meta.zoom_input.unwrap_or(rule.input),
+                ..rule
+            }),
             Some(Ok(_)) | None => None,
             Some(Err(e)) => bail!(
                 "{}: its training window config (\"size\") is not readable: {e}",
@@ -288,6 +297,12 @@ impl Predictor {
         let mut timings = Timings::default();
         let t0 = Instant::now();
         if let (Some(rule), true) = (&self.zoom, opts.zoom) {
+            let rule = &CropRule {
+                input: opts.zoom_input.unwrap_or(rule.input),
+                ..*rule
+            };
+            rule.validate()
+                .map_err(|e| anyhow::anyhow!("zoom input: {e}"))?;
             if let Some(bad) = opts
                 .locator_scales
                 .iter()

@@ -230,6 +230,7 @@ fn silhouette_settings_with_the_search_off_are_refused() {
         ),
         (&["--silhouette-no-leave-one-out"], "--no-silhouette-pose"),
         (&["--silhouette-no-leave-one-out"], "--silhouette-one-start"),
+        (&["--zoom-input", "128"], "--no-zoom"),
     ] {
         let mut args = vec![
             "predict",
@@ -263,4 +264,31 @@ fn silhouette_settings_with_the_search_off_are_refused() {
         "{}",
         String::from_utf8_lossy(&o.stderr)
     );
+}
+
+/// A zoom window's side must be a multiple of the network's stride, 8: predict, eval and
+/// export refuse any other at once (exit 2), before a file is read.
+#[test]
+fn a_zoom_input_off_the_network_s_stride_is_refused() {
+    for (cmd, side) in [
+        ("predict", "100"),
+        ("eval", "0"),
+        ("export", "2048"),
+        ("predict", "x"),
+    ] {
+        let mut args = vec![cmd, "--checkpoint", "/no/m.safetensors"];
+        args.extend_from_slice(match cmd {
+            "predict" => &["--image", "/no/i.png"][..],
+            "eval" => &["--dataset", "/no/data"],
+            _ => &["--out", "/no/w.safetensors"],
+        });
+        args.extend_from_slice(&["--zoom-input", side]);
+        let o = dpvl(&args, "");
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert_eq!(o.status.code(), Some(2), "{args:?}: {err}");
+        assert!(
+            err.contains("--zoom-input") && err.contains(side),
+            "{args:?}: {err}"
+        );
+    }
 }

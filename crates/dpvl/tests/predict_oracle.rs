@@ -404,6 +404,85 @@ fn a_pose_solved_again_in_the_other_pnp_mode_is_that_mode_s_pose() {
     }
 }
 
+/// A window of another side than the training input (the options' `zoom_input`, or the one
+/// the model file stores) covers the same part of the image at another resolution: the
+/// network is given windows of that side, and the pose comes back through them exactly.
+#[test]
+fn a_zoom_window_of_another_side_returns_the_true_pose() {
+    use dpvl_net::checkpoint;
+    let predictor = shipped_ape();
+    let trained = predictor.zoom.unwrap().input;
+    let camera = predictor.training_camera().unwrap();
+    let image = RgbImage::new(camera.width, camera.height);
+    let predict_at = |predictor: &Predictor, opts: &PredictOptions, side: u32| {
+        for gt in poses() {
+            let truth = Truth::new(predictor, &camera, &gt);
+            let sides = std::sync::Mutex::new(Vec::new());
+            let p = predictor
+                .predict_with(&image, &camera, opts, |input, view| {
+                    if let View::Crop(_) = view {
+                        sides.lock().unwrap().push(input.dimensions());
+                    }
+                    truth.outputs(input, view)
+                })
+                .unwrap();
+            let pose = p.estimate.expect("the oracle's object is found").pose;
+            let (r, t) = (pose.rotation_error_deg(&gt), pose.translation_error(&gt));
+            assert!(r < 1e-3 && t < 1e-3, "side {side}: {r} deg, {t} mm off");
+            let sides = sides.into_inner().unwrap();
+            assert!(
+                !sides.is_empty() && sides.iter().all(|&d| d == (side, side)),
+                "{sides:?}"
+            );
+        }
+    };
+    for side in [trained, 128, 64] {
+        let opts = PredictOptions {
+            zoom_input: (side != trained).then_some(side),
+            ..Default::default()
+        };
+        predict_at(&predictor, &opts, side);
+    }
+    let e = predictor
+        .predict(
+            &image,
+            &camera,
+            &PredictOptions {
+                zoom_input: Some(100),
+                ..Default::default()
+            },
+        )
+        .map(|_| ())
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("zoom input") && e.contains("100"), "{e}");
+    // The side the file stores is the default; a later export keeps it, the options win.
+    let dir = std::env::temp_dir().join(format!("dpvl-zoom-input-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let path = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../models/ape.safetensors");
+    let (at128, again) = (dir.join("128.safetensors"), dir.join("again.safetensors"));
+    checkpoint::export_weights(&path, &at128, tch::Kind::Half, Some(128)).unwrap();
+    checkpoint::export_weights(&at128, &again, tch::Kind::Half, None).unwrap();
+    let loaded = Predictor::load(&again, Device::Cpu, Precision::Fp32).unwrap();
+    assert_eq!(loaded.zoom.unwrap().input, 128);
+    predict_at(&loaded, &PredictOptions::default(), 128);
+    let opts = PredictOptions {
+        zoom_input: Some(trained),
+        ..Default::default()
+    };
+    predict_at(&loaded, &opts, trained);
+    let e = checkpoint::export_weights(
+        &path,
+        &dir.join("bad.safetensors"),
+        tch::Kind::Half,
+        Some(12),
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(e.contains("zoom input 12"), "{e}");
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
 /// A checkpoint whose stored crop rule is absurd (edited, or from elsewhere) is refused on
 /// load, before any image is cut or resized by it.
 #[test]
@@ -472,7 +551,8 @@ fn a_checkpoint_with_absurd_metadata_is_refused_naming_the_file() {
     std::fs::create_dir_all(&dir).unwrap();
     let out = dir.join("edited.safetensors");
     type Edit = fn(&mut Meta);
-    let absurd: [(&str, Edit); 8] = [
+    let absurd: [(&str, Edit); 9] = [
+        ("zoom input 100", |m| m.zoom_input = Some(100)),
         ("8 keypoints", |m| {
             m.keypoints_3d.pop();
         }),
@@ -496,7 +576,7 @@ fn a_checkpoint_with_absurd_metadata_is_refused_naming_the_file() {
             e.contains("edited.safetensors") && e.contains(what),
             "{what}: {e}"
         );
-        let e = checkpoint::export_weights(&out, &dir.join("w.safetensors"), tch::Kind::BFloat16)
+        let e = checkpoint::export_weights(&out, &dir.join("w.safetensors"), tch::Kind::Half, None)
             .unwrap_err()
             .to_string();
         assert!(e.contains("edited.safetensors"), "{what}: {e}");

@@ -92,6 +92,9 @@ pub enum Bench {
         /// Zoom-in: how many times the window may be redrawn (as `predict`).
         #[arg(long, default_value_t = 2, value_parser = clap::value_parser!(u16).range(0..=8))]
         zoom_refinements: u16,
+        /// Zoom-in: the window's side in pixels (as `predict`).
+        #[arg(long, value_parser = super::common::parse_zoom_input, conflicts_with = "no_zoom")]
+        zoom_input: Option<u32>,
         /// fp32, bf16 (autocast: convolutions in bfloat16, fp32 weights and losses), or auto:
         /// bf16 on CUDA and on CPUs with AMX-BF16 or AVX512-BF16, fp32 elsewhere.
         #[arg(long, default_value = "auto")]
@@ -182,6 +185,7 @@ pub fn run(which: Bench) -> Result<()> {
             silhouette_no_leave_one_out,
             locator_candidates,
             zoom_refinements,
+            zoom_input,
             precision,
             nchw,
             json,
@@ -191,6 +195,7 @@ pub fn run(which: Bench) -> Result<()> {
                 zoom: !no_zoom,
                 locator_candidates: locator_candidates as usize,
                 zoom_refinements: zoom_refinements as usize,
+                zoom_input,
                 silhouette_depth: Some(crate::silhouette_depth::DepthSearch {
                     pose: (!no_silhouette_pose).then(|| {
                         let ps = crate::silhouette_depth::PoseSearch {

@@ -64,6 +64,17 @@ pub fn parse_weight(s: &str) -> std::result::Result<f64, String> {
 
 /// A clap parser for a count of runs, steps or images that must not be 0 (a benchmark of 0
 /// runs would print a median of nothing as 0 ms, or a rate of infinity).
+/// A zoom-in window's side: what the network's input may be (a multiple of 8, its stride).
+pub fn parse_zoom_input(s: &str) -> std::result::Result<u32, String> {
+    let n: u32 = s
+        .parse()
+        .map_err(|_| format!("'{s}' is not a whole number of pixels"))?;
+    if !(8..=1024).contains(&n) || !n.is_multiple_of(8) {
+        return Err(format!("{n}: expected a multiple of 8 from 8 to 1024"));
+    }
+    Ok(n)
+}
+
 pub fn parse_count(s: &str) -> std::result::Result<usize, String> {
     match s.parse::<usize>() {
         Ok(0) => Err("must be at least 1".into()),
@@ -180,6 +191,11 @@ pub struct PredictFlags {
     /// checkpoint was trained with).
     #[arg(long, value_delimiter = ',')]
     pub locator_scales: Vec<f64>,
+    /// Zoom-in: the window's side in pixels (default: the one the model file gives, else its
+    /// training input). A larger side shows the object at more detail; the shipped driller
+    /// records 128, for a network trained at 96.
+    #[arg(long, value_parser = parse_zoom_input, conflicts_with = "no_zoom")]
+    pub zoom_input: Option<u32>,
     /// Zoom-in: how many more windows on the found object (other scales and rotations) join
     /// the vote, 0 to 6 (test-time augmentation).
     #[arg(long, default_value_t = 0, value_parser = clap::value_parser!(u8).range(0..=6))]
@@ -223,6 +239,7 @@ impl PredictFlags {
             locator_candidates: self.locator_candidates as usize,
             zoom_refinements: self.zoom_refinements as usize,
             locator_scales: self.locator_scales.clone(),
+            zoom_input: self.zoom_input,
             test_time_windows: self.test_time_windows as usize,
             silhouette_depth: (!self.no_silhouette_depth).then(|| DepthSearch {
                 pose: (!self.no_silhouette_pose).then(|| {

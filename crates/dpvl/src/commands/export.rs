@@ -21,6 +21,11 @@ pub struct Args {
     /// refused only for weights beyond its range (65504).
     #[arg(long, default_value = "fp16")]
     pub dtype: String,
+    /// Zoom-in: the window side the file asks inference to use, where it is not the training
+    /// input (chosen by measurement, as the shipped driller's 128; `predict --zoom-input`
+    /// overrides it). Default: the checkpoint's.
+    #[arg(long, value_parser = super::common::parse_zoom_input)]
+    pub zoom_input: Option<u32>,
 }
 
 pub fn run(a: Args) -> Result<()> {
@@ -46,12 +51,16 @@ pub fn run(a: Args) -> Result<()> {
             )
         })?;
     }
-    let n = dpvl_net::checkpoint::export_weights(&a.checkpoint, &a.out, kind)?;
+    let n = dpvl_net::checkpoint::export_weights(&a.checkpoint, &a.out, kind, a.zoom_input)?;
     let mb = std::fs::metadata(&a.out)
         .map(|m| m.len() as f64 / 1e6)
         .unwrap_or(0.0);
+    let zoom = a
+        .zoom_input
+        .map(|z| format!(", zoom input {z}"))
+        .unwrap_or_default();
     println!(
-        "wrote {n} tensors as {} to {} ({mb:.1} MB)",
+        "wrote {n} tensors as {} to {} ({mb:.1} MB{zoom})",
         a.dtype,
         a.out.display()
     );
