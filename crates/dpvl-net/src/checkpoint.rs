@@ -42,8 +42,8 @@ pub struct Meta {
     #[serde(default)]
     pub precision: crate::precision::Precision,
     /// The zoom-in window's side at inference, where it is not the training input (`dpvl
-    /// export --zoom-input`): the shipped driller, trained at 96 pixels, is placed better
-    /// at 128 (docs/EXPERIMENTS.md, "A larger window at inference"). None: the training input.
+    /// export --zoom-input`, chosen by measurement: docs/EXPERIMENTS.md, "A larger window at
+    /// inference"). None: the training input.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub zoom_input: Option<u32>,
 }

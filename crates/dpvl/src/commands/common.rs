@@ -192,8 +192,8 @@ pub struct PredictFlags {
     #[arg(long, value_delimiter = ',')]
     pub locator_scales: Vec<f64>,
     /// Zoom-in: the window's side in pixels (default: the one the model file gives, else its
-    /// training input). A larger side shows the object at more detail; the shipped driller
-    /// records 128, for a network trained at 96.
+    /// training input). A larger side shows the object at more detail than the network was
+    /// trained on (docs/EXPERIMENTS.md, "A larger window at inference").
     #[arg(long, value_parser = parse_zoom_input, conflicts_with = "no_zoom")]
     pub zoom_input: Option<u32>,
     /// Zoom-in: how many more windows on the found object (other scales and rotations) join

@@ -21,9 +21,9 @@ pub struct Args {
     /// refused only for weights beyond its range (65504).
     #[arg(long, default_value = "fp16")]
     pub dtype: String,
-    /// Zoom-in: the window side the file asks inference to use, where it is not the training
-    /// input (chosen by measurement, as the shipped driller's 128; `predict --zoom-input`
-    /// overrides it). Default: the checkpoint's.
+    /// Zoom-in: the window side the file asks inference to use, where a measurement found one
+    /// better than the training input (`predict --zoom-input` overrides it). Default: the
+    /// checkpoint's.
     #[arg(long, value_parser = super::common::parse_zoom_input)]
     pub zoom_input: Option<u32>,
 }
