@@ -12,12 +12,14 @@
 #   train_proc  2,000 on procedural backgrounds
 #   held        100 held-out images on the other photos, with unseen occluders (cat, glue)
 #   held_proc   100 held-out on procedural backgrounds, the same unseen occluders
-# Without SET names all four are made; a set whose folder exists is skipped. The photos are
+#   val         150 more held-out on the held-out photos (for choosing on more than 100)
+#   val_proc    150 more on procedural backgrounds
+# Without SET names the first four are made; a set whose folder exists is skipped. The photos are
 # linked, never copied (they are for research use only). Environment: DPVL (the binary,
 # default target/release/dpvl), SHARED (default ../shared next to the repo), COUNT_SCALE
 # (divides the training sets' counts, for a quick try; default 1).
 set -euo pipefail
-[ $# -ge 2 ] || { sed -n 2,18p "$0"; exit 2; }
+[ $# -ge 2 ] || { sed -n 2,20p "$0"; exit 2; }
 OBJ=$1 ROOT=$2 VIEWS=${3:-sphere}
 shift $(($# >= 3 ? 3 : 2))
 REPO=$(cd "$(dirname "$0")/.." && pwd)
@@ -28,9 +30,9 @@ D=$SHARED/data/lmo/models
 P=$SHARED/data/backgrounds/photos
 
 case $OBJ in
-ape) MODEL=$REPO/assets/models/obj_000001.ply PREFIX= SEEDS=(1 21 2 3)
+ape) MODEL=$REPO/assets/models/obj_000001.ply PREFIX= SEEDS=(1 21 2 3 6 7)
     OCCLUDERS=("$D/obj_000005.ply" "$D/obj_000009.ply" "$D/obj_000008.ply") ;;
-driller) MODEL=$D/obj_000008.ply PREFIX=drill_ SEEDS=(11 31 12 13)
+driller) MODEL=$D/obj_000008.ply PREFIX=drill_ SEEDS=(11 31 12 13 16 17)
     OCCLUDERS=("$D/obj_000001.ply" "$D/obj_000005.ply" "$D/obj_000009.ply") ;;
 *) echo "make_data.sh: object must be ape or driller, not $OBJ" >&2; exit 2 ;;
 esac
@@ -72,6 +74,8 @@ for set in "${WANT[@]}"; do
     train_proc) make_set train_proc "${SEEDS[1]}" $((2000 / SCALE)) --distractors "${OCCLUDERS[@]}" ;;
     held) make_set held "${SEEDS[2]}" 100 --distractors "${HELD_OCCLUDERS[@]}" --backgrounds "$B/held" ;;
     held_proc) make_set held_proc "${SEEDS[3]}" 100 --distractors "${HELD_OCCLUDERS[@]}" ;;
-    *) echo "make_data.sh: no set $set (train, train_proc, held, held_proc)" >&2; exit 2 ;;
+    val) make_set val "${SEEDS[4]}" 150 --distractors "${HELD_OCCLUDERS[@]}" --backgrounds "$B/held" ;;
+    val_proc) make_set val_proc "${SEEDS[5]}" 150 --distractors "${HELD_OCCLUDERS[@]}" ;;
+    *) echo "make_data.sh: no set $set (train, train_proc, held, held_proc, val, val_proc)" >&2; exit 2 ;;
     esac
 done
