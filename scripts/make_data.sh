@@ -13,7 +13,7 @@
 #   held        100 held-out images on the other photos, with unseen occluders (cat, glue)
 #   held_proc   100 held-out on procedural backgrounds, the same unseen occluders
 #   val         150 more held-out on the held-out photos (for choosing on more than 100)
-#   val_proc    150 more on procedural backgrounds
+#   val_proc    150 more held-out on procedural backgrounds, the same unseen occluders
 # Without SET names the first four are made; a set whose folder exists is skipped. The photos are
 # linked, never copied (they are for research use only). Environment: DPVL (the binary,
 # default target/release/dpvl), SHARED (default ../shared next to the repo), COUNT_SCALE

@@ -87,14 +87,19 @@ impl CropRule {
                 self.locator_scale
             ));
         }
-        if self.input == 0 || !self.input.is_multiple_of(8) || self.input > 1024 {
-            return Err(format!(
-                "crop input {}: expected a positive multiple of 8, at most 1024",
-                self.input
-            ));
-        }
-        Ok(())
+        check_input(self.input).map_err(|e| format!("crop input {e}"))
     }
+}
+
+/// Whether `n` can be a window's side in pixels: a multiple of the network's stride, 8, from 8
+/// to 1024. The error begins with the number, for the caller to name what it is.
+pub fn check_input(n: u32) -> Result<(), String> {
+    if n == 0 || !n.is_multiple_of(8) || n > 1024 {
+        return Err(format!(
+            "{n}: expected a positive multiple of 8, at most 1024"
+        ));
+    }
+    Ok(())
 }
 
 /// An axis-aligned box in image-plane pixels: `[x0, y0, x1, y1]`, x0 < x1 and y0 < y1.

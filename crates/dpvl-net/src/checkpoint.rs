@@ -71,20 +71,23 @@ const FP16_MAX: f64 = 65504.0;
 /// Writes the weights of checkpoint `src` alone (no optimiser state), stored as `kind` (bf16
 /// or fp16 halve them: about 26 MB for PVNet), with the same metadata, so that the file
 /// predicts, evaluates and warm-starts a training as the checkpoint does. Refuses to write
-/// over `src`, and refuses fp16 for a tensor beyond fp16's range (bf16 keeps fp32's range).
+/// over `src`, weights that are not finite (a diverged run's), and fp16 for a tensor beyond
+/// fp16's range (bf16 keeps fp32's range).
 ///
 /// fp16 is what to ship: its 11-bit significand rounds 8 times finer than bf16's 8 bits at
 /// the same size. ADD(-S)'s 10% bar is a few millimetres from many poses, so rounding moves
 /// single images across it: one ape scored 49% in bf16 and 57% in fp16 (as in fp32) on one
 /// held-out set, 2 points apart over 600 images (docs/EXPERIMENTS.md, "Shipping in fp16").
-/// `zoom_input`, when given, is stored as the file's [`Meta::zoom_input`]; else the
-/// checkpoint's is kept.
+///
+/// `zoom_input`, when given, becomes the file's [`Meta::zoom_input`] (none where it is the
+/// training input); else the checkpoint's is kept. Returns the number of tensors written and
+/// the zoom input the file stores.
 pub fn export_weights(
     src: &Path,
     dst: &Path,
     kind: Kind,
     zoom_input: Option<u32>,
-) -> Result<usize> {
+) -> Result<(usize, Option<u32>)> {
     if dst.exists() && dst.canonicalize().ok() == src.canonicalize().ok() {
         bail!(
             "{} would overwrite the checkpoint it exports",
@@ -92,43 +95,47 @@ pub fn export_weights(
         );
     }
     let (mut meta, tensors) = load(src)?;
-    if zoom_input.is_some() {
-        meta.zoom_input = zoom_input;
-        meta.check().map_err(anyhow::Error::msg)?;
+    if let Some(side) = zoom_input {
+        meta.zoom_input = (Some(side) != meta.trained_zoom_input()).then_some(side);
+        meta.check()
+            .map_err(|e| anyhow::anyhow!("{}: {e}", src.display()))?;
     }
     let mut named: Vec<(String, Tensor)> = tensors
         .into_iter()
         .filter(|(n, _)| n.starts_with("model."))
-        .map(|(n, t)| {
-            // BN's batch counters and other integer buffers keep their kind.
-            let t = if t.is_floating_point() {
-                t.to_kind(kind)
-            } else {
-                t
-            };
-            (n, t)
-        })
         .collect();
     if named.is_empty() {
         bail!("{}: no weights to export", src.display());
     }
-    if kind == Kind::Half {
-        if let Some((n, _)) = named.iter().find(|(_, t)| {
-            t.is_floating_point() && t.numel() > 0 && {
-                let m = t.to_kind(Kind::Double).abs().max().double_value(&[]);
-                !m.is_finite() || m > FP16_MAX
-            }
-        }) {
+    // Checked before the conversion, which would turn a weight beyond fp16 into infinity.
+    for (n, t) in named
+        .iter()
+        .filter(|(_, t)| t.is_floating_point() && t.numel() > 0)
+    {
+        let largest = t.to_kind(Kind::Double).abs().max().double_value(&[]);
+        if !largest.is_finite() {
+            bail!(
+                "{}: tensor {n} holds values that are not finite (a run that diverged?); nothing exported",
+                src.display()
+            );
+        }
+        if kind == Kind::Half && largest > FP16_MAX {
             bail!(
                 "{}: tensor {n} holds values beyond fp16's range ({FP16_MAX}); export it with --dtype bf16 or fp32",
                 src.display()
             );
         }
     }
+    for (_, t) in named.iter_mut() {
+        // BN's batch counters and other integer buffers keep their kind.
+        if t.is_floating_point() {
+            *t = t.to_kind(kind);
+        }
+    }
     named.sort_by(|a, b| a.0.cmp(&b.0));
     let n = named.len();
     save(dst, &meta, &named)?;
-    Ok(n)
+    Ok((n, meta.zoom_input))
 }
 
 /// Reads a checkpoint. A missing, truncated or foreign file is an error naming it.
@@ -166,6 +173,15 @@ pub fn load(path: &Path) -> Result<(Meta, HashMap<String, Tensor>)> {
 const LARGEST: f64 = 1e7;
 
 impl Meta {
+    /// The zoom-in window side the network was trained at; none for a model trained on fixed
+    /// windows, or a config that does not say.
+    pub fn trained_zoom_input(&self) -> Option<u32> {
+        match serde_json::from_value(self.config.get("size")?.clone()) {
+            Ok(crate::samples::BatchSize::Zoom(rule)) => Some(rule.input),
+            _ => None,
+        }
+    }
+
     /// What every reader of a checkpoint relies on: 9 finite keypoints, a positive diameter,
     /// a camera `Camera::from_k` accepts, and an image size.
     pub fn check(&self) -> std::result::Result<(), String> {
@@ -207,11 +223,12 @@ impl Meta {
             ));
         }
         if let Some(n) = self.zoom_input {
-            if !(8..=1024).contains(&n) || !n.is_multiple_of(8) {
+            if self.trained_zoom_input().is_none() {
                 return Err(format!(
-                    "zoom input {n}: expected a multiple of 8 from 8 to 1024"
+                    "zoom input {n} for a model not trained on zoom-in windows"
                 ));
             }
+            dpvl_geometry::crop::check_input(n).map_err(|e| format!("zoom input {e}"))?;
         }
         dpvl_geometry::Camera::from_k(&self.camera_k, w, h)
             .map(|_| ())
@@ -266,7 +283,7 @@ mod tests {
         ];
         save(&ckpt, &meta(), &named).unwrap();
         let (half, bf16) = (dir.join("half.safetensors"), dir.join("bf16.safetensors"));
-        assert_eq!(export_weights(&ckpt, &half, Kind::Half, None).unwrap(), 2);
+        assert_eq!(export_weights(&ckpt, &half, Kind::Half, None).unwrap().0, 2);
         export_weights(&ckpt, &bf16, Kind::BFloat16, None).unwrap();
         let (e16, eb16) = (max_relative_error(&half, &w), max_relative_error(&bf16, &w));
         assert!(e16 <= 2f64.powi(-11) * 1.001, "fp16 error {e16}");
@@ -286,6 +303,57 @@ mod tests {
         assert!(e.contains("model.w") && e.contains("--dtype bf16"), "{e}");
         assert!(!out.exists(), "nothing written");
         export_weights(&ckpt, &out, Kind::BFloat16, None).expect("bf16 holds it");
+        // A diverged run's weights are refused in every kind, and nothing is written.
+        let _ = std::fs::remove_file(&out);
+        let nan = w.copy();
+        let _ = nan.get(5).fill_(f64::NAN);
+        save(&ckpt, &meta(), &[("model.w".to_string(), nan)]).unwrap();
+        for kind in [Kind::Half, Kind::BFloat16, Kind::Float] {
+            let e = export_weights(&ckpt, &out, kind, None)
+                .unwrap_err()
+                .to_string();
+            assert!(e.contains("not finite"), "{kind:?}: {e}");
+            assert!(!out.exists());
+        }
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    /// The zoom input a file stores is one a measurement chose over the training input: the
+    /// training input itself is stored as none, and a model without zoom-in windows has none.
+    #[test]
+    fn an_export_stores_a_zoom_input_only_where_it_means_one() {
+        let dir = std::env::temp_dir().join(format!("dpvl-export-zoom-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let ckpt = dir.join("checkpoint.safetensors");
+        let out = dir.join("w.safetensors");
+        let w = vec![(
+            "model.w".to_string(),
+            Tensor::ones([4], (Kind::Float, tch::Device::Cpu)),
+        )];
+        let mut zoom = meta();
+        zoom.config = serde_json::json!({
+            "size": crate::samples::BatchSize::Zoom(dpvl_geometry::CropRule::default())
+        });
+        save(&ckpt, &zoom, &w).unwrap();
+        assert_eq!(zoom.trained_zoom_input(), Some(96));
+        for (asked, stored) in [(Some(128), Some(128)), (Some(96), None), (None, None)] {
+            let (_, got) = export_weights(&ckpt, &out, Kind::Half, asked).unwrap();
+            assert_eq!(got, stored, "asked {asked:?}");
+            assert_eq!(load(&out).unwrap().0.zoom_input, stored);
+        }
+        export_weights(&ckpt, &out, Kind::Half, Some(128)).unwrap();
+        let (_, kept) =
+            export_weights(&out, &dir.join("again.safetensors"), Kind::Half, None).unwrap();
+        assert_eq!(kept, Some(128), "a re-export keeps the stored side");
+        let e = export_weights(&ckpt, &out, Kind::Half, Some(100))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("zoom input 100"), "{e}");
+        save(&ckpt, &meta(), &w).unwrap();
+        let e = export_weights(&ckpt, &out, Kind::Half, Some(128))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("not trained on zoom-in"), "{e}");
         std::fs::remove_dir_all(&dir).unwrap();
     }
 }

@@ -383,6 +383,8 @@ pub struct PredictBench {
     /// Whether the zoom-in path ran (locate at the locator's scale, then the crop): the network
     /// figure is both passes.
     pub zoom: bool,
+    /// The zoom-in window's side in pixels, where it ran.
+    pub zoom_input: Option<u32>,
 }
 
 fn median(mut v: Vec<f64>) -> f64 {
@@ -409,6 +411,7 @@ pub fn bench_predict(
     let (mut net, mut vote, mut pnp) = (vec![], vec![], vec![]);
     let (w, h, fg, trained);
     let mut zoomed = false;
+    let mut zoom_input = None;
     match (checkpoint, image) {
         (Some(c), Some(i)) => {
             let mut p = Predictor::load(c, tch::Device::Cpu, precision)?;
@@ -424,6 +427,10 @@ pub fn bench_predict(
                 ..cam
             };
             zoomed = opts.zoom && p.zoom.is_some();
+            zoom_input = p
+                .zoom
+                .filter(|_| zoomed)
+                .map(|r| opts.zoom_input.unwrap_or(r.input));
             let mut last = 0;
             for r in 0..warmup + runs {
                 let out = p.predict(&img, &cam, opts)?;
@@ -490,5 +497,6 @@ pub fn bench_predict(
         precision,
         channels_last,
         zoom: zoomed,
+        zoom_input,
     })
 }

@@ -49,7 +49,8 @@ pub struct EstimatorOptions {
     pub zoom_refinements: usize,
     /// For zoom-in models: the image scales the locator looks at (empty: the model's own).
     pub locator_scales: Vec<f64>,
-    /// For zoom-in models: the window's side in pixels (none: the model file's).
+    /// For zoom-in models: the window's side in pixels (none: the side the model file
+    /// stores, else the training input).
     pub zoom_input: Option<u32>,
     /// For zoom-in models: how many more windows on the found object (other scales and
     /// rotations) join the vote, 0 to 6.

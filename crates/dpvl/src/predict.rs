@@ -73,9 +73,9 @@ pub struct PredictOptions {
     pub zoom_refinements: usize,
     /// Zoom-in: the scales of the image the locator looks at (none: the checkpoint's own).
     pub locator_scales: Vec<f64>,
-    /// Zoom-in: the window's side in pixels (none: the checkpoint's). The window covers the
-    /// same part of the image at any side, so a larger one shows the object at more detail
-    /// than the network was trained on.
+    /// Zoom-in: the window's side in pixels (none: the side the model file stores, else the
+    /// training input). The window covers the same part of the image at any side, so a
+    /// larger one shows the object at more detail than the network was trained on.
     pub zoom_input: Option<u32>,
     /// Zoom-in: how many more windows on the found object, at other scales and rotations,
     /// join the vote (test-time augmentation; 0: the one window).
@@ -293,6 +293,9 @@ impl Predictor {
                 camera.width,
                 camera.height
             );
+        }
+        if let (Some(side), None) = (opts.zoom_input, &self.zoom) {
+            bail!("zoom input {side} for a model not trained on zoom-in windows");
         }
         let mut timings = Timings::default();
         let t0 = Instant::now();

@@ -266,28 +266,34 @@ fn silhouette_settings_with_the_search_off_are_refused() {
     );
 }
 
-/// A zoom window's side must be a multiple of the network's stride, 8: predict, eval and
-/// export refuse any other at once (exit 2), before a file is read.
+/// A zoom window's side must be a whole number of pixels, a multiple of the network's stride
+/// (8), at most 1024: predict, eval, export and bench predict refuse any other at once (exit
+/// 2), before a file is read.
 #[test]
-fn a_zoom_input_off_the_network_s_stride_is_refused() {
-    for (cmd, side) in [
-        ("predict", "100"),
-        ("eval", "0"),
-        ("export", "2048"),
-        ("predict", "x"),
+fn a_zoom_input_that_cannot_be_a_window_is_refused() {
+    for (cmd, side, why) in [
+        ("predict", "100", "multiple of 8"),
+        ("eval", "0", "multiple of 8"),
+        ("export", "2048", "at most 1024"),
+        ("predict", "x", "not a whole number"),
+        ("bench", "12", "multiple of 8"),
     ] {
-        let mut args = vec![cmd, "--checkpoint", "/no/m.safetensors"];
+        let mut args = match cmd {
+            "bench" => vec!["bench", "predict"],
+            _ => vec![cmd],
+        };
+        args.extend_from_slice(&["--checkpoint", "/no/m.safetensors"]);
         args.extend_from_slice(match cmd {
-            "predict" => &["--image", "/no/i.png"][..],
-            "eval" => &["--dataset", "/no/data"],
-            _ => &["--out", "/no/w.safetensors"],
+            "eval" => &["--dataset", "/no/data"][..],
+            "export" => &["--out", "/no/w.safetensors"],
+            _ => &["--image", "/no/i.png"],
         });
         args.extend_from_slice(&["--zoom-input", side]);
         let o = dpvl(&args, "");
         let err = String::from_utf8_lossy(&o.stderr);
         assert_eq!(o.status.code(), Some(2), "{args:?}: {err}");
         assert!(
-            err.contains("--zoom-input") && err.contains(side),
+            err.contains("--zoom-input") && err.contains(why),
             "{args:?}: {err}"
         );
     }

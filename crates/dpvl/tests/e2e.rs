@@ -734,8 +734,7 @@ fn careless_use_loses_no_file_and_makes_up_no_number() {
 }
 
 /// `export` writes the weights alone in fp16 (its default), about a quarter of the
-/// checkpoint; they predict as the checkpoint does (to fp16's rounding) and warm-start a
-/// training with `--init`.
+/// checkpoint; they predict the checkpoint's object and warm-start a training with `--init`.
 #[test]
 fn exported_weights_predict_and_warm_start_training() {
     let f = fixture();

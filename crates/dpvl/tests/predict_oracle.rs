@@ -414,14 +414,26 @@ fn a_zoom_window_of_another_side_returns_the_true_pose() {
     let trained = predictor.zoom.unwrap().input;
     let camera = predictor.training_camera().unwrap();
     let image = RgbImage::new(camera.width, camera.height);
+    // Per pose, the image-plane corners of the first window (the locator's, which does not
+    // depend on the side): the same part of the image at every side.
     let predict_at = |predictor: &Predictor, opts: &PredictOptions, side: u32| {
+        let mut first_windows = vec![];
         for gt in poses() {
             let truth = Truth::new(predictor, &camera, &gt);
-            let sides = std::sync::Mutex::new(Vec::new());
+            let windows = std::sync::Mutex::new(Vec::new());
             let p = predictor
                 .predict_with(&image, &camera, opts, |input, view| {
-                    if let View::Crop(_) = view {
-                        sides.lock().unwrap().push(input.dimensions());
+                    if let View::Crop(c) = view {
+                        let back = c.forward.try_inverse().unwrap();
+                        let n = input.width() as f64;
+                        let corner = |u: f64, v: f64| {
+                            let x = back * Vector3::new(u, v, 1.0);
+                            (x.x / x.z, x.y / x.z)
+                        };
+                        windows.lock().unwrap().push((
+                            input.dimensions(),
+                            [corner(0.0, 0.0), corner(n, 0.0), corner(0.0, n)],
+                        ));
                     }
                     truth.outputs(input, view)
                 })
@@ -429,19 +441,31 @@ fn a_zoom_window_of_another_side_returns_the_true_pose() {
             let pose = p.estimate.expect("the oracle's object is found").pose;
             let (r, t) = (pose.rotation_error_deg(&gt), pose.translation_error(&gt));
             assert!(r < 1e-3 && t < 1e-3, "side {side}: {r} deg, {t} mm off");
-            let sides = sides.into_inner().unwrap();
+            let windows = windows.into_inner().unwrap();
             assert!(
-                !sides.is_empty() && sides.iter().all(|&d| d == (side, side)),
-                "{sides:?}"
+                !windows.is_empty() && windows.iter().all(|w| w.0 == (side, side)),
+                "{windows:?}"
             );
+            first_windows.push(windows[0].1);
         }
+        first_windows
     };
-    for side in [trained, 128, 64] {
+    let at_trained = predict_at(&predictor, &PredictOptions::default(), trained);
+    for (side, test_time_windows) in [(128, 0), (64, 0), (128, 2)] {
         let opts = PredictOptions {
-            zoom_input: (side != trained).then_some(side),
+            zoom_input: Some(side),
+            test_time_windows,
             ..Default::default()
         };
-        predict_at(&predictor, &opts, side);
+        let windows = predict_at(&predictor, &opts, side);
+        for (a, b) in at_trained.iter().zip(&windows) {
+            for (p, q) in a.iter().zip(b) {
+                assert!(
+                    (p.0 - q.0).abs() < 1e-6 && (p.1 - q.1).abs() < 1e-6,
+                    "side {side}: the window moved, {a:?} against {b:?}"
+                );
+            }
+        }
     }
     let e = predictor
         .predict(
@@ -522,6 +546,18 @@ fn a_checkpoint_with_an_absurd_crop_rule_is_refused() {
     // A fixed-window checkpoint (no zoom-in) still loads, for whole-image inference.
     let fixed = with_size(serde_json::to_value(BatchSize::Fixed(128, 128)).unwrap()).unwrap();
     assert!(fixed.zoom.is_none());
+    // A window side for a model that has no windows would be quietly ignored.
+    let camera = fixed.training_camera().unwrap();
+    let opts = PredictOptions {
+        zoom_input: Some(128),
+        ..Default::default()
+    };
+    let e = fixed
+        .predict(&RgbImage::new(camera.width, camera.height), &camera, &opts)
+        .map(|_| ())
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("not trained on zoom-in"), "{e}");
     type Edit = fn(&mut CropRule);
     let absurd: [(&str, Edit); 3] = [
         ("locator scale", |r| r.locator_scale = 1e6),

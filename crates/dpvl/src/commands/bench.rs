@@ -93,7 +93,7 @@ pub enum Bench {
         #[arg(long, default_value_t = 2, value_parser = clap::value_parser!(u16).range(0..=8))]
         zoom_refinements: u16,
         /// Zoom-in: the window's side in pixels (as `predict`).
-        #[arg(long, value_parser = super::common::parse_zoom_input, conflicts_with = "no_zoom")]
+        #[arg(long, value_parser = super::common::parse_zoom_input, requires = "checkpoint", conflicts_with = "no_zoom")]
         zoom_input: Option<u32>,
         /// fp32, bf16 (autocast: convolutions in bfloat16, fp32 weights and losses), or auto:
         /// bf16 on CUDA and on CPUs with AMX-BF16 or AVX512-BF16, fp32 elsewhere.
@@ -230,7 +230,9 @@ pub fn run(which: Bench) -> Result<()> {
                     b.width,
                     b.height,
                     if b.trained { "trained checkpoint" } else { "random weights" },
-                    if b.zoom { ", locate then zoom" } else { "" },
+                    b.zoom_input
+                        .map(|n| format!(", locate then zoom at {n} px"))
+                        .unwrap_or_default(),
                     b.foreground_pixels,
                     b.runs,
                     b.threads,

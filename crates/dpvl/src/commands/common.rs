@@ -62,19 +62,17 @@ pub fn parse_weight(s: &str) -> std::result::Result<f64, String> {
     }
 }
 
-/// A clap parser for a count of runs, steps or images that must not be 0 (a benchmark of 0
-/// runs would print a median of nothing as 0 ms, or a rate of infinity).
-/// A zoom-in window's side: what the network's input may be (a multiple of 8, its stride).
+/// A zoom-in window's side (`--zoom-input`): what the network's input may be.
 pub fn parse_zoom_input(s: &str) -> std::result::Result<u32, String> {
     let n: u32 = s
         .parse()
         .map_err(|_| format!("'{s}' is not a whole number of pixels"))?;
-    if !(8..=1024).contains(&n) || !n.is_multiple_of(8) {
-        return Err(format!("{n}: expected a multiple of 8 from 8 to 1024"));
-    }
+    dpvl_geometry::crop::check_input(n)?;
     Ok(n)
 }
 
+/// A clap parser for a count of runs, steps or images that must not be 0 (a benchmark of 0
+/// runs would print a median of nothing as 0 ms, or a rate of infinity).
 pub fn parse_count(s: &str) -> std::result::Result<usize, String> {
     match s.parse::<usize>() {
         Ok(0) => Err("must be at least 1".into()),

@@ -17,8 +17,8 @@ pub struct Args {
     /// shipped file); any other file is refused.
     #[arg(long)]
     pub overwrite: bool,
-    /// fp16, bf16 or fp32. fp16 rounds 8 times finer than bf16 at the same size, and is
-    /// refused only for weights beyond its range (65504).
+    /// fp16 (the default), bf16 or fp32. fp16 rounds 8 times finer than bf16 at the same
+    /// size, and is refused only for weights beyond its range (65504).
     #[arg(long, default_value = "fp16")]
     pub dtype: String,
     /// Zoom-in: the window side the file asks inference to use, where a measurement found one
@@ -33,7 +33,7 @@ pub fn run(a: Args) -> Result<()> {
         "bf16" => tch::Kind::BFloat16,
         "fp16" => tch::Kind::Half,
         "fp32" => tch::Kind::Float,
-        other => bail!("--dtype '{other}': expected bf16, fp16 or fp32"),
+        other => bail!("--dtype '{other}': expected fp16, bf16 or fp32"),
     };
     super::common::refuse_to_overwrite(&a.out, &[&a.checkpoint])?;
     if a.out.exists() {
@@ -51,12 +51,12 @@ pub fn run(a: Args) -> Result<()> {
             )
         })?;
     }
-    let n = dpvl_net::checkpoint::export_weights(&a.checkpoint, &a.out, kind, a.zoom_input)?;
+    let (n, zoom_input) =
+        dpvl_net::checkpoint::export_weights(&a.checkpoint, &a.out, kind, a.zoom_input)?;
     let mb = std::fs::metadata(&a.out)
         .map(|m| m.len() as f64 / 1e6)
         .unwrap_or(0.0);
-    let zoom = a
-        .zoom_input
+    let zoom = zoom_input
         .map(|z| format!(", zoom input {z}"))
         .unwrap_or_default();
     println!(

@@ -55,7 +55,7 @@ pub enum Command {
         #[command(subcommand)]
         which: bench::Bench,
     },
-    /// Writes a checkpoint's weights alone (no optimiser state) as bf16, fp16 or fp32: a file
+    /// Writes a checkpoint's weights alone (no optimiser state) as fp16 (the default), bf16 or fp32: a file
     /// to ship, which predicts, evaluates and warm-starts training (`train --init`) as the
     /// checkpoint does.
     Export(export::Args),
