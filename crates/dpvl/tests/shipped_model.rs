@@ -136,3 +136,33 @@ fn eval_scores_an_unreadable_image_as_a_miss() {
     );
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+/// The shipped driller (`models/driller.safetensors`) is what models/README.md says it is:
+/// the LM-O driller's weights in fp16, a zoom-in model trained on 128-pixel windows (its last
+/// piece of training), predicting at that side with no flag.
+#[test]
+fn the_shipped_driller_is_an_fp16_zoom_in_model_at_128() {
+    use dpvl::predict::Predictor;
+    use dpvl_net::{checkpoint, precision::Precision};
+    let path = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/../../models/driller.safetensors"
+    );
+    let (meta, tensors) = checkpoint::load(std::path::Path::new(path)).unwrap();
+    assert_eq!(meta.obj_id, 8);
+    assert!(
+        tensors
+            .values()
+            .filter(|t| t.is_floating_point())
+            .all(|t| t.kind() == tch::Kind::Half),
+        "fp16 weights"
+    );
+    assert!(
+        !tensors.keys().any(|n| n.starts_with("adam.")),
+        "no optimiser state"
+    );
+    assert_eq!(meta.trained_zoom_input(), Some(128));
+    assert_eq!(meta.zoom_input, None, "it predicts at its training side");
+    let p = Predictor::load(std::path::Path::new(path), Device::Cpu, Precision::Fp32).unwrap();
+    assert_eq!(p.zoom.map(|r| r.input), Some(128));
+}
