@@ -298,3 +298,30 @@ fn a_zoom_input_that_cannot_be_a_window_is_refused() {
         );
     }
 }
+
+/// With one --image, --out is the overlay PNG: a folder or another extension is refused before
+/// the model is read, not after the network has run (and a folder is never written into).
+#[test]
+fn predict_refuses_an_out_that_is_not_a_png() {
+    let dir = tmp().join("predict-out-folder");
+    std::fs::create_dir_all(&dir).unwrap();
+    let not_png = dir.join("pose.json");
+    for out in [dir.as_path(), not_png.as_path()] {
+        let o = dpvl(
+            &[
+                "predict",
+                "--checkpoint",
+                "/no/m.safetensors",
+                "--image",
+                "/no/i.png",
+                "--out",
+                out.to_str().unwrap(),
+            ],
+            "",
+        );
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert_eq!(o.status.code(), Some(1), "{err}");
+        assert!(err.contains("a .png file"), "{err}");
+    }
+    assert!(!not_png.exists());
+}

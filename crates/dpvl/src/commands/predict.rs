@@ -187,6 +187,15 @@ pub fn run(a: Args) -> Result<()> {
                 let stem = image.file_stem().unwrap_or_default().to_string_lossy();
                 image.with_file_name(format!("{stem}_dpvl.png"))
             });
+            let is_png = overlay_path
+                .extension()
+                .is_some_and(|e| e.eq_ignore_ascii_case("png"));
+            if overlay_path.is_dir() || !is_png {
+                bail!(
+                    "--out {}: with --image, --out is the overlay to write, a .png file (a folder is for --images)",
+                    overlay_path.display()
+                );
+            }
             let inputs = [
                 Some(image),
                 Some(&a.checkpoint),
