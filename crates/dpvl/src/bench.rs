@@ -410,7 +410,6 @@ pub fn bench_predict(
     let runs = runs.max(1);
     let (mut net, mut vote, mut pnp) = (vec![], vec![], vec![]);
     let (w, h, fg, trained);
-    let mut zoomed = false;
     let mut zoom_input = None;
     match (checkpoint, image) {
         (Some(c), Some(i)) => {
@@ -426,10 +425,9 @@ pub fn bench_predict(
                 height: img.height(),
                 ..cam
             };
-            zoomed = opts.zoom && p.zoom.is_some();
             zoom_input = p
                 .zoom
-                .filter(|_| zoomed)
+                .filter(|_| opts.zoom)
                 .map(|r| opts.zoom_input.unwrap_or(r.input));
             let mut last = 0;
             for r in 0..warmup + runs {
@@ -496,7 +494,7 @@ pub fn bench_predict(
         total_ms: n + v + p,
         precision,
         channels_last,
-        zoom: zoomed,
+        zoom: zoom_input.is_some(),
         zoom_input,
     })
 }

@@ -9,7 +9,7 @@ use crate::silhouette_depth::{
 };
 use anyhow::{bail, Context, Result};
 use dpvl_data::augment::LabelledImage;
-use dpvl_geometry::crop::{box_iou, mask_box, BoxPx, Crop, CropRule};
+use dpvl_geometry::crop::{box_iou, check_input, mask_box, BoxPx, Crop, CropRule};
 use dpvl_geometry::pnp::solve_pnp;
 use dpvl_geometry::voting::{vote_keypoints, VectorField, VoteConfig, VotedKeypoint};
 use dpvl_geometry::{Camera, Pose};
@@ -294,8 +294,12 @@ impl Predictor {
                 camera.height
             );
         }
-        if let (Some(side), None) = (opts.zoom_input, &self.zoom) {
-            bail!("zoom input {side} for a model not trained on zoom-in windows");
+        // The rest of the rule was checked when the file was loaded.
+        if let Some(side) = opts.zoom_input {
+            if self.zoom.is_none() {
+                bail!("zoom input {side} for a model not trained on zoom-in windows");
+            }
+            check_input(side).map_err(|e| anyhow::anyhow!("zoom input {e}"))?;
         }
         let mut timings = Timings::default();
         let t0 = Instant::now();
@@ -304,8 +308,6 @@ impl Predictor {
                 input: opts.zoom_input.unwrap_or(rule.input),
                 ..*rule
             };
-            rule.validate()
-                .map_err(|e| anyhow::anyhow!("zoom input: {e}"))?;
             if let Some(bad) = opts
                 .locator_scales
                 .iter()

@@ -8,6 +8,20 @@ fn tmp() -> std::path::PathBuf {
     common::tmp(&format!("cli-{:?}", std::thread::current().id()))
 }
 
+/// `dpvl predict` of a checkpoint and an image that do not exist, with `extra` flags: what a
+/// flag's parsing or an early refusal says before any file is read.
+fn predict_nothing(extra: &[&str]) -> std::process::Output {
+    let mut args = vec![
+        "predict",
+        "--checkpoint",
+        "/no/m.safetensors",
+        "--image",
+        "/no/i.png",
+    ];
+    args.extend_from_slice(extra);
+    dpvl(&args, "")
+}
+
 #[test]
 fn pnp_recovers_the_bundled_example_pose() {
     let example = include_str!("../../../assets/examples/pnp.json");
@@ -247,17 +261,7 @@ fn silhouette_settings_with_the_search_off_are_refused() {
         assert!(err.contains(set[0]) && err.contains(off), "{args:?}: {err}");
     }
     // Alone, the flag parses: the run then fails on the missing checkpoint, not on usage.
-    let o = dpvl(
-        &[
-            "predict",
-            "--checkpoint",
-            "/no/m.safetensors",
-            "--image",
-            "/no/i.png",
-            "--silhouette-one-start",
-        ],
-        "",
-    );
+    let o = predict_nothing(&["--silhouette-one-start"]);
     assert_eq!(
         o.status.code(),
         Some(1),
@@ -307,21 +311,8 @@ fn predict_refuses_an_out_that_is_not_a_png() {
     std::fs::create_dir_all(&dir).unwrap();
     let not_png = dir.join("pose.json");
     for out in [dir.as_path(), not_png.as_path()] {
-        let o = dpvl(
-            &[
-                "predict",
-                "--checkpoint",
-                "/no/m.safetensors",
-                "--image",
-                "/no/i.png",
-                "--out",
-                out.to_str().unwrap(),
-            ],
-            "",
-        );
-        let err = String::from_utf8_lossy(&o.stderr);
-        assert_eq!(o.status.code(), Some(1), "{err}");
-        assert!(err.contains("a .png file"), "{err}");
+        let o = predict_nothing(&["--out", out.to_str().unwrap()]);
+        fails_cleanly(&o, "a .png file");
     }
     assert!(!not_png.exists());
 }

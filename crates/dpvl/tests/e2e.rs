@@ -753,10 +753,7 @@ fn exported_weights_predict_and_warm_start_training() {
     assert!(small * 5 < full * 2, "{small} bytes against {full}");
     let (_, stored) = dpvl_net::checkpoint::load(&out).unwrap();
     assert!(
-        stored
-            .values()
-            .filter(|t| t.is_floating_point())
-            .all(|t| t.kind() == tch::Kind::Half),
+        common::floats_are_fp16(&stored),
         "fp16 unless asked otherwise"
     );
     fails_cleanly(

@@ -150,13 +150,7 @@ fn the_shipped_driller_is_an_fp16_zoom_in_model_at_128() {
     );
     let (meta, tensors) = checkpoint::load(std::path::Path::new(path)).unwrap();
     assert_eq!(meta.obj_id, 8);
-    assert!(
-        tensors
-            .values()
-            .filter(|t| t.is_floating_point())
-            .all(|t| t.kind() == tch::Kind::Half),
-        "fp16 weights"
-    );
+    assert!(common::floats_are_fp16(&tensors), "fp16 weights");
     assert!(
         !tensors.keys().any(|n| n.starts_with("adam.")),
         "no optimiser state"

@@ -49,6 +49,14 @@ pub fn fails_cleanly(o: &Output, needle: &str) {
     assert!(!err.contains("panicked"), "{err}");
 }
 
+/// Whether every floating-point tensor of a loaded model file is stored in fp16.
+pub fn floats_are_fp16(tensors: &std::collections::HashMap<String, tch::Tensor>) -> bool {
+    tensors
+        .values()
+        .filter(|t| t.is_floating_point())
+        .all(|t| t.kind() == tch::Kind::Half)
+}
+
 /// The bundled ape model.
 pub const APE: &str = concat!(
     env!("CARGO_MANIFEST_DIR"),
