@@ -2,7 +2,8 @@
 //!
 //! Every foreground pixel predicts a unit vector towards each keypoint. A hypothesis is the
 //! intersection of two pixels' lines; a pixel votes for it when its vector points at it
-//! (cosine above 0.99). The best hypothesis is refined by least squares over its inliers, and
+//! (cosine above 0.99). The best hypothesis is refined over its inliers by least squares
+//! corrected for the bias that angular noise gives it (see `Lines::refine`), and
 //! the spread of all hypotheses, weighted by their inlier ratio, gives a covariance that
 //! uncertainty-weighted PnP uses. Keypoints run in parallel; each keypoint has its own
 //! random stream derived from the seed, so the result does not depend on the thread count.
@@ -214,13 +215,26 @@ impl Lines {
         count
     }
 
-    /// The point closest to the lines of the inliers of `h`: least squares as clean-pvnet, then
-    /// a few Cauchy-reweighted passes. Reweighting is our addition: a wrong vector still counts
-    /// as an inlier when it is within 8 degrees of `h`, and far from the keypoint such a line
-    /// passes pixels away from it and would bias plain least squares.
+    /// The point the inliers of `h` point at best: least squares as clean-pvnet, then
+    /// passes of bias-corrected, angle-weighted, Cauchy-reweighted least squares.
+    ///
+    /// The passes are our addition (docs/EXPERIMENTS.md, "Voting for a keypoint the pixels
+    /// do not surround"). A vector's error is an angle, so plain least squares on the lines'
+    /// distances is pulled toward the pixels. That is the errors-in-variables attenuation of
+    /// regression: the noise in each line's direction adds to the normal equations' matrix
+    /// and shrinks the solution. An occluded keypoint, voted for only by pixels on one side,
+    /// lands short (a 20-pixel disc voting 60 px away with 5 degrees of noise lands 13 px
+    /// short), so a whole occluded object's keypoints shrink toward its visible part and PnP
+    /// places it too far away. Each pass weights a line by one over its squared distance to
+    /// the estimate (its residual is then an angle) and by a Cauchy weight (a wrong vector
+    /// within the inlier cone must not drag the point), and subtracts the noise's expected
+    /// share, sigma^2 (t t^T - n n^T) per line, sigma from the angles' median. Where what is
+    /// left is not clearly positive (the pixels cannot tell how far along their lines the
+    /// keypoint is), the pass is left uncorrected.
     fn refine(&self, h: [f32; 2], cos: f32) -> Option<Point2<f64>> {
         let c2 = cos * cos;
-        let inliers: Vec<(Vector2<f64>, f64)> = (0..self.len())
+        // (line normal, line direction, pixel)
+        let inliers: Vec<(Vector2<f64>, Vector2<f64>, Vector2<f64>)> = (0..self.len())
             .filter(|&i| {
                 let dx = h[0] - self.px[i];
                 let dy = h[1] - self.py[i];
@@ -228,44 +242,88 @@ impl Lines {
                 dot > 0.0 && dot * dot > c2 * (dx * dx + dy * dy)
             })
             .map(|i| {
-                let n = Vector2::new(self.vy[i] as f64, -self.vx[i] as f64);
-                let p = Vector2::new(self.px[i] as f64, self.py[i] as f64);
-                (n, n.dot(&p))
+                let t = Vector2::new(self.vx[i] as f64, self.vy[i] as f64);
+                let n = Vector2::new(t.y, -t.x);
+                (n, t, Vector2::new(self.px[i] as f64, self.py[i] as f64))
             })
             .collect();
-        let mut x = weighted_line_intersection(&inliers, &vec![1.0; inliers.len()])?;
-        for _ in 0..3 {
-            let residuals: Vec<f64> = inliers.iter().map(|(n, c)| (n.dot(&x) - c).abs()).collect();
-            let mut sorted = residuals.clone();
-            let mid = sorted.len() / 2;
-            let median = *sorted.select_nth_unstable_by(mid, f64::total_cmp).1;
-            let sigma = (3.0 * 1.4826 * median).max(0.05);
-            let weights: Vec<f64> = residuals
+        let ones = vec![1.0; inliers.len()];
+        let mut x = corrected_intersection(&inliers, &ones, 0.0)?;
+        for _ in 0..REFINE_PASSES {
+            let (angles, dist2): (Vec<f64>, Vec<f64>) = inliers
                 .iter()
-                .map(|r| 1.0 / (1.0 + (r / sigma).powi(2)))
+                .map(|(n, _, p)| {
+                    let d = (x - p).norm().max(MIN_DISTANCE_PX);
+                    ((n.dot(&(x - p))).abs() / d, d * d)
+                })
+                .unzip();
+            let mut sorted = angles.clone();
+            let mid = sorted.len() / 2;
+            let spread = 1.4826 * *sorted.select_nth_unstable_by(mid, f64::total_cmp).1;
+            // 1e-3 rad: a floor, so that exact vectors do not divide by zero.
+            let cauchy = (3.0 * spread).max(1e-3);
+            let robust: Vec<f64> = angles
+                .iter()
+                .map(|a| 1.0 / (1.0 + (a / cauchy).powi(2)))
                 .collect();
-            match weighted_line_intersection(&inliers, &weights) {
-                Some(next) => x = next,
-                None => break,
+            let weights: Vec<f64> = robust.iter().zip(&dist2).map(|(c, d2)| c / d2).collect();
+            // The noise the weighted fit sees: the Cauchy weight and the inlier cone both
+            // trim the tails, so the plain variance would over-correct.
+            let s2 = robust
+                .iter()
+                .zip(&angles)
+                .map(|(c, a)| c * a * a)
+                .sum::<f64>()
+                / robust.iter().sum::<f64>();
+            let next = corrected_intersection(&inliers, &weights, s2)
+                .or_else(|| corrected_intersection(&inliers, &weights, 0.0));
+            let Some(next) = next else { break };
+            let moved = (next - x).norm();
+            x = next;
+            if moved < 1e-4 {
+                break;
             }
         }
         Some(Point2::new(x.x, x.y))
     }
 }
 
-/// Solves `sum w n n^T x = sum w n c` for the lines `n . x = c`. `None` when the lines are
-/// near parallel, so that the system has no well-defined solution.
-fn weighted_line_intersection(
-    lines: &[(Vector2<f64>, f64)],
+/// At most this many passes of [`Lines::refine`]: the weights depend on the estimate, so
+/// they are iterated; a far keypoint needs several to settle.
+const REFINE_PASSES: usize = 10;
+
+/// A pixel closer to the keypoint than this has no direction worth trusting more.
+const MIN_DISTANCE_PX: f64 = 2.0;
+
+/// The point `x` solving `sum w M_i (x - p_i) = 0` for lines through `p_i` with normal `n` and
+/// direction `t`, where `M_i = n n^T - s2 (t t^T - n n^T)`: least squares with the expected
+/// share of angular noise of variance `s2` taken out of each line (`s2 = 0`: plain weighted
+/// least squares). `None` when the system is not clearly positive definite: its smaller
+/// eigenvalue must keep a quarter of what it was before the correction, else the lines do
+/// not fix the point (near parallel) or the correction would be larger than the signal.
+fn corrected_intersection(
+    lines: &[(Vector2<f64>, Vector2<f64>, Vector2<f64>)],
     weights: &[f64],
+    s2: f64,
 ) -> Option<Vector2<f64>> {
-    let mut a = Matrix2::<f64>::zeros();
-    let mut b = Vector2::<f64>::zeros();
-    for ((n, c), w) in lines.iter().zip(weights) {
-        a += *w * n * n.transpose();
-        b += *w * n * *c;
+    let (mut plain, mut a, mut b) = (
+        Matrix2::<f64>::zeros(),
+        Matrix2::<f64>::zeros(),
+        Vector2::<f64>::zeros(),
+    );
+    for ((n, t, p), w) in lines.iter().zip(weights) {
+        let nn = n * n.transpose();
+        let m = nn - s2 * (t * t.transpose() - nn);
+        plain += *w * nn;
+        a += *w * m;
+        b += *w * m * p;
     }
-    if a.determinant() < 1e-9 * a.trace().powi(2).max(1e-30) {
+    let smallest = |m: &Matrix2<f64>| m.symmetric_eigenvalues().min();
+    let floor = smallest(&plain);
+    // Written so that a NaN fails too.
+    let well_posed = floor > 1e-9 * plain.trace().max(1e-300);
+    let still_positive = s2 == 0.0 || smallest(&a) > 0.25 * floor;
+    if !(well_posed && still_positive) {
         return None;
     }
     let x = a.lu().solve(&b)?;
@@ -581,5 +639,64 @@ mod tests {
         assert_eq!(vf.vectors_of(0), &[[0.25, 0.5]]);
         assert_eq!(vf.vectors_of(1), &[[0.0, -1.0]]);
         assert!(VectorField::from_dense(&mask, &field[1..], w, h, 2).is_err());
+    }
+
+    /// A disc of pixels of radius 20 whose vectors point at `(distance, 0)` with Gaussian
+    /// angular noise of `sigma_deg`, as an occluded keypoint's visible voters do.
+    fn one_sided_field(rng: &mut ChaCha8Rng, distance: f64, sigma_deg: f64) -> VectorField {
+        let mut pixels = vec![];
+        for y in -20..=20 {
+            for x in -20..=20 {
+                if x * x + y * y <= 400 {
+                    pixels.push([x as f32 + 0.5, y as f32 + 0.5]);
+                }
+            }
+        }
+        let vectors = pixels
+            .iter()
+            .map(|p| {
+                let a = (-p[1] as f64).atan2(distance - p[0] as f64);
+                // Box-Muller
+                let (u1, u2): (f64, f64) = (rng.gen_range(1e-12..1.0), rng.gen());
+                let g = (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos();
+                let a = a + g * sigma_deg.to_radians();
+                [a.cos() as f32, a.sin() as f32]
+            })
+            .collect();
+        VectorField {
+            pixels,
+            vectors,
+            keypoints: 1,
+        }
+    }
+
+    #[test]
+    fn a_keypoint_outside_its_voters_is_not_pulled_toward_them() {
+        // Plain least squares (what clean-pvnet does) lands 2.4 px short at 60 px with 2
+        // degrees of noise, and 12.7 px short with 5 degrees; 10 px short at 100 px.
+        let mut rng = ChaCha8Rng::seed_from_u64(9);
+        for (distance, sigma, bound) in [(60.0, 2.0, 0.4), (60.0, 5.0, 1.0), (100.0, 2.0, 1.0)] {
+            let trials = 30;
+            let mut along = 0.0;
+            let mut error = 0.0;
+            for _ in 0..trials {
+                let field = one_sided_field(&mut rng, distance, sigma);
+                let k = vote_keypoints(&field, &VoteConfig::default())[0]
+                    .clone()
+                    .expect("voted");
+                along += (k.location.x - distance) / trials as f64;
+                error += (k.location - Point2::new(distance, 0.0)).norm() / trials as f64;
+            }
+            assert!(
+                along.abs() < bound,
+                "{distance} px away, {sigma} degrees: lands {along:+.2} px along the line on average"
+            );
+            // The variance is not traded for the bias: the error is no larger than the
+            // bias was.
+            assert!(
+                error < 2.0 * bound,
+                "{distance} px, {sigma} degrees: mean error {error:.2} px"
+            );
+        }
     }
 }
