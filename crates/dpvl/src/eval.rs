@@ -53,6 +53,31 @@ pub struct InstanceScore {
     pub add_s_correct: bool,
     pub projection_correct: bool,
     pub cm_degree_correct: bool,
+    /// The share of the instance that shows (scene_gt_info.json), when the dataset has it.
+    pub visib_fract: Option<f64>,
+    /// The estimate's depth error as a share of the true depth, in percent (estimate minus
+    /// truth: positive is too far). Its sign tells a model that shrinks occluded objects'
+    /// keypoints toward their visible part (placing them too far) from plain noise.
+    pub depth_error_percent: Option<f64>,
+}
+
+/// The bands of visible fraction that the table breaks each object into: occlusion is where
+/// LM-O's scores are lost (the paper's Sec. 4.3), so a model is judged on each band.
+pub const VISIBILITY_BANDS: [(f64, f64); 3] = [(0.0, 0.8), (0.8, 0.95), (0.95, 1.0)];
+
+/// One object's scores over the instances whose visible fraction is in one band.
+#[derive(Clone, Debug, Serialize)]
+pub struct VisibilityRow {
+    pub obj_id: u32,
+    pub name: String,
+    /// The band, `lo <= visib_fract < hi` (the last band includes 1).
+    pub lo: f64,
+    pub hi: f64,
+    pub instances: usize,
+    pub add_s: f64,
+    pub projection_2d: f64,
+    /// The median of [`InstanceScore::depth_error_percent`] over the band's estimates.
+    pub median_depth_error_percent: Option<f64>,
 }
 
 /// One row of the paper-style table (percentages).
@@ -76,6 +101,9 @@ pub struct EvalReport {
     pub mean_projection_2d: f64,
     pub mean_cm_degree: f64,
     pub instances: Vec<InstanceScore>,
+    /// Each object by visible fraction ([`VISIBILITY_BANDS`]); empty when the dataset has no
+    /// scene_gt_info.json.
+    pub by_visibility: Vec<VisibilityRow>,
     /// Estimates (of the objects scored) for a scene, image and object that the dataset does
     /// not annotate: a results file for another dataset scores 0% with all of them here.
     pub unmatched_estimates: usize,
@@ -156,6 +184,12 @@ pub fn evaluate(
             let (cam, im) = &cams[&(scene_id, im_id)];
             let (points, info) = &models[&obj_id];
             let sym = info.is_symmetric();
+            let visib_fract = |gt_idx: usize| {
+                im.info
+                    .as_ref()
+                    .and_then(|v| v.get(gt_idx))
+                    .map(|g| g.visib_fract)
+            };
             let mut free: Vec<usize> = gt_idxs.clone();
             let mut out: Vec<InstanceScore> = Vec::new();
             for est in estimates
@@ -180,6 +214,7 @@ pub fn evaluate(
                 let e =
                     PoseErrors::compute(points, &est.pose, &im.instances[gt_idx].pose, cam, sym);
                 let (a, p, c) = e.correct(info.diameter, th);
+                let gt_z = im.instances[gt_idx].pose.t.z;
                 out.push(InstanceScore {
                     scene_id,
                     im_id,
@@ -192,6 +227,9 @@ pub fn evaluate(
                     add_s_correct: a,
                     projection_correct: p,
                     cm_degree_correct: c,
+                    visib_fract: visib_fract(gt_idx),
+                    depth_error_percent: (gt_z.abs() > 0.0)
+                        .then(|| 100.0 * (est.pose.t.z - gt_z) / gt_z),
                 });
             }
             out.extend(free.into_iter().map(|gt_idx| InstanceScore {
@@ -206,6 +244,8 @@ pub fn evaluate(
                 add_s_correct: false,
                 projection_correct: false,
                 cm_degree_correct: false,
+                visib_fract: visib_fract(gt_idx),
+                depth_error_percent: None,
             }));
             out.sort_by_key(|s| s.gt_idx);
             out
@@ -256,6 +296,7 @@ fn summarise(instances: Vec<InstanceScore>, symmetric: &HashMap<u32, bool>) -> E
             }
         })
         .collect();
+    let by_visibility = by_visibility(&by_obj);
     let mean = |f: fn(&ObjectRow) -> f64| {
         if objects.is_empty() {
             0.0
@@ -268,9 +309,59 @@ fn summarise(instances: Vec<InstanceScore>, symmetric: &HashMap<u32, bool>) -> E
         mean_projection_2d: mean(|o| o.projection_2d),
         mean_cm_degree: mean(|o| o.cm_degree),
         objects,
+        by_visibility,
         instances,
         unmatched_estimates: 0,
     }
+}
+
+fn median(mut v: Vec<f64>) -> Option<f64> {
+    if v.is_empty() {
+        return None;
+    }
+    v.sort_by(f64::total_cmp);
+    let m = v.len() / 2;
+    Some(if v.len() % 2 == 1 {
+        v[m]
+    } else {
+        0.5 * (v[m - 1] + v[m])
+    })
+}
+
+fn by_visibility(by_obj: &BTreeMap<u32, Vec<&InstanceScore>>) -> Vec<VisibilityRow> {
+    let mut rows = vec![];
+    for (&obj_id, v) in by_obj {
+        if v.iter().any(|s| s.visib_fract.is_none()) {
+            continue;
+        }
+        for (k, &(lo, hi)) in VISIBILITY_BANDS.iter().enumerate() {
+            let last = k + 1 == VISIBILITY_BANDS.len();
+            let band: Vec<&&InstanceScore> = v
+                .iter()
+                .filter(|s| {
+                    let f = s.visib_fract.unwrap_or(0.0);
+                    f >= lo && (f < hi || last)
+                })
+                .collect();
+            if band.is_empty() {
+                continue; // a 0% of nothing would read as a failure
+            }
+            let count = |f: fn(&InstanceScore) -> bool| band.iter().filter(|s| f(s)).count();
+            rows.push(VisibilityRow {
+                obj_id,
+                name: object_name(obj_id),
+                lo,
+                hi,
+                instances: band.len(),
+                add_s: percent(count(|s| s.add_s_correct), band.len()),
+                projection_2d: percent(count(|s| s.projection_correct), band.len()),
+                median_depth_error_percent: median(
+                    band.iter().filter_map(|s| s.depth_error_percent).collect(),
+                ),
+            });
+        }
+    }
+    rows
 }
 
 /// The paper-style table as text.
@@ -300,5 +391,86 @@ pub fn format_table(r: &EvalReport) -> String {
         r.mean_cm_degree
     );
     s += "(* symmetric: ADD-S; ADD(-S) < 10% of the diameter, 2D projection < 5 px)\n";
+    if !r.by_visibility.is_empty() {
+        s += &format!(
+            "{:<14} {:>9} {:>9} {:>9} {:>9} {:>11}\n",
+            "by visibility", "visible", "instances", "ADD(-S)", "2D proj", "depth err %"
+        );
+        for v in &r.by_visibility {
+            let depth = v
+                .median_depth_error_percent
+                .map_or_else(|| "-".to_string(), |d| format!("{d:+.2}"));
+            s += &format!(
+                "{:<14} {:>9} {:>9} {:>9.2} {:>9.2} {:>11}\n",
+                v.name,
+                format!("{:.2}-{:.2}", v.lo, v.hi),
+                v.instances,
+                v.add_s,
+                v.projection_2d,
+                depth
+            );
+        }
+        s += "(visible: the share of the object that shows, from scene_gt_info.json; depth err: the median of (estimate - truth) / truth depth, positive is too far)\n";
+    }
     s
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn scored(visib: Option<f64>, correct: bool, depth: Option<f64>) -> InstanceScore {
+        InstanceScore {
+            scene_id: 0,
+            im_id: 0,
+            obj_id: 8,
+            gt_idx: 0,
+            add_s_mm: depth.map(|_| 1.0),
+            projection_px: depth.map(|_| 1.0),
+            translation_mm: depth.map(|_| 1.0),
+            rotation_deg: depth.map(|_| 1.0),
+            add_s_correct: correct,
+            projection_correct: correct,
+            cm_degree_correct: correct,
+            visib_fract: visib,
+            depth_error_percent: depth,
+        }
+    }
+
+    #[test]
+    fn each_instance_is_scored_in_its_visibility_band() {
+        let instances = vec![
+            scored(Some(0.5), false, Some(9.0)),
+            scored(Some(0.79), false, Some(5.0)),
+            scored(Some(0.8), true, Some(1.0)),
+            scored(Some(0.9), false, None),
+            scored(Some(0.95), true, Some(-1.0)),
+            scored(Some(1.0), true, Some(0.5)),
+            scored(Some(0.99), false, Some(3.0)),
+        ];
+        let r = summarise(instances, &HashMap::from([(8, false)]));
+        let rows: Vec<(usize, f64, Option<f64>)> = r
+            .by_visibility
+            .iter()
+            .map(|v| (v.instances, v.add_s, v.median_depth_error_percent))
+            .collect();
+        assert_eq!(
+            rows,
+            vec![
+                (2, 0.0, Some(7.0)),
+                // The not-found instance counts as wrong and has no depth error.
+                (2, 50.0, Some(1.0)),
+                // 1.0 falls in the last band.
+                (3, 100.0 * 2.0 / 3.0, Some(0.5)),
+            ]
+        );
+        assert_eq!(r.objects[0].instances, 7);
+        let table = format_table(&r);
+        assert!(table.contains("0.00-0.80"), "{table}");
+        assert!(table.contains("+7.00"), "{table}");
+        // A dataset without scene_gt_info.json gets no bands rather than made-up ones.
+        let r = summarise(vec![scored(None, true, Some(0.0))], &HashMap::new());
+        assert!(r.by_visibility.is_empty());
+        assert!(!format_table(&r).contains("by visibility"));
+    }
 }
