@@ -26,6 +26,8 @@ pub struct SynthOptions {
     /// See [`PoseSampling::upright_deg`].
     pub upright_deg: Option<f64>,
     pub truncation: f64,
+    /// See [`SynthConfig::occlude_probability`].
+    pub occlusion: f64,
     /// Replace a dataset an earlier synth wrote in the output folder.
     pub overwrite: bool,
 }
@@ -184,6 +186,7 @@ pub fn synth(
             truncation: o.truncation,
             ..Default::default()
         },
+        occlude_probability: o.occlusion,
         ..Default::default()
     };
     let job = SynthJob {

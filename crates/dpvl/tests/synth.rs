@@ -72,6 +72,65 @@ fn synthetic_datasets_round_trip_through_the_bop_reader() {
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
+/// The target's visible fractions in a dataset `synth` wrote.
+fn target_visibility(out: &Path) -> Vec<f64> {
+    let ds = BopDataset::open(out).unwrap();
+    ds.scenes[0]
+        .images
+        .values()
+        .map(|im| im.info.as_ref().unwrap()[0].visib_fract)
+        .collect()
+}
+
+#[test]
+fn asking_for_more_occlusion_covers_more_of_the_target() {
+    let dir = tmp("occ");
+    let others: Vec<String> = (42..44)
+        .map(|id| {
+            let p = dir.join(format!("obj_0000{id}.ply"));
+            std::fs::copy(APE, &p).unwrap();
+            p.to_str().unwrap().to_string()
+        })
+        .collect();
+    let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
+    let mut means = vec![];
+    for share in ["0", "1"] {
+        let out = dir.join(format!("occ{share}"));
+        let mut args = vec!["--seed", "5", "--occlusion", share, "--distractors"];
+        args.extend(others.iter().map(String::as_str));
+        synth(&out, &args);
+        means.push(mean(&target_visibility(&out)));
+    }
+    eprintln!(
+        "mean visible fraction: occlusion 0 {:.3}, 1 {:.3}",
+        means[0], means[1]
+    );
+    // Every distractor in front (1) against none placed there on purpose (0): a planted bug that
+    // ignores the flag gives the same mean both times.
+    assert!(
+        means[1] < means[0] - 0.05,
+        "occlusion 1 left {:.3} visible, occlusion 0 {:.3}",
+        means[1],
+        means[0]
+    );
+    // A share outside 0..1 is a usage error (clap's exit code 2), before anything is written.
+    let bad = dir.join("bad");
+    let o = dpvl(&[
+        "synth",
+        "--model",
+        APE,
+        "--out",
+        bad.to_str().unwrap(),
+        "--occlusion",
+        "1.5",
+    ]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(2), "{err}");
+    assert!(err.contains("not a share"), "{err}");
+    assert!(!bad.exists());
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
 fn tree_bytes(root: &Path) -> Vec<(PathBuf, Vec<u8>)> {
     let mut out = vec![];
     let mut stack = vec![root.to_path_buf()];

@@ -40,6 +40,11 @@ pub struct Args {
     /// How far the object may leave the image, as a fraction of its radius (0: fully in view).
     #[arg(long, default_value_t = 0.0, value_parser = super::common::parse_share)]
     pub truncation: f64,
+    /// The chance that each distractor is placed in front of the target, covering part of it
+    /// (the rest land anywhere in view). Occluded views are where a model trained on the
+    /// default loses most, so a set can ask for more of them.
+    #[arg(long, default_value_t = 0.5, value_parser = super::common::parse_share)]
+    pub occlusion: f64,
 }
 
 pub fn run(a: Args) -> Result<()> {
@@ -50,6 +55,7 @@ pub fn run(a: Args) -> Result<()> {
         upper_hemisphere: a.upper_hemisphere,
         upright_deg: a.upright,
         truncation: a.truncation,
+        occlusion: a.occlusion,
         overwrite: a.overwrite,
     };
     crate::synth::synth(
