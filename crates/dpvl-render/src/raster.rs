@@ -465,20 +465,46 @@ pub fn silhouette_overlap(
     mask: &[bool],
     cull_back_faces: bool,
 ) -> (u64, u64) {
+    let [outside, inside] = count_covered(cam, mesh, pose, cull_back_faces, |i| {
+        mask.get(i).copied().unwrap_or(false) as usize
+    });
+    (inside, outside)
+}
+
+/// How many of the silhouette's pixels inside the image carry each label: `labels` is
+/// `width * height`, row-major, values below `N` (a pixel past its end counts as label 0).
+/// [`silhouette_overlap`] with more than two kinds of pixel, for searches that treat some
+/// pixels outside the mask differently from others.
+pub fn silhouette_label_counts<const N: usize>(
+    cam: &Camera,
+    mesh: &Mesh,
+    pose: &Pose,
+    labels: &[u8],
+    cull_back_faces: bool,
+) -> [u64; N] {
+    count_covered(cam, mesh, pose, cull_back_faces, |i| {
+        labels.get(i).map_or(0, |&l| (l as usize).min(N - 1))
+    })
+}
+
+fn count_covered<const N: usize>(
+    cam: &Camera,
+    mesh: &Mesh,
+    pose: &Pose,
+    cull_back_faces: bool,
+    label: impl Fn(usize) -> usize,
+) -> [u64; N] {
+    let mut counts = [0u64; N];
     let Some(canvas) = silhouette_canvas(cam, mesh, pose, cull_back_faces) else {
-        return (0, 0);
+        return counts;
     };
     let (w, h) = (cam.width as i64, cam.height as i64);
-    let (mut inside, mut outside) = (0, 0);
     for (i, j) in canvas.covered_pixels() {
         if (0..w).contains(&i) && (0..h).contains(&j) {
-            match mask.get((j * w + i) as usize) {
-                Some(true) => inside += 1,
-                _ => outside += 1,
-            }
+            counts[label((j * w + i) as usize)] += 1;
         }
     }
-    (inside, outside)
+    counts
 }
 
 /// Draws the outline of `mask` onto `img` in `color` (pixels of the mask with a 4-neighbour
@@ -569,6 +595,25 @@ mod tests {
             );
             // A mask of the wrong size never panics: what it lacks counts as outside.
             assert_eq!(silhouette_overlap(&cam, &m, &p, &[], cull), (0, n));
+            // Three labels: the left part 2, the next 10 columns 1, the rest 0.
+            let labels: Vec<u8> = (0..s.mask.len())
+                .map(|i| match i % (cam.width as usize) {
+                    c if c < cut => 2,
+                    c if c < cut + 10 => 1,
+                    _ => 0,
+                })
+                .collect();
+            let band = s
+                .mask
+                .iter()
+                .enumerate()
+                .filter(|(i, &b)| b && (cut..cut + 10).contains(&(i % cam.width as usize)))
+                .count() as u64;
+            assert!(band > 0);
+            assert_eq!(
+                silhouette_label_counts::<3>(&cam, &m, &p, &labels, cull),
+                [n - inside - band, band, inside]
+            );
         }
     }
 

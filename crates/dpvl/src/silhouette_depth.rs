@@ -15,7 +15,7 @@ use dpvl_data::Mesh;
 use dpvl_geometry::crop::mask_box;
 use dpvl_geometry::pnp::solve_pnp;
 use dpvl_geometry::{Camera, Pose};
-use dpvl_render::raster::{closed_and_outward, silhouette_overlap};
+use dpvl_render::raster::{closed_and_outward, silhouette_label_counts};
 use nalgebra::{Point2, Rotation3, Vector3};
 use rayon::prelude::*;
 
@@ -52,6 +52,13 @@ pub struct DepthSearch {
     /// 1, because an occluder hides part of the silhouette from the mask; above 0, or the
     /// nearest distance (the largest silhouette) would always win.
     pub outside_cost: f64,
+    /// A silhouette pixel outside the mask counts only within this share of the mask box's
+    /// longer side from the mask; farther ones are taken for hidden by an occluder. Without
+    /// it, where an occluder hides more than 1 / (1 + outside_cost) of the outline (56% at
+    /// 0.8), a smaller silhouette (a farther object) sheds more cost on the hidden side than it
+    /// loses on the seen side, and the search moves an occluded object away. Infinity counts
+    /// every pixel outside (the search before this).
+    pub outside_band: f64,
     /// Masks with fewer pixels than this are left to PnP alone.
     pub min_mask_pixels: usize,
     /// The search runs at a reduced resolution where the mask's box is wider or taller than
@@ -141,6 +148,7 @@ impl Default for DepthSearch {
             // Tuned on the first 50 upright held-out apes (uncertainty PnP's ADD(-S)): 20% at
             // 0.4, 42% at 0.6, 44% at 0.8, 34% at 1.0 (docs/EXPERIMENTS.md).
             outside_cost: 0.8,
+            outside_band: f64::INFINITY,
             min_mask_pixels: 50,
             max_side: 128,
             pose: Some(PoseSearch::default()),
@@ -148,17 +156,99 @@ impl Default for DepthSearch {
     }
 }
 
-/// How well the object at `pose` explains `mask` (the predicted visible mask, `width *
-/// height`): the silhouette's pixels inside the mask, less `outside_cost` for each outside it.
+/// How well the object at `pose` explains the predicted visible mask, labelled by
+/// [`label_outline`]: the silhouette's pixels inside the mask, less `outside_cost` for each
+/// outside it near enough to count.
 pub fn silhouette_agreement(
     cam: &Camera,
     model: &SilhouetteModel,
     pose: &Pose,
-    mask: &[bool],
+    labels: &[u8],
     outside_cost: f64,
 ) -> f64 {
-    let (inside, outside) = silhouette_overlap(cam, &model.mesh, pose, mask, model.cull_back_faces);
-    inside as f64 - outside_cost * outside as f64
+    let [_far, near, inside] =
+        silhouette_label_counts::<3>(cam, &model.mesh, pose, labels, model.cull_back_faces);
+    inside as f64 - outside_cost * near as f64
+}
+
+/// A pixel far outside the mask (not counted), outside it near enough to count, or in it.
+pub const FAR: u8 = 0;
+pub const NEAR: u8 = 1;
+pub const IN: u8 = 2;
+
+/// `mask` (`width * height`) labelled [`IN`], [`NEAR`] (outside it, within `band` pixels of
+/// it) or [`FAR`]. Distances are chamfer distances (steps of 1 and sqrt 2), within 8% of the
+/// Euclidean.
+pub fn label_outline(mask: &[bool], width: usize, band: f64) -> Vec<u8> {
+    if !band.is_finite() {
+        return mask.iter().map(|&m| if m { IN } else { NEAR }).collect();
+    }
+    let w = width.max(1);
+    let h = mask.len() / w;
+    let mut d: Vec<f64> = mask
+        .iter()
+        .map(|&m| if m { 0.0 } else { f64::INFINITY })
+        .collect();
+    let diag = std::f64::consts::SQRT_2;
+    for y in 0..h {
+        for x in 0..w {
+            let i = y * w + x;
+            let mut v = d[i];
+            if x > 0 {
+                v = v.min(d[i - 1] + 1.0);
+            }
+            if y > 0 {
+                v = v.min(d[i - w] + 1.0);
+                if x > 0 {
+                    v = v.min(d[i - w - 1] + diag);
+                }
+                if x + 1 < w {
+                    v = v.min(d[i - w + 1] + diag);
+                }
+            }
+            d[i] = v;
+        }
+    }
+    for y in (0..h).rev() {
+        for x in (0..w).rev() {
+            let i = y * w + x;
+            let mut v = d[i];
+            if x + 1 < w {
+                v = v.min(d[i + 1] + 1.0);
+            }
+            if y + 1 < h {
+                v = v.min(d[i + w] + 1.0);
+                if x + 1 < w {
+                    v = v.min(d[i + w + 1] + diag);
+                }
+                if x > 0 {
+                    v = v.min(d[i + w - 1] + diag);
+                }
+            }
+            d[i] = v;
+        }
+    }
+    d.iter()
+        .map(|&v| match v {
+            0.0 => IN,
+            v if v <= band => NEAR,
+            _ => FAR,
+        })
+        .collect()
+}
+
+/// The camera and labelled mask the searches score on: [`working_resolution`], then
+/// [`label_outline`] with the search's band.
+fn outline_at_working_resolution(
+    cam: &Camera,
+    mask: &[bool],
+    search: &DepthSearch,
+) -> (Camera, Vec<u8>) {
+    let (small, small_mask) = working_resolution(cam, mask, search.max_side);
+    let w = small.width as usize;
+    let side = mask_box(&small_mask, w).map_or(1.0, |b| (b[2] - b[0]).max(b[3] - b[1]));
+    let labels = label_outline(&small_mask, w, search.outside_band * side);
+    (small, labels)
 }
 
 /// PnP's `pose` moved along its own ray to the distance whose silhouette best explains `mask`;
@@ -179,8 +269,8 @@ pub fn refine_depth(
         r: pose.r,
         t: pose.t * f,
     };
-    let (cam, mask) = working_resolution(cam, mask, search.max_side);
-    let score = |f: &f64| silhouette_agreement(&cam, model, &at(*f), &mask, search.outside_cost);
+    let (cam, labels) = outline_at_working_resolution(cam, mask, search);
+    let score = |f: &f64| silhouette_agreement(&cam, model, &at(*f), &labels, search.outside_cost);
     let step = (hi / lo).ln() / (search.coarse - 1) as f64;
     let coarse = (0..search.coarse).map(|i| lo * (step * i as f64).exp());
     // PnP's own distance is a candidate too, so the search never makes the fit worse.
@@ -217,7 +307,8 @@ pub struct PoseFit {
 /// capped so that one badly voted keypoint cannot outweigh the outline.
 pub struct PoseObjective<'a> {
     cam: Camera,
-    mask: Vec<bool>,
+    /// The mask at `cam`'s resolution, labelled by [`label_outline`].
+    labels: Vec<u8>,
     model: &'a SilhouetteModel,
     keypoints: &'a KeypointFit<'a>,
     full: Camera,
@@ -241,11 +332,11 @@ impl<'a> PoseObjective<'a> {
         if !mask_can_judge(cam, mask, search) {
             return None;
         }
-        let (small, small_mask) = working_resolution(cam, mask, search.max_side);
+        let (small, labels) = outline_at_working_resolution(cam, mask, search);
         Some(PoseObjective {
             area: (cam.width as f64 / small.width as f64).powi(2),
             cam: small,
-            mask: small_mask,
+            labels,
             model,
             keypoints,
             full: *cam,
@@ -257,7 +348,8 @@ impl<'a> PoseObjective<'a> {
 
     /// Higher is better: comparable between poses on the same mask and keypoints.
     pub fn score(&self, p: &Pose) -> f64 {
-        let outline = silhouette_agreement(&self.cam, self.model, p, &self.mask, self.outside_cost);
+        let outline =
+            silhouette_agreement(&self.cam, self.model, p, &self.labels, self.outside_cost);
         let reprojection: f64 = self
             .keypoints
             .model
@@ -532,6 +624,54 @@ mod tests {
         };
         let r = refine_depth(&cam, &model, &start, &mask, &DepthSearch::default()).unwrap();
         assert!((r.t.z - 1000.0).abs() < 0.02 * 1000.0, "{:.1} mm", r.t.z);
+    }
+
+    #[test]
+    fn a_mostly_hidden_outline_keeps_its_distance_with_the_band() {
+        // Only the right 35% of the silhouette shows: most of its outline is hidden, and
+        // counting every hidden pixel outside the mask pulls the object away; counting only
+        // those near the mask keeps it.
+        let cam = Camera::LINEMOD;
+        let (mesh, model) = (ape(), ape_model());
+        let truth = pose(1000.0);
+        let s = silhouette(&cam, &mesh, &truth);
+        let [x0, _, w, _] = s.bbox.unwrap();
+        let cut = x0 + w * 65 / 100;
+        let mask: Vec<bool> = s
+            .mask
+            .iter()
+            .enumerate()
+            .map(|(i, &m)| m && (i as i64 % cam.width as i64) >= cut)
+            .collect();
+        let depth = |band: f64| {
+            let search = DepthSearch {
+                outside_band: band,
+                ..DepthSearch::default()
+            };
+            refine_depth(&cam, &model, &truth, &mask, &search)
+                .unwrap()
+                .t
+                .z
+        };
+        let (all, near) = (depth(f64::INFINITY), depth(0.1));
+        assert!(all > 1020.0, "every hidden pixel counted: {all:.1} mm");
+        assert!((near - 1000.0).abs() < 10.0, "the band: {near:.1} mm");
+    }
+
+    #[test]
+    fn the_outline_labels_mark_the_band_around_the_mask() {
+        // One pixel of mask at (5, 5) in a 12 x 10 image.
+        let mut mask = vec![false; 120];
+        mask[5 * 12 + 5] = true;
+        let labels = label_outline(&mask, 12, 2.0);
+        let at = |x: usize, y: usize| labels[y * 12 + x];
+        assert_eq!(at(5, 5), IN);
+        assert_eq!((at(7, 5), at(5, 3), at(6, 6)), (NEAR, NEAR, NEAR));
+        // 3 px along a row and 2 sqrt 2 on the diagonal plus one more step are beyond 2 px.
+        assert_eq!((at(8, 5), at(7, 7), at(0, 0)), (FAR, FAR, FAR));
+        assert!(label_outline(&mask, 12, f64::INFINITY)
+            .iter()
+            .all(|&l| l != FAR));
     }
 
     /// The rotation error between two poses, in degrees.

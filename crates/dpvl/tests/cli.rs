@@ -245,6 +245,10 @@ fn silhouette_settings_with_the_search_off_are_refused() {
         (&["--silhouette-no-leave-one-out"], "--no-silhouette-pose"),
         (&["--silhouette-no-leave-one-out"], "--silhouette-one-start"),
         (&["--zoom-input", "128"], "--no-zoom"),
+        (
+            &["--silhouette-outside-band", "0.1"],
+            "--no-silhouette-depth",
+        ),
     ] {
         let mut args = vec![
             "predict",
@@ -261,13 +265,26 @@ fn silhouette_settings_with_the_search_off_are_refused() {
         assert!(err.contains(set[0]) && err.contains(off), "{args:?}: {err}");
     }
     // Alone, the flag parses: the run then fails on the missing checkpoint, not on usage.
-    let o = predict_nothing(&["--silhouette-one-start"]);
-    assert_eq!(
-        o.status.code(),
-        Some(1),
-        "{}",
-        String::from_utf8_lossy(&o.stderr)
-    );
+    for ok in [
+        &["--silhouette-one-start"][..],
+        &["--silhouette-outside-band", "0.1"],
+        &["--silhouette-outside-band", "inf"],
+    ] {
+        let o = predict_nothing(ok);
+        assert_eq!(
+            o.status.code(),
+            Some(1),
+            "{ok:?}: {}",
+            String::from_utf8_lossy(&o.stderr)
+        );
+    }
+    // A band of no width, a negative one or NaN is a usage error.
+    for bad in ["0", "-0.1", "NaN"] {
+        let o = predict_nothing(&[&format!("--silhouette-outside-band={bad}")]);
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert_eq!(o.status.code(), Some(2), "{bad}: {err}");
+        assert!(err.contains("--silhouette-outside-band"), "{bad}: {err}");
+    }
 }
 
 /// A zoom window's side must be a whole number of pixels, a multiple of the network's stride

@@ -53,6 +53,15 @@ pub fn parse_share(s: &str) -> std::result::Result<f64, String> {
     }
 }
 
+/// A clap parser for a band: a number above 0, `inf` included.
+pub fn parse_band(s: &str) -> std::result::Result<f64, String> {
+    match s.parse::<f64>() {
+        Ok(v) if v > 0.0 => Ok(v),
+        Ok(v) => Err(format!("{v}: expected a number above 0 (inf: no band)")),
+        Err(e) => Err(e.to_string()),
+    }
+}
+
 /// A clap parser for a weight: a finite number, 0 or more.
 pub fn parse_weight(s: &str) -> std::result::Result<f64, String> {
     match s.parse::<f64>() {
@@ -214,6 +223,11 @@ pub struct PredictFlags {
     /// silhouette pixels (default: `PoseSearch`'s).
     #[arg(long, value_parser = parse_weight, conflicts_with_all = ["no_silhouette_pose", "no_silhouette_depth"])]
     pub silhouette_keypoint_weight: Option<f64>,
+    /// The silhouette's searches: a silhouette pixel outside the mask costs only within this
+    /// share of the mask box's side from the mask; farther ones are taken for hidden by an
+    /// occluder (`inf`: every pixel outside costs; default: `DepthSearch`'s).
+    #[arg(long, value_parser = parse_band, conflicts_with = "no_silhouette_depth")]
+    pub silhouette_outside_band: Option<f64>,
     /// The silhouette's pose search: start from --pnp's pose alone (the fastest). By default
     /// it ranks the PnP modes' poses and the 9 with one keypoint left out, searches from the
     /// best 2 and keeps the better fit (2.5x the time of one start, docs/BENCHMARKS.md).
@@ -255,6 +269,9 @@ impl PredictFlags {
                         ps
                     }
                 }),
+                outside_band: self
+                    .silhouette_outside_band
+                    .unwrap_or(DepthSearch::default().outside_band),
                 ..Default::default()
             }),
             ..Default::default()
