@@ -148,7 +148,11 @@ impl Default for DepthSearch {
             // Tuned on the first 50 upright held-out apes (uncertainty PnP's ADD(-S)): 20% at
             // 0.4, 42% at 0.6, 44% at 0.8, 34% at 1.0 (docs/EXPERIMENTS.md).
             outside_cost: 0.8,
-            outside_band: f64::INFINITY,
+            // 0.1 with the corrected voting: over 500 upright held-out images each, the ape 260
+            // -> 273 within ADD(-S) and 401 -> 417 within 5 px, the driller 355 -> 370 and
+            // 361 -> 378 (0.2 was tried on the ape's 150 val photos alone, and was no better;
+            // docs/EXPERIMENTS.md, "Occlusion").
+            outside_band: 0.1,
             min_mask_pixels: 50,
             max_side: 128,
             pose: Some(PoseSearch::default()),

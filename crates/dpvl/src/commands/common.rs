@@ -225,7 +225,7 @@ pub struct PredictFlags {
     pub silhouette_keypoint_weight: Option<f64>,
     /// The silhouette's searches: a silhouette pixel outside the mask costs only within this
     /// share of the mask box's side from the mask; farther ones are taken for hidden by an
-    /// occluder (`inf`: every pixel outside costs; default: `DepthSearch`'s).
+    /// occluder (`inf`: every pixel outside costs, as before 0.1 became the default).
     #[arg(long, value_parser = parse_band, conflicts_with = "no_silhouette_depth")]
     pub silhouette_outside_band: Option<f64>,
     /// The silhouette's pose search: start from --pnp's pose alone (the fastest). By default
