@@ -14,6 +14,9 @@
 #   held_proc   100 held-out on procedural backgrounds, the same unseen occluders
 #   val         150 more held-out on the held-out photos (for choosing on more than 100)
 #   val_proc    150 more held-out on procedural backgrounds, the same unseen occluders
+#   train_occ   2,000 occlusion-heavy training images on the training photos (synth --occlusion
+#               0.8; the training occluders plus eggbox and holepuncher)
+#   train_occ_proc  1,000 of them on procedural backgrounds
 # Without SET names the first four are made; a set whose folder exists is skipped. The photos are
 # linked, never copied (they are for research use only). Environment: DPVL (the binary,
 # default target/release/dpvl), SHARED (default ../shared next to the repo), COUNT_SCALE
@@ -30,9 +33,9 @@ D=$SHARED/data/lmo/models
 P=$SHARED/data/backgrounds/photos
 
 case $OBJ in
-ape) MODEL=$REPO/assets/models/obj_000001.ply PREFIX= SEEDS=(1 21 2 3 6 7)
+ape) MODEL=$REPO/assets/models/obj_000001.ply PREFIX= SEEDS=(1 21 2 3 6 7 51 52)
     OCCLUDERS=("$D/obj_000005.ply" "$D/obj_000009.ply" "$D/obj_000008.ply") ;;
-driller) MODEL=$D/obj_000008.ply PREFIX=drill_ SEEDS=(11 31 12 13 16 17)
+driller) MODEL=$D/obj_000008.ply PREFIX=drill_ SEEDS=(11 31 12 13 16 17 41 42)
     OCCLUDERS=("$D/obj_000001.ply" "$D/obj_000005.ply" "$D/obj_000009.ply") ;;
 *) echo "make_data.sh: object must be ape or driller, not $OBJ" >&2; exit 2 ;;
 esac
@@ -42,6 +45,8 @@ sphere) POSES=() SUFFIX= ;;
 *) echo "make_data.sh: views must be upright or sphere, not $VIEWS" >&2; exit 2 ;;
 esac
 HELD_OCCLUDERS=("$D/obj_000006.ply" "$D/obj_000011.ply")
+# The occlusion-heavy sets add LM-O's two objects that no held-out set uses.
+OCC_OCCLUDERS=("${OCCLUDERS[@]}" "$D/obj_000010.ply" "$D/obj_000012.ply")
 
 # The 5:1 split of the photos, by sorted name: every 6th is held out.
 B=$ROOT/bg
@@ -76,6 +81,8 @@ for set in "${WANT[@]}"; do
     held_proc) make_set held_proc "${SEEDS[3]}" 100 --distractors "${HELD_OCCLUDERS[@]}" ;;
     val) make_set val "${SEEDS[4]}" 150 --distractors "${HELD_OCCLUDERS[@]}" --backgrounds "$B/held" ;;
     val_proc) make_set val_proc "${SEEDS[5]}" 150 --distractors "${HELD_OCCLUDERS[@]}" ;;
-    *) echo "make_data.sh: no set $set (train, train_proc, held, held_proc, val, val_proc)" >&2; exit 2 ;;
+    train_occ) make_set train_occ "${SEEDS[6]}" $((2000 / SCALE)) --occlusion 0.8 --distractors "${OCC_OCCLUDERS[@]}" --backgrounds "$B/train" ;;
+    train_occ_proc) make_set train_occ_proc "${SEEDS[7]}" $((1000 / SCALE)) --occlusion 0.8 --distractors "${OCC_OCCLUDERS[@]}" ;;
+    *) echo "make_data.sh: no set $set (train, train_proc, held, held_proc, val, val_proc, train_occ, train_occ_proc)" >&2; exit 2 ;;
     esac
 done

@@ -10,7 +10,7 @@
 # missing: they take seconds). Extra flags go to every `dpvl eval` (for example
 # --silhouette-no-leave-one-out, to compare with the search before it). Environment: DPVL (the
 # binary, default target/release/dpvl), SHARED (default ../shared next to the repo), SETS (a
-# subset of: ape_held ape_proc ape_lmo drill_held drill_proc drill_lmo).
+# subset of: ape_held ape_proc ape_val ape_val_proc ape_lmo, the same with drill_).
 set -euo pipefail
 [ $# -ge 2 ] || { sed -n 2,13p "$0"; exit 2; }
 ROOT=$1 OUT=$2
@@ -18,7 +18,7 @@ shift 2
 REPO=$(cd "$(dirname "$0")/.." && pwd)
 DPVL=${DPVL:-$REPO/target/release/dpvl}
 SHARED=${SHARED:-$REPO/../shared}
-SETS=${SETS:-ape_held ape_proc ape_lmo drill_held drill_proc drill_lmo}
+SETS=${SETS:-ape_held ape_proc ape_val ape_val_proc ape_lmo drill_held drill_proc drill_val drill_val_proc drill_lmo}
 mkdir -p "$OUT"
 rm -f "$OUT/summary.txt"
 first=plain # eval's first table is --pnp's mode
@@ -32,7 +32,9 @@ for set in $SETS; do
     esac
     case $set in
     *_held) data=$ROOT/${prefix}held_upright objects=() made=held ;;
+    *_val_proc) data=$ROOT/${prefix}val_proc_upright objects=() made=val_proc ;; # before *_proc
     *_proc) data=$ROOT/${prefix}held_proc_upright objects=() made=held_proc ;;
+    *_val) data=$ROOT/${prefix}val_upright objects=() made=val ;;
     *_lmo) data=$SHARED/data/lmo objects=(--objects "$obj") made= ;;
     esac
     if [ ! -d "$data" ]; then
@@ -42,9 +44,9 @@ for set in $SETS; do
     log=$OUT/$set.log
     "$DPVL" eval --checkpoint "$model" --dataset "$data" "${objects[@]}" --out "$OUT/$set" \
         --both-pnp "$@" > "$log" 2>&1 || { echo "score_models.sh: $set failed, see $log" >&2; exit 1; }
-    # The table's object rows: the first for --pnp's mode, the second for the other, which
+    # The table's object rows (not the rows by visibility below them): the first for --pnp's mode, the second for the other, which
     # eval names in the line before its table ("the same votes, uncertainty PnP:").
-    awk -v s="$set" -v m="$first" '/^the same votes, / {m = $4} /^(ape|driller) / {
+    awk -v s="$set" -v m="$first" '/^the same votes, / {m = $4} /^(ape|driller) +[0-9]+ / {
             printf "%-11s %-12s instances %s, estimated %s, ADD(-S) %s%%, 2D projection %s%%\n", s, m, $2, $3, $4, $5
         }' "$log" | tee -a "$OUT/summary.txt"
 done
