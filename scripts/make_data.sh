@@ -22,7 +22,7 @@
 # default target/release/dpvl), SHARED (default ../shared next to the repo), COUNT_SCALE
 # (divides the training sets' counts, for a quick try; default 1).
 set -euo pipefail
-[ $# -ge 2 ] || { sed -n 2,20p "$0"; exit 2; }
+[ $# -ge 2 ] || { sed -n 2,23p "$0"; exit 2; }
 OBJ=$1 ROOT=$2 VIEWS=${3:-sphere}
 shift $(($# >= 3 ? 3 : 2))
 REPO=$(cd "$(dirname "$0")/.." && pwd)

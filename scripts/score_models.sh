@@ -36,6 +36,7 @@ for set in $SETS; do
     *_proc) data=$ROOT/${prefix}held_proc_upright objects=() made=held_proc ;;
     *_val) data=$ROOT/${prefix}val_upright objects=() made=val ;;
     *_lmo) data=$SHARED/data/lmo objects=(--objects "$obj") made= ;;
+    *) echo "score_models.sh: no set $set" >&2; exit 2 ;;
     esac
     if [ ! -d "$data" ]; then
         [ -n "$made" ] || { echo "score_models.sh: no LM-O at $data (set SHARED)" >&2; exit 1; }

@@ -228,9 +228,10 @@ impl Lines {
     /// places it too far away. Each pass weights a line by one over its squared distance to
     /// the estimate (its residual is then an angle) and by a Cauchy weight (a wrong vector
     /// within the inlier cone must not drag the point), and subtracts the noise's expected
-    /// share, sigma^2 (t t^T - n n^T) per line, sigma from the angles' median. Where what is
-    /// left is not clearly positive (the pixels cannot tell how far along their lines the
-    /// keypoint is), the pass is left uncorrected.
+    /// share, sigma^2 (t t^T - n n^T) per line, sigma^2 the Cauchy-weighted mean of the squared
+    /// angles (the median sets the Cauchy scale). Where what is left is not clearly positive
+    /// (the pixels cannot tell how far along their lines the keypoint is), the pass is left
+    /// uncorrected.
     fn refine(&self, h: [f32; 2], cos: f32) -> Option<Point2<f64>> {
         let c2 = cos * cos;
         // (line normal, line direction, pixel)
@@ -320,8 +321,9 @@ fn corrected_intersection(
     }
     let smallest = |m: &Matrix2<f64>| m.symmetric_eigenvalues().min();
     let floor = smallest(&plain);
-    // Written so that a NaN fails too.
-    let well_posed = floor > 1e-9 * plain.trace().max(1e-300);
+    // A NaN matrix cannot pass: `max` and the eigenvalues' `min` would hide it.
+    let finite = plain.iter().chain(a.iter()).all(|v| v.is_finite());
+    let well_posed = finite && floor > 1e-9 * plain.trace().max(1e-300);
     let still_positive = s2 == 0.0 || smallest(&a) > 0.25 * floor;
     if !(well_posed && still_positive) {
         return None;

@@ -494,6 +494,7 @@ fn count_covered<const N: usize>(
     cull_back_faces: bool,
     label: impl Fn(usize) -> usize,
 ) -> [u64; N] {
+    const { assert!(N > 0, "at least one label") };
     let mut counts = [0u64; N];
     let Some(canvas) = silhouette_canvas(cam, mesh, pose, cull_back_faces) else {
         return counts;

@@ -242,17 +242,19 @@ pub fn label_outline(mask: &[bool], width: usize, band: f64) -> Vec<u8> {
 }
 
 /// The camera and labelled mask the searches score on: [`working_resolution`], then
-/// [`label_outline`] with the search's band.
+/// [`label_outline`] with the search's band. `None` when the reduced mask is empty (a thin
+/// mask the block rule erases): every candidate would then score 0, and the first would win.
 fn outline_at_working_resolution(
     cam: &Camera,
     mask: &[bool],
     search: &DepthSearch,
-) -> (Camera, Vec<u8>) {
+) -> Option<(Camera, Vec<u8>)> {
     let (small, small_mask) = working_resolution(cam, mask, search.max_side);
     let w = small.width as usize;
-    let side = mask_box(&small_mask, w).map_or(1.0, |b| (b[2] - b[0]).max(b[3] - b[1]));
+    let b = mask_box(&small_mask, w)?;
+    let side = (b[2] - b[0]).max(b[3] - b[1]);
     let labels = label_outline(&small_mask, w, search.outside_band * side);
-    (small, labels)
+    Some((small, labels))
 }
 
 /// PnP's `pose` moved along its own ray to the distance whose silhouette best explains `mask`;
@@ -273,7 +275,7 @@ pub fn refine_depth(
         r: pose.r,
         t: pose.t * f,
     };
-    let (cam, labels) = outline_at_working_resolution(cam, mask, search);
+    let (cam, labels) = outline_at_working_resolution(cam, mask, search)?;
     let score = |f: &f64| silhouette_agreement(&cam, model, &at(*f), &labels, search.outside_cost);
     let step = (hi / lo).ln() / (search.coarse - 1) as f64;
     let coarse = (0..search.coarse).map(|i| lo * (step * i as f64).exp());
@@ -336,7 +338,7 @@ impl<'a> PoseObjective<'a> {
         if !mask_can_judge(cam, mask, search) {
             return None;
         }
-        let (small, labels) = outline_at_working_resolution(cam, mask, search);
+        let (small, labels) = outline_at_working_resolution(cam, mask, search)?;
         Some(PoseObjective {
             area: (cam.width as f64 / small.width as f64).powi(2),
             cam: small,
@@ -673,6 +675,10 @@ mod tests {
         assert_eq!((at(7, 5), at(5, 3), at(6, 6)), (NEAR, NEAR, NEAR));
         // 3 px along a row and 2 sqrt 2 on the diagonal plus one more step are beyond 2 px.
         assert_eq!((at(8, 5), at(7, 7), at(0, 0)), (FAR, FAR, FAR));
+        // At 1.5 px the diagonal neighbour (sqrt 2) is near and the one 2 px along a row is
+        // not: 4-neighbour steps would put the diagonal at 2.
+        let labels = label_outline(&mask, 12, 1.5);
+        assert_eq!((labels[6 * 12 + 6], labels[5 * 12 + 7]), (NEAR, FAR));
         assert!(label_outline(&mask, 12, f64::INFINITY)
             .iter()
             .all(|&l| l != FAR));
