@@ -608,22 +608,27 @@ mod tests {
         }
     }
 
+    /// The ape's silhouette at `truth` with the left `num / den` of its box hidden, as an
+    /// occluder on that side would leave the visible mask.
+    fn left_hidden(cam: &Camera, truth: &Pose, num: i64, den: i64) -> Vec<bool> {
+        let s = silhouette(cam, &ape(), truth);
+        let [x0, _, w, _] = s.bbox.unwrap();
+        let cut = x0 + w * num / den;
+        s.mask
+            .iter()
+            .enumerate()
+            .map(|(i, &m)| m && (i as i64 % cam.width as i64) >= cut)
+            .collect()
+    }
+
     #[test]
     fn an_occluded_mask_still_gives_the_distance() {
         // A third of the silhouette hidden (its left part): the mask is smaller, but a pixel
         // of silhouette outside it costs no more than one inside gains, so the distance holds.
         let cam = Camera::LINEMOD;
-        let (mesh, model) = (ape(), ape_model());
+        let model = ape_model();
         let truth = pose(1000.0);
-        let s = silhouette(&cam, &mesh, &truth);
-        let [x0, _, w, _] = s.bbox.unwrap();
-        let cut = x0 + w / 3;
-        let mask: Vec<bool> = s
-            .mask
-            .iter()
-            .enumerate()
-            .map(|(i, &m)| m && (i as i64 % cam.width as i64) >= cut)
-            .collect();
+        let mask = left_hidden(&cam, &truth, 1, 3);
         let start = Pose {
             r: truth.r,
             t: truth.t * 1.08,
@@ -638,17 +643,9 @@ mod tests {
         // counting every hidden pixel outside the mask pulls the object away; counting only
         // those near the mask keeps it.
         let cam = Camera::LINEMOD;
-        let (mesh, model) = (ape(), ape_model());
+        let model = ape_model();
         let truth = pose(1000.0);
-        let s = silhouette(&cam, &mesh, &truth);
-        let [x0, _, w, _] = s.bbox.unwrap();
-        let cut = x0 + w * 65 / 100;
-        let mask: Vec<bool> = s
-            .mask
-            .iter()
-            .enumerate()
-            .map(|(i, &m)| m && (i as i64 % cam.width as i64) >= cut)
-            .collect();
+        let mask = left_hidden(&cam, &truth, 65, 100);
         let depth = |band: f64| {
             let search = DepthSearch {
                 outside_band: band,
