@@ -70,6 +70,8 @@ pub const VISIBILITY_BANDS: [(f64, f64); 3] = [(0.0, 0.8), (0.8, 0.95), (0.95, 1
 pub struct VisibilityRow {
     pub obj_id: u32,
     pub name: String,
+    /// Scored by ADD-S, as [`ObjectRow::symmetric`].
+    pub symmetric: bool,
     /// The band, `lo <= visib_fract < hi` (the last band includes 1).
     pub lo: f64,
     pub hi: f64,
@@ -296,7 +298,7 @@ fn summarise(instances: Vec<InstanceScore>, symmetric: &HashMap<u32, bool>) -> E
             }
         })
         .collect();
-    let by_visibility = by_visibility(&by_obj);
+    let by_visibility = by_visibility(&by_obj, symmetric);
     let mean = |f: fn(&ObjectRow) -> f64| {
         if objects.is_empty() {
             0.0
@@ -315,7 +317,8 @@ fn summarise(instances: Vec<InstanceScore>, symmetric: &HashMap<u32, bool>) -> E
     }
 }
 
-fn median(mut v: Vec<f64>) -> Option<f64> {
+/// The median (the mean of the middle two for an even count); None for no values.
+pub fn median(mut v: Vec<f64>) -> Option<f64> {
     if v.is_empty() {
         return None;
     }
@@ -328,7 +331,10 @@ fn median(mut v: Vec<f64>) -> Option<f64> {
     })
 }
 
-fn by_visibility(by_obj: &BTreeMap<u32, Vec<&InstanceScore>>) -> Vec<VisibilityRow> {
+fn by_visibility(
+    by_obj: &BTreeMap<u32, Vec<&InstanceScore>>,
+    symmetric: &HashMap<u32, bool>,
+) -> Vec<VisibilityRow> {
     let mut rows = vec![];
     for (&obj_id, v) in by_obj {
         if v.iter().any(|s| s.visib_fract.is_none()) {
@@ -350,6 +356,7 @@ fn by_visibility(by_obj: &BTreeMap<u32, Vec<&InstanceScore>>) -> Vec<VisibilityR
             rows.push(VisibilityRow {
                 obj_id,
                 name: object_name(obj_id),
+                symmetric: symmetric.get(&obj_id).copied().unwrap_or(false),
                 lo,
                 hi,
                 instances: band.len(),
@@ -364,6 +371,15 @@ fn by_visibility(by_obj: &BTreeMap<u32, Vec<&InstanceScore>>) -> Vec<VisibilityR
     rows
 }
 
+/// An object's name in the table: a `*` marks one scored by ADD-S.
+fn marked(name: &str, symmetric: bool) -> String {
+    if symmetric {
+        format!("{name}*")
+    } else {
+        name.to_string()
+    }
+}
+
 /// The paper-style table as text.
 pub fn format_table(r: &EvalReport) -> String {
     let mut s = format!(
@@ -371,11 +387,7 @@ pub fn format_table(r: &EvalReport) -> String {
         "object", "instances", "estimated", "ADD(-S)", "2D proj", "5cm 5deg"
     );
     for o in &r.objects {
-        let name = if o.symmetric {
-            format!("{}*", o.name)
-        } else {
-            o.name.clone()
-        };
+        let name = marked(&o.name, o.symmetric);
         s += &format!(
             "{:<14} {:>9} {:>9} {:>9.2} {:>9.2} {:>9.2}\n",
             name, o.instances, o.estimated, o.add_s, o.projection_2d, o.cm_degree
@@ -402,7 +414,7 @@ pub fn format_table(r: &EvalReport) -> String {
                 .map_or_else(|| "-".to_string(), |d| format!("{d:+.2}"));
             s += &format!(
                 "{:<14} {:>9} {:>9} {:>9.2} {:>9.2} {:>11}\n",
-                v.name,
+                marked(&v.name, v.symmetric),
                 format!("{:.2}-{:.2}", v.lo, v.hi),
                 v.instances,
                 v.add_s,
@@ -468,6 +480,22 @@ mod tests {
         let table = format_table(&r);
         assert!(table.contains("0.00-0.80"), "{table}");
         assert!(table.contains("+7.00"), "{table}");
+        // A symmetric object's bands are marked as its row is: they are ADD-S too.
+        let sym = summarise(
+            vec![scored(Some(0.5), true, Some(1.0))],
+            &HashMap::from([(8, true)]),
+        );
+        let band_line = format_table(&sym)
+            .lines()
+            .find(|l| l.contains("0.00-0.80"))
+            .map(str::to_string);
+        assert!(
+            band_line
+                .as_deref()
+                .is_some_and(|l| l.starts_with("driller*")),
+            "{band_line:?}"
+        );
+        assert!(!table.contains("driller*"), "{table}");
         // A dataset without scene_gt_info.json gets no bands rather than made-up ones.
         let r = summarise(vec![scored(None, true, Some(0.0))], &HashMap::new());
         assert!(r.by_visibility.is_empty());

@@ -328,18 +328,8 @@ fn heldout_distance(val_log: &Path) -> Vec<(usize, f64)> {
 
 /// The median of per-instance errors where None (not found) is worse than any error.
 pub fn median_error(errors: impl Iterator<Item = Option<f64>>) -> Option<f64> {
-    let mut v: Vec<f64> = errors.map(|e| e.unwrap_or(f64::INFINITY)).collect();
-    if v.is_empty() {
-        return None;
-    }
-    v.sort_by(f64::total_cmp);
-    let n = v.len();
-    let m = if n % 2 == 1 {
-        v[n / 2]
-    } else {
-        (v[n / 2 - 1] + v[n / 2]) / 2.0
-    };
-    m.is_finite().then_some(m)
+    crate::eval::median(errors.map(|e| e.unwrap_or(f64::INFINITY)).collect())
+        .filter(|m| m.is_finite())
 }
 
 /// Fills in the medians of a summary written before they existed, from the evaluation's
