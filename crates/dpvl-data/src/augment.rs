@@ -104,8 +104,12 @@ impl Default for AugmentConfig {
 #[derive(Clone, Debug)]
 pub struct LabelledImage {
     pub image: RgbImage,
+    /// The object's visible pixels (BOP's `mask_visib`).
     pub mask: Vec<bool>,
     pub keypoints: Vec<Point2<f64>>,
+    /// The object's whole silhouette, hidden parts included (BOP's `mask`), where loaded: the
+    /// target of the amodal head. It goes through every warp as `mask` does.
+    pub full_mask: Option<Vec<bool>>,
 }
 
 /// Picks an output size for a batch: H in [256, 480], W in [256, 640], multiples of 8.
@@ -245,13 +249,22 @@ pub fn warp(
     };
     let mut image = RgbImage::new(width, height);
     let mut mask = vec![false; (width * height) as usize];
+    let mut full_mask = input
+        .full_mask
+        .as_ref()
+        .map(|_| vec![false; (width * height) as usize]);
     for j in 0..height {
         for i in 0..width {
             let (x, y) = apply(&inverse, i as f64 + 0.5, j as f64 + 0.5);
             // Nearest pixel for the mask: the one whose cell contains (x, y).
             let (mi, mj) = (x.floor(), y.floor());
             if mi >= 0.0 && mj >= 0.0 && (mi as u32) < iw && (mj as u32) < ih {
-                mask[(j * width + i) as usize] = input.mask[(mj as u32 * iw + mi as u32) as usize];
+                let at = (mj as u32 * iw + mi as u32) as usize;
+                let out = (j * width + i) as usize;
+                mask[out] = input.mask[at];
+                if let (Some(o), Some(src)) = (full_mask.as_mut(), input.full_mask.as_ref()) {
+                    o[out] = src[at];
+                }
             }
             image.put_pixel(i, j, bilinear(&input.image, x - 0.5, y - 0.5));
         }
@@ -268,6 +281,7 @@ pub fn warp(
         image,
         mask,
         keypoints,
+        full_mask,
     }
 }
 
@@ -500,6 +514,7 @@ mod tests {
             image,
             mask,
             keypoints,
+            full_mask: None,
         }
     }
 
@@ -520,6 +535,7 @@ mod tests {
             image,
             mask,
             keypoints: vec![Point2::new(120.0, 80.0), Point2::new(101.5, 98.5)],
+            full_mask: None,
         };
         let rule = CropRule {
             scale: (1.4, 1.4),
@@ -748,6 +764,72 @@ mod tests {
         }
     }
 
+    /// The whole silhouette is sampled where the visible mask is: every window of an object
+    /// whose left part is hidden keeps its visible pixels inside its whole ones, shows more of
+    /// the whole, and a whole mask equal to the visible one comes out equal to it.
+    #[test]
+    fn the_whole_silhouette_goes_through_the_window_with_the_visible_mask() {
+        // Windows on the object (a locator view may land beside it).
+        let rule = CropRule {
+            input: 64,
+            locator_views: 0.0,
+            ..Default::default()
+        };
+        let cfg = AugmentConfig::default();
+        for seed in 0..20 {
+            let mut rng = ChaCha8Rng::seed_from_u64(seed);
+            let mut input = sample(&mut rng);
+            let whole = input.mask.clone();
+            let xs: Vec<u32> = (0..320 * 240u32)
+                .filter(|&i| whole[i as usize])
+                .map(|i| i % 320)
+                .collect();
+            let split = (xs.iter().min().unwrap() + xs.iter().max().unwrap()) / 2;
+            for (i, m) in input.mask.iter_mut().enumerate() {
+                *m &= i as u32 % 320 >= split;
+            }
+            input.full_mask = Some(whole.clone());
+            let out = augment_zoom(
+                &mut ChaCha8Rng::seed_from_u64(seed),
+                &input,
+                &rule,
+                Some(&cfg),
+                0.0,
+            );
+            let full = out
+                .full_mask
+                .as_ref()
+                .expect("the whole mask is warped too");
+            assert_eq!(full.len(), out.mask.len());
+            assert!(
+                out.mask.iter().zip(full).all(|(&v, &f)| !v || f),
+                "seed {seed}"
+            );
+            let count = |m: &[bool]| m.iter().filter(|&&b| b).count();
+            assert!(
+                count(full) > count(&out.mask) + 50,
+                "seed {seed}: {} against {}",
+                count(full),
+                count(&out.mask)
+            );
+            input.full_mask = Some(input.mask.clone());
+            let same = augment_zoom(
+                &mut ChaCha8Rng::seed_from_u64(seed),
+                &input,
+                &rule,
+                Some(&cfg),
+                0.0,
+            );
+            assert_eq!(same.full_mask.as_ref(), Some(&same.mask), "seed {seed}");
+        }
+        // Without a whole mask, none is made up.
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        let input = sample(&mut rng);
+        assert!(augment_zoom(&mut rng, &input, &rule, Some(&cfg), 0.0)
+            .full_mask
+            .is_none());
+    }
+
     #[test]
     fn empty_masks_do_not_panic() {
         let mut input = sample(&mut ChaCha8Rng::seed_from_u64(2));
@@ -788,6 +870,7 @@ mod tests {
             image,
             mask,
             keypoints: markers.to_vec(),
+            full_mask: None,
         }
     }
 

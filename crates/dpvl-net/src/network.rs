@@ -132,12 +132,15 @@ pub fn leaky_relu_(x: &mut Tensor, slope: f64) {
     }
 }
 
-/// The network's two outputs, at the input's resolution.
+/// The network's outputs, at the input's resolution.
 pub struct Output {
     /// Logits, `[B, 2, H, W]`.
     pub segmentation: Tensor,
     /// `[B, 18, H, W]`: (x, y) per keypoint.
     pub vectors: Tensor,
+    /// The amodal head's logits, `[B, 2, H, W]`: the object's whole silhouette, hidden parts
+    /// included; for a network built with one.
+    pub amodal: Option<Tensor>,
 }
 
 #[derive(Debug)]
@@ -151,6 +154,11 @@ pub struct PvNet {
     conv2s: Stage,
     convraw: Stage,
     head: nn::Conv2D,
+    /// A second 1x1 head on the same features: background or object for every pixel the
+    /// object covers, seen or hidden. Occlusion is where the pose is lost (the paper's
+    /// Sec. 4.3), and the silhouette fit that corrects PnP's distance needs the whole outline
+    /// to judge by; the visible mask shows only part of it.
+    amodal: Option<nn::Conv2D>,
     mean: Tensor,
     std: Tensor,
     /// What the convolutions compute in; the outputs are fp32 either way.
@@ -223,6 +231,11 @@ pub fn is_channels_last(t: &Tensor) -> bool {
 
 impl PvNet {
     pub fn new(root: &nn::Path) -> PvNet {
+        PvNet::with_amodal(root, false)
+    }
+
+    /// The network, with the amodal head (variables `amodal.*`) when `amodal`.
+    pub fn with_amodal(root: &nn::Path, amodal: bool) -> PvNet {
         let r = root / "resnet18_8s";
         let fc = r.clone() / "fc";
         PvNet {
@@ -254,6 +267,18 @@ impl PvNet {
                     ..Default::default()
                 },
             ),
+            amodal: amodal.then(|| {
+                nn::conv2d(
+                    root / "amodal",
+                    32,
+                    SEG_CHANNELS,
+                    1,
+                    ConvConfig {
+                        bias: true,
+                        ..Default::default()
+                    },
+                )
+            }),
             mean: Tensor::from_slice(&[0.485f32, 0.456, 0.406])
                 .view([1, 3, 1, 1])
                 .to_device(root.device()),
@@ -270,6 +295,11 @@ impl PvNet {
     /// tasks' gradient norms.
     pub fn last_shared_weight(&self) -> &Tensor {
         &self.convraw.conv.ws
+    }
+
+    /// Whether the network has the amodal head.
+    pub fn has_amodal(&self) -> bool {
+        self.amodal.is_some()
     }
 
     /// `image`: `[B, 3, H, W]` RGB in [0, 1], H and W multiples of 8. Running out of memory
@@ -321,16 +351,16 @@ impl PvNet {
         let fm = up(&self.conv8s.forward_t(&Tensor::cat(&[&fc, x8s], 1), train));
         let fm = up(&self.conv4s.forward_t(&Tensor::cat(&[&fm, x4s], 1), train));
         let fm = up(&self.conv2s.forward_t(&Tensor::cat(&[&fm, &x2s], 1), train));
-        let out = self
-            .convraw
-            .forward_t(&Tensor::cat(&[&fm, &x], 1), train)
-            .apply(&self.head);
+        let features = self.convraw.forward_t(&Tensor::cat(&[&fm, &x], 1), train);
+        let out = features.apply(&self.head);
+        let amodal = self.amodal.as_ref().map(|h| features.apply(h));
         drop(autocast);
         Ok(Output {
             segmentation: out.narrow(1, 0, SEG_CHANNELS).to_kind(Kind::Float),
             vectors: out
                 .narrow(1, SEG_CHANNELS, 2 * KEYPOINTS)
                 .to_kind(Kind::Float),
+            amodal: amodal.map(|a| a.to_kind(Kind::Float)),
         })
     }
 }

@@ -25,6 +25,8 @@ use tch::{Device, Tensor};
 pub struct SampleRef {
     pub rgb: PathBuf,
     pub mask_visib: PathBuf,
+    /// The whole silhouette's mask (BOP's `mask/`), read only for an amodal run.
+    pub mask_full: PathBuf,
     pub camera: Camera,
     pub pose: Pose,
 }
@@ -35,6 +37,8 @@ pub struct TrainingSet {
     pub keypoints_3d: Keypoints3d,
     /// Width and height shared by every image.
     pub image_size: (u32, u32),
+    /// Whether [`TrainingSet::load`] reads the whole silhouettes too (for the amodal head).
+    pub full_masks: bool,
 }
 
 /// The longest side `BatchSize::Fixed` may ask for.
@@ -85,6 +89,7 @@ impl TrainingSet {
                 }
                 let rgb = scene.rgb_path(im.im_id)?;
                 let mask_visib = scene.mask_path("mask_visib", im.im_id, gt_idx);
+                let mask_full = scene.mask_path("mask", im.im_id, gt_idx);
                 if !mask_visib.is_file() {
                     bail!("{}: missing visible mask (render masks with `dpvl render-gt --dataset {}`)", mask_visib.display(), dir.display());
                 }
@@ -107,6 +112,7 @@ impl TrainingSet {
                 samples.push(SampleRef {
                     rgb,
                     mask_visib,
+                    mask_full,
                     camera: Camera {
                         width: size.0,
                         height: size.1,
@@ -129,24 +135,41 @@ impl TrainingSet {
             samples,
             keypoints_3d,
             image_size,
+            full_masks: false,
         })
+    }
+
+    /// The same set, loading each instance's whole silhouette too (the amodal head's target).
+    /// Every instance must have one: a dataset without `mask/` is refused, naming a file.
+    pub fn with_full_masks(mut self) -> Result<TrainingSet> {
+        if let Some(s) = self.samples.iter().find(|s| !s.mask_full.is_file()) {
+            bail!(
+                "{}: missing whole-silhouette mask (the amodal head trains on BOP's mask/ folder, which `dpvl synth` writes)",
+                s.mask_full.display()
+            );
+        }
+        self.full_masks = true;
+        Ok(self)
     }
 
     /// The image, visible mask and 2D keypoints of sample `i`.
     pub fn load(&self, i: usize) -> Result<LabelledImage> {
         let s = &self.samples[i];
         let image = read_rgb(&s.rgb)?;
-        let mask_img = image::open(&s.mask_visib)
-            .with_context(|| format!("cannot read {}", s.mask_visib.display()))?
-            .to_luma8();
-        if mask_img.dimensions() != image.dimensions() {
-            bail!(
-                "{} and {} differ in size",
-                s.mask_visib.display(),
-                s.rgb.display()
-            );
-        }
-        let mask = mask_img.into_raw().into_iter().map(|v| v > 0).collect();
+        let read_mask = |path: &PathBuf| -> Result<Vec<bool>> {
+            let m = image::open(path)
+                .with_context(|| format!("cannot read {}", path.display()))?
+                .to_luma8();
+            if m.dimensions() != image.dimensions() {
+                bail!("{} and {} differ in size", path.display(), s.rgb.display());
+            }
+            Ok(m.into_raw().into_iter().map(|v| v > 0).collect())
+        };
+        let mask = read_mask(&s.mask_visib)?;
+        let full_mask = match self.full_masks {
+            true => Some(read_mask(&s.mask_full)?),
+            false => None,
+        };
         let keypoints = self
             .keypoints_3d
             .iter()
@@ -160,17 +183,20 @@ impl TrainingSet {
             image,
             mask,
             keypoints,
+            full_mask,
         })
     }
 }
 
 /// A batch as tensors: images `[B, 3, H, W]` in [0, 1], masks `[B, H, W]` (0/1), vector
-/// targets `[B, 18, H, W]`, keypoints `[B, 9, 2]` (pixels).
+/// targets `[B, 18, H, W]`, keypoints `[B, 9, 2]` (pixels), and for an amodal run the whole
+/// silhouettes `[B, H, W]` (0/1).
 pub struct Batch {
     pub images: Tensor,
     pub masks: Tensor,
     pub vectors: Tensor,
     pub keypoints: Tensor,
+    pub full_masks: Option<Tensor>,
 }
 
 impl Batch {
@@ -180,6 +206,7 @@ impl Batch {
             masks: self.masks.to_device(d),
             vectors: self.vectors.to_device(d),
             keypoints: self.keypoints.to_device(d),
+            full_masks: self.full_masks.as_ref().map(|m| m.to_device(d)),
         }
     }
 }
@@ -245,7 +272,11 @@ pub fn make_batch(
     let mut masks = Vec::with_capacity(batch * hw);
     let mut vectors = Vec::with_capacity(batch * 18 * hw);
     let mut keypoints = Vec::with_capacity(batch * 18);
+    let mut full_masks = Vec::with_capacity(if set.full_masks { batch * hw } else { 0 });
     for it in &items {
+        if let Some(m) = &it.full_mask {
+            full_masks.extend(m.iter().map(|&m| m as u8 as f32));
+        }
         let raw = it.image.as_raw();
         for c in 0..3 {
             images.extend((0..hw).map(|p| raw[3 * p + c] as f32 / 255.0));
@@ -260,5 +291,8 @@ pub fn make_batch(
         masks: Tensor::from_slice(&masks).view([b, h, w]),
         vectors: Tensor::from_slice(&vectors).view([b, 18, h, w]),
         keypoints: Tensor::from_slice(&keypoints).view([b, 9, 2]),
+        full_masks: set
+            .full_masks
+            .then(|| Tensor::from_slice(&full_masks).view([b, h, w])),
     })
 }

@@ -64,6 +64,10 @@ pub struct TrainConfig {
     /// and neither of the others).
     #[serde(default)]
     pub photometric: Photometric,
+    /// Whether the network has the amodal head, trained on the whole silhouettes (runs from
+    /// before it had none).
+    #[serde(default)]
+    pub amodal: bool,
 }
 
 impl TrainConfig {
@@ -142,6 +146,7 @@ impl Default for TrainConfig {
             warmup_steps: 0,
             cosine_steps: None,
             photometric: Photometric::default(),
+            amodal: false,
         }
     }
 }
@@ -191,8 +196,13 @@ impl Model {
     /// other's stream. The distributions are PyTorch's defaults: convolutions uniform in
     /// +/- 1/sqrt(fan_in) (kaiming_uniform with a = sqrt(5)), BN scale 1 and shift 0.
     pub fn new(device: Device, seed: u64) -> Model {
+        Model::with_amodal(device, seed, false)
+    }
+
+    /// As [`Model::new`], with the amodal head when `amodal`.
+    pub fn with_amodal(device: Device, seed: u64, amodal: bool) -> Model {
         let vs = nn::VarStore::new(device);
-        let net = PvNet::new(&vs.root());
+        let net = PvNet::with_amodal(&vs.root(), amodal);
         let model = Model { vs, net };
         model.initialise(seed);
         model
@@ -289,8 +299,38 @@ impl Model {
         tensors: &std::collections::HashMap<String, Tensor>,
         source: &Path,
     ) -> Result<()> {
+        self.load_weights_keeping(tensors, source, false)
+    }
+
+    /// A warm start: as [`Model::load_weights`], except that an amodal head the file lacks
+    /// (a file from a network without one) keeps its fresh initialisation.
+    pub fn load_warm_start(
+        &mut self,
+        tensors: &std::collections::HashMap<String, Tensor>,
+        source: &Path,
+    ) -> Result<()> {
+        self.load_weights_keeping(tensors, source, true)
+    }
+
+    fn load_weights_keeping(
+        &mut self,
+        tensors: &std::collections::HashMap<String, Tensor>,
+        source: &Path,
+        new_amodal_head: bool,
+    ) -> Result<()> {
+        let file_has_amodal = tensors.keys().any(|k| k.starts_with("model.amodal."));
+        if file_has_amodal && !self.net.has_amodal() {
+            bail!(
+                "{}: its network has the amodal head, this one has not",
+                source.display()
+            );
+        }
+        let keep_head = new_amodal_head && !file_has_amodal;
         tch::no_grad(|| -> Result<()> {
             for (name, mut var) in self.variables() {
+                if keep_head && name.starts_with("amodal.") {
+                    continue;
+                }
                 let src = tensors
                     .get(&format!("model.{name}"))
                     .with_context(|| format!("{}: no weights for {name}", source.display()))?;
@@ -362,6 +402,8 @@ pub fn log_path(run: &Path) -> PathBuf {
 
 /// The loss terms of one batch.
 pub struct Losses {
+    /// The segmentation task: the visible mask's cross-entropy, plus the whole silhouette's
+    /// for a network with the amodal head (one task for GradNorm, one column of the log).
     pub seg: Tensor,
     pub vector: Tensor,
     pub proxy_voting: Tensor,
@@ -374,8 +416,17 @@ impl Losses {
         let out = net.forward_t(&b.images, train)?;
         let (proxy_voting, proxy_distance) =
             proxy_voting_loss(&out.vectors, &b.keypoints, &b.masks);
+        let mut seg = segmentation_loss(&out.segmentation, &b.masks);
+        match (&out.amodal, &b.full_masks) {
+            (Some(logits), Some(whole)) => seg += segmentation_loss(logits, whole),
+            (None, None) => {}
+            (Some(_), None) => bail!("an amodal network needs the whole silhouettes in its batch"),
+            (None, Some(_)) => {
+                bail!("whole silhouettes given to a network without the amodal head")
+            }
+        }
         Ok(Losses {
-            seg: segmentation_loss(&out.segmentation, &b.masks),
+            seg,
             vector: vector_loss(&out.vectors, &b.vectors, &b.masks),
             proxy_voting,
             proxy_distance,
@@ -613,7 +664,10 @@ pub fn train(
         );
     }
     std::fs::create_dir_all(run).with_context(|| format!("cannot create {}", run.display()))?;
-    let mut model = Model::new(device, cfg.seed);
+    if cfg.amodal && !set.full_masks {
+        bail!("an amodal run needs the training set's whole silhouettes (TrainingSet::with_full_masks)");
+    }
+    let mut model = Model::with_amodal(device, cfg.seed, cfg.amodal);
     model.set_precision(opts.precision, opts.channels_last);
     let (names, params): (Vec<String>, Vec<Tensor>) = model.parameters().into_iter().unzip();
     let mut adam = Adam::new(&params);
@@ -688,7 +742,7 @@ pub fn train(
         );
     } else if let Some(w) = &opts.init_weights {
         let (_, tensors) = checkpoint::load(w)?;
-        model.load_weights(&tensors, w)?;
+        model.load_warm_start(&tensors, w)?;
     } else if let Some(w) = &opts.backbone_weights {
         crate::weights::load_backbone(&mut model, w)?;
     }
@@ -970,6 +1024,88 @@ mod tests {
             e.contains("convraw.3.bias") && e.contains("not as floating-point"),
             "{e}"
         );
+    }
+
+    /// A warm start of an amodal network from a file without the head: every shared weight
+    /// is the file's and the head keeps its fresh draw. A strict load refuses the same file,
+    /// and a network without the head refuses a file with one.
+    #[test]
+    fn an_amodal_warm_start_takes_the_shared_weights_and_a_fresh_head() {
+        let source = Model::new(Device::Cpu, 1);
+        let file = |m: &Model| -> std::collections::HashMap<String, Tensor> {
+            m.variables()
+                .into_iter()
+                .map(|(n, t)| (format!("model.{n}"), t.copy()))
+                .collect()
+        };
+        let path = Path::new("w.safetensors");
+        let fresh = Model::with_amodal(Device::Cpu, 2, true);
+        let mut m = Model::with_amodal(Device::Cpu, 2, true);
+        m.load_warm_start(&file(&source), path).unwrap();
+        let (mine, theirs, new) = (
+            m.vs.variables(),
+            source.vs.variables(),
+            fresh.vs.variables(),
+        );
+        assert_eq!(mine.len(), theirs.len() + 2, "the head's weight and bias");
+        for (name, t) in &mine {
+            match theirs.get(name) {
+                Some(s) => assert!(t.equal(s), "{name} is not the file's"),
+                None => {
+                    assert!(name.starts_with("amodal."), "{name}");
+                    assert!(t.equal(&new[name]), "{name} is not the fresh draw");
+                    assert!(t.abs().sum(tch::Kind::Double).double_value(&[]) > 0.0);
+                }
+            }
+        }
+        let e = Model::with_amodal(Device::Cpu, 2, true)
+            .load_weights(&file(&source), path)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("amodal"), "{e}");
+        let e = Model::new(Device::Cpu, 3)
+            .load_warm_start(&file(&m), path)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("amodal head"), "{e}");
+    }
+
+    /// The amodal head's cross-entropy on the whole silhouettes joins the segmentation task,
+    /// and a batch without them is refused rather than trained without its target.
+    #[test]
+    fn the_amodal_loss_joins_the_segmentation_task() {
+        let m = Model::with_amodal(Device::Cpu, 4, true);
+        let opts = (tch::Kind::Float, Device::Cpu);
+        let (b, h, w) = (2, 32, 32);
+        let masks = Tensor::rand([b, h, w], opts)
+            .gt(0.7)
+            .to_kind(tch::Kind::Float);
+        let whole = (&masks + Tensor::rand([b, h, w], opts).gt(0.5)).clamp(0.0, 1.0);
+        let mut batch = Batch {
+            images: Tensor::rand([b, 3, h, w], opts),
+            masks: masks.shallow_clone(),
+            vectors: Tensor::zeros([b, 18, h, w], opts),
+            keypoints: Tensor::rand([b, 9, 2], opts) * 32.0,
+            full_masks: Some(whole.shallow_clone()),
+        };
+        let l = Losses::of(&m.net, &batch, false).unwrap();
+        let out = m.net.forward_t(&batch.images, false).unwrap();
+        let want = crate::loss::segmentation_loss(&out.segmentation, &masks)
+            + crate::loss::segmentation_loss(out.amodal.as_ref().unwrap(), &whole);
+        let (got, want) = (l.seg.double_value(&[]), want.double_value(&[]));
+        assert!((got - want).abs() < 1e-6 * want, "{got} against {want}");
+        assert_eq!(out.amodal.unwrap().size(), vec![b, 2, h, w]);
+        batch.full_masks = None;
+        assert!(Losses::of(&m.net, &batch, false).is_err());
+        let plain = Model::new(Device::Cpu, 4);
+        assert!(plain
+            .net
+            .forward_t(&batch.images, false)
+            .unwrap()
+            .amodal
+            .is_none());
+        batch.full_masks = Some(whole);
+        assert!(Losses::of(&plain.net, &batch, false).is_err());
     }
 
     #[test]

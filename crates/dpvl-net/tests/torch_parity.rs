@@ -65,6 +65,7 @@ fn batch(rng: &mut ChaCha8Rng) -> Batch {
         masks: Tensor::from_slice(&mask).view([b, h, w]),
         vectors: uniform(rng, &[b, 18, h, w], -1.0, 1.0),
         keypoints,
+        full_masks: None,
     }
 }
 

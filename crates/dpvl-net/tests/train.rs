@@ -270,7 +270,10 @@ fn a_damaged_optimiser_state_is_refused_on_resume() {
 fn check_resume(name: &str, cfg: TrainConfig) -> String {
     let dir = tmp(name);
     let data = dataset(&dir, 6, Mode::Paste);
-    let set = training_set(&data, 1).unwrap();
+    let mut set = training_set(&data, 1).unwrap();
+    if cfg.amodal {
+        set = set.with_full_masks().unwrap();
+    }
     let straight = run_steps(&set, &cfg, &dir.join("a"), false, 4).unwrap();
     // The "killed" run stops after 2 steps (its checkpoint is the last thing it wrote) ...
     let _ = run_steps(&set, &cfg, &dir.join("b"), false, 2).unwrap();
@@ -342,6 +345,45 @@ fn check_resume(name: &str, cfg: TrainConfig) -> String {
     assert!(e.to_string().contains("other settings: lambda"), "{e}");
     std::fs::remove_dir_all(&dir).unwrap();
     la
+}
+
+/// An amodal run (the second head, on the whole silhouettes) saves its head, resumes
+/// bit-exactly, and is refused a set without whole silhouettes, or a dataset without them.
+#[test]
+fn an_amodal_run_saves_its_head_and_resumes_exactly() {
+    let cfg = TrainConfig {
+        amodal: true,
+        ..small_config()
+    };
+    check_resume("amodal", cfg.clone());
+    let dir = tmp("amodal-refused");
+    let data = dataset(&dir, 2, Mode::Paste);
+    let plain = training_set(&data, 1).unwrap();
+    let e = run_steps(&plain, &cfg, &dir.join("a"), false, 1)
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(e.contains("whole silhouettes"), "{e}");
+    let m = run_steps(
+        &plain.with_full_masks().unwrap(),
+        &cfg,
+        &dir.join("b"),
+        false,
+        1,
+    )
+    .unwrap();
+    assert!(m.net.has_amodal());
+    let (_, saved) = dpvl_net::checkpoint::load(&checkpoint_path(&dir.join("b"))).unwrap();
+    assert!(saved.contains_key("model.amodal.weight") && saved.contains_key("model.amodal.bias"));
+    std::fs::remove_dir_all(data.join("train/000000/mask")).unwrap();
+    let e = training_set(&data, 1)
+        .unwrap()
+        .with_full_masks()
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(e.contains("mask") && e.contains("whole-silhouette"), "{e}");
+    std::fs::remove_dir_all(&dir).unwrap();
 }
 
 /// Extending a run is the common reason to resume: a run stopped at its last epoch goes on

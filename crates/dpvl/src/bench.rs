@@ -331,6 +331,7 @@ pub fn bench_train(
         vectors: Tensor::randn([b, 18, h, w], opts) * masks.unsqueeze(1),
         keypoints: Tensor::rand([b, 9, 2], opts) * Tensor::from_slice(&[w as f32, h as f32]),
         masks,
+        full_masks: None,
     };
     let mut times = vec![];
     for i in 0..warmup + steps {

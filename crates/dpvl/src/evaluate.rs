@@ -578,6 +578,7 @@ mod tests {
             field: None,
             timings: Default::default(),
             located: None,
+            whole_mask: None,
         }
     }
 

@@ -132,6 +132,9 @@ pub struct Prediction {
     pub timings: Timings,
     /// The object's box as the locator found it (zoom-in checkpoints only).
     pub located: Option<BoxPx>,
+    /// The amodal head's mask in the image, `height * width`: the object's whole silhouette,
+    /// hidden parts included (networks with the head only). The silhouette fit judges by it.
+    pub whole_mask: Option<Vec<bool>>,
 }
 
 /// A trained network with the object it knows, ready to predict.
@@ -152,7 +155,8 @@ impl Predictor {
     pub fn load(path: &Path, device: Device, precision: Precision) -> Result<Predictor> {
         // `load` checked the keypoints, camera and sizes, naming the file.
         let (meta, tensors) = checkpoint::load(path)?;
-        let mut model = Model::new(device, 0);
+        let amodal = tensors.keys().any(|k| k.starts_with("model.amodal."));
+        let mut model = Model::with_amodal(device, 0, amodal);
         model.set_precision(precision, true);
         model.load_weights(&tensors, path)?;
         let keypoints_3d = meta
@@ -217,9 +221,9 @@ impl Predictor {
         box_corners(lo, hi)
     }
 
-    /// The network's output on `image`: the argmax mask and the `18 x H x W` vector field.
+    /// The network's output on `image`: the argmax masks and the `18 x H x W` vector field.
     /// Sides that are not multiples of 8 are padded (the network's stride) and cropped back.
-    pub fn network(&self, image: &RgbImage) -> Result<(Vec<bool>, Vec<f32>)> {
+    pub fn network(&self, image: &RgbImage) -> Result<NetworkOutputs> {
         let (w, h) = image.dimensions();
         let (pw, ph) = (w.div_ceil(8) * 8, h.div_ceil(8) * 8);
         let raw = image.as_raw();
@@ -238,11 +242,20 @@ impl Predictor {
             .to_device(device);
         let out = tch::no_grad(|| self.model.net.forward_t(&x, false))?;
         let crop = |t: &Tensor| t.narrow(2, 0, h as i64).narrow(3, 0, w as i64);
-        let seg = crop(&out.segmentation).argmax(1, false).flatten(0, -1);
         let vectors = crop(&out.vectors).contiguous().flatten(0, -1);
-        let mask: Vec<i64> = Vec::try_from(seg.to_device(Device::Cpu))?;
+        let argmax = |logits: &Tensor| -> Result<Vec<bool>> {
+            let m: Vec<i64> = Vec::try_from(
+                crop(logits)
+                    .argmax(1, false)
+                    .flatten(0, -1)
+                    .to_device(Device::Cpu),
+            )?;
+            Ok(m.iter().map(|&m| m == 1).collect())
+        };
+        let mask = argmax(&out.segmentation)?;
         let field: Vec<f32> = Vec::try_from(vectors.to_kind(Kind::Float).to_device(Device::Cpu))?;
-        Ok((mask.iter().map(|&m| m == 1).collect(), field))
+        let whole = out.amodal.as_ref().map(argmax).transpose()?;
+        Ok(NetworkOutputs { mask, field, whole })
     }
 
     /// The whole pipeline on one image taken with `camera`.
@@ -339,6 +352,7 @@ impl Predictor {
                 image: image.clone(),
                 mask: vec![false; (w * h) as usize],
                 keypoints: vec![],
+                full_mask: None,
             };
             let mut best: Option<((f64, usize), Prediction, Zoomed)> = None;
             for visible in candidates {
@@ -356,6 +370,11 @@ impl Predictor {
                     timings,
                 )?;
                 p.located = Some(z.located);
+                p.whole_mask = z
+                    .window
+                    .whole
+                    .as_ref()
+                    .map(|m| mask_to_image(m, &z.window.crop, (w, h)));
                 // Without a pose from any candidate, the one with the most object is kept,
                 // for its reason and its mask.
                 let key = (p.estimate.as_ref().map_or(-1.0, |e| e.score), pixels);
@@ -372,6 +391,7 @@ impl Predictor {
                     field: None,
                     timings,
                     located: None,
+                    whole_mask: None,
                 });
             };
             if opts.test_time_windows > 0 && p.estimate.is_ok() {
@@ -393,9 +413,20 @@ impl Predictor {
             p.timings.network_ms = ms(t0);
             return Ok(p);
         }
-        let (mask, field) = checked(outputs(image, View::Whole)?, (w, h))?;
+        let out = checked(outputs(image, View::Whole)?, (w, h))?;
         timings.network_ms = ms(t0);
-        self.vote_and_solve(mask, &field, (w, h), None, (w, h), camera, opts, timings)
+        let mut p = self.vote_and_solve(
+            out.mask,
+            &out.field,
+            (w, h),
+            None,
+            (w, h),
+            camera,
+            opts,
+            timings,
+        )?;
+        p.whole_mask = out.whole;
+        Ok(p)
     }
 
     /// The object's visible box, found by the network on the image scaled by the rule's
@@ -461,6 +492,7 @@ impl Predictor {
             field: None,
             timings,
             located: None,
+            whole_mask: None,
         };
         if foreground_pixels < opts.min_foreground.max(2) {
             prediction.estimate = Err(format!(
@@ -505,6 +537,10 @@ impl Predictor {
         let t1 = Instant::now();
         let (w, h) = image_size;
         let mut image_mask = vec![false; (w * h) as usize];
+        let mut whole_mask = windows
+            .iter()
+            .all(|win| win.whole.is_some())
+            .then(|| vec![false; (w * h) as usize]);
         let mut per_keypoint: Vec<Vec<[f32; 2]>> = vec![Vec::new(); 9];
         let mut pixels = Vec::new();
         for win in &windows {
@@ -515,6 +551,11 @@ impl Predictor {
                 .zip(&mut image_mask)
             {
                 *o |= m;
+            }
+            if let (Some(all), Some(m)) = (whole_mask.as_mut(), &win.whole) {
+                for (o, m) in all.iter_mut().zip(mask_to_image(m, &win.crop, image_size)) {
+                    *o |= m;
+                }
             }
             let f =
                 VectorField::from_dense(&mask, &win.field, n, n, 9).map_err(anyhow::Error::msg)?;
@@ -539,7 +580,9 @@ impl Predictor {
             back: None,
             mask: image_mask,
         };
-        Ok(self.vote_and_pose(voted, camera, opts, timings, t1))
+        let mut p = self.vote_and_pose(voted, camera, opts, timings, t1);
+        p.whole_mask = whole_mask;
+        Ok(p)
     }
 
     /// `p` with its pose solved again as `opts` asks (its PnP mode, its depth refinement), from
@@ -570,7 +613,20 @@ impl Predictor {
             &opts.silhouette_depth,
             &self.silhouette_model,
         ) {
-            let mask = &prediction.mask;
+            // The whole silhouette, where the network gives it, is judged on both sides of its
+            // outline: no part of it is hidden, so the band that spares the visible mask's
+            // hidden side has nothing to spare.
+            let whole_search;
+            let (mask, search) = match &prediction.whole_mask {
+                Some(m) => {
+                    whole_search = DepthSearch {
+                        outside_band: f64::INFINITY,
+                        ..search.clone()
+                    };
+                    (m, &whole_search)
+                }
+                None => (&prediction.mask, search),
+            };
             let at_depth = |p: &Pose| refine_depth(camera, model, p, mask, search).unwrap_or(*p);
             match &search.pose {
                 None => e.pose = at_depth(&e.pose),
@@ -665,6 +721,7 @@ const TEST_TIME_WINDOWS: [(f64, f64); 6] = [
 struct Window {
     mask: Vec<bool>,
     field: Vec<f32>,
+    whole: Option<Vec<bool>>,
     crop: Crop,
 }
 
@@ -676,8 +733,13 @@ impl Window {
     {
         let n = crop.size;
         let patch = dpvl_data::augment::warp(input, &crop.forward, n, n).image;
-        let (mask, field) = checked(outputs(&patch, View::Crop(&crop))?, (n, n))?;
-        Ok(Window { mask, field, crop })
+        let out = checked(outputs(&patch, View::Crop(&crop))?, (n, n))?;
+        Ok(Window {
+            mask: out.mask,
+            field: out.field,
+            whole: out.whole,
+            crop,
+        })
     }
 }
 
@@ -690,9 +752,25 @@ struct Voted<'a> {
     foreground_pixels: usize,
 }
 
-/// A network's output on one input: the argmax mask (`H * W`, row-major) and the
-/// `18 x H x W` vector field.
-pub type NetworkOutputs = (Vec<bool>, Vec<f32>);
+/// A network's output on one input: the argmax mask (`H * W`, row-major), the
+/// `18 x H x W` vector field, and the amodal head's argmax mask where the network has one.
+#[derive(Clone, Debug)]
+pub struct NetworkOutputs {
+    pub mask: Vec<bool>,
+    pub field: Vec<f32>,
+    pub whole: Option<Vec<bool>>,
+}
+
+impl NetworkOutputs {
+    /// The outputs of a network without the amodal head.
+    pub fn visible(mask: Vec<bool>, field: Vec<f32>) -> NetworkOutputs {
+        NetworkOutputs {
+            mask,
+            field,
+            whole: None,
+        }
+    }
+}
 
 /// Where a network input lies in the image being predicted on.
 #[derive(Clone, Copy, Debug)]
@@ -710,11 +788,13 @@ pub enum View<'a> {
 /// return anything.
 fn checked(outputs: NetworkOutputs, size: (u32, u32)) -> Result<NetworkOutputs> {
     let hw = (size.0 * size.1) as usize;
-    if outputs.0.len() != hw || outputs.1.len() != 18 * hw {
+    let whole_ok = outputs.whole.as_ref().is_none_or(|m| m.len() == hw);
+    if outputs.mask.len() != hw || outputs.field.len() != 18 * hw || !whole_ok {
         bail!(
-            "network outputs of {} mask and {} field values for a {}x{} input (expected {hw} and {})",
-            outputs.0.len(),
-            outputs.1.len(),
+            "network outputs of {} mask, {} field and {} whole-mask values for a {}x{} input (expected {hw}, {} and {hw})",
+            outputs.mask.len(),
+            outputs.field.len(),
+            outputs.whole.as_ref().map_or(0, Vec::len),
             size.0,
             size.1,
             18 * hw
@@ -737,7 +817,7 @@ where
     );
     let small = image::imageops::resize(image, lw, lh, image::imageops::FilterType::Triangle);
     let (sx, sy) = (w as f64 / lw as f64, h as f64 / lh as f64);
-    let (mask, _) = checked(outputs(&small, View::Scaled { sx, sy })?, (lw, lh))?;
+    let mask = checked(outputs(&small, View::Scaled { sx, sy })?, (lw, lh))?.mask;
     Ok(component_boxes(&mask, lw as usize, lh as usize)
         .into_iter()
         .take(count)

@@ -91,7 +91,7 @@ impl Truth {
                 }
             }
         }
-        Ok((mask, field))
+        Ok(NetworkOutputs::visible(mask, field))
     }
 }
 
@@ -211,7 +211,7 @@ fn wrongly_sized_outputs_are_an_error() {
         };
         let e = predictor
             .predict_with(&image, &camera, &opts, |_, _| {
-                Ok((vec![true; 10], vec![0.0; 180]))
+                Ok(NetworkOutputs::visible(vec![true; 10], vec![0.0; 180]))
             })
             .unwrap_err()
             .to_string();
@@ -229,7 +229,11 @@ fn in_clutter(p: &Point2<f64>) -> bool {
 /// The oracle with a larger region of clutter that the network takes for the object at every
 /// scale, with vectors that point every which way (a fixed scramble of the pixel position).
 fn with_clutter(truth: &Truth, input: &RgbImage, view: View) -> Result<NetworkOutputs> {
-    let (mut mask, mut field) = truth.outputs(input, view)?;
+    let NetworkOutputs {
+        mut mask,
+        mut field,
+        ..
+    } = truth.outputs(input, view)?;
     let (w, h) = input.dimensions();
     let hw = (w * h) as usize;
     for j in 0..h {
@@ -251,7 +255,7 @@ fn with_clutter(truth: &Truth, input: &RgbImage, view: View) -> Result<NetworkOu
             }
         }
     }
-    Ok((mask, field))
+    Ok(NetworkOutputs::visible(mask, field))
 }
 
 /// The locator's candidates are judged by how well their zoomed-in vectors agree: a larger
@@ -305,14 +309,16 @@ fn a_window_on_a_piece_of_the_object_is_redrawn_on_the_whole_of_it() {
         let visible = mask_box(&truth.mask, camera.width as usize).unwrap();
         let cut = visible[0] + (visible[2] - visible[0]) / 3.0;
         let piece = |input: &RgbImage, view: View| -> Result<NetworkOutputs> {
-            let (mut mask, field) = truth.outputs(input, view)?;
+            let NetworkOutputs {
+                mut mask, field, ..
+            } = truth.outputs(input, view)?;
             if let View::Scaled { sx, .. } = view {
                 let w = input.width() as usize;
                 for (at, m) in mask.iter_mut().enumerate() {
                     *m &= ((at % w) as f64 + 0.5) * sx < cut;
                 }
             }
-            Ok((mask, field))
+            Ok(NetworkOutputs::visible(mask, field))
         };
         let located = |refinements| {
             let opts = PredictOptions {
@@ -352,7 +358,9 @@ fn absurd_locator_scales_are_an_error() {
 /// The oracle's vectors with every third pixel's turned by 4 degrees, so that the votes have a
 /// spread and the two PnP modes give different poses.
 fn turned(truth: &Truth, input: &RgbImage, view: View) -> Result<NetworkOutputs> {
-    let (mask, mut field) = truth.outputs(input, view)?;
+    let NetworkOutputs {
+        mask, mut field, ..
+    } = truth.outputs(input, view)?;
     let hw = mask.len();
     let (s, c) = 4f32.to_radians().sin_cos();
     for k in 0..9 {
@@ -362,7 +370,7 @@ fn turned(truth: &Truth, input: &RgbImage, view: View) -> Result<NetworkOutputs>
             field[(2 * k + 1) * hw + at] = s * x + c * y;
         }
     }
-    Ok((mask, field))
+    Ok(NetworkOutputs::visible(mask, field))
 }
 
 #[test]
@@ -622,4 +630,77 @@ fn a_checkpoint_with_absurd_metadata_is_refused_naming_the_file() {
     checkpoint::save(&out, &meta, &named).unwrap();
     Predictor::load(&out, Device::Cpu, Precision::Fp32).expect("the intact file loads");
     std::fs::remove_dir_all(&dir).unwrap();
+}
+
+/// An object whose left 60% is hidden, with keypoints that place it too far (pulled 6%
+/// toward their centre, as an occluded object's votes are: docs/EXPERIMENTS.md, "Occlusion"):
+/// the amodal head's whole silhouette brings it back to its distance, which the visible mask
+/// alone does not.
+#[test]
+fn the_whole_silhouette_places_an_occluded_object_at_its_distance() {
+    use dpvl::silhouette_depth::SilhouetteModel;
+    let mut predictor = shipped_ape();
+    predictor.silhouette_model = Some(SilhouetteModel::new(dpvl::assets::ape_mesh()));
+    let camera = predictor.training_camera().unwrap();
+    let image = RgbImage::new(camera.width, camera.height);
+    let gt = poses()[0];
+    let truth = Truth::new(&predictor, &camera, &gt);
+    let w = camera.width as usize;
+    let b = mask_box(&truth.mask, w).unwrap();
+    let split = b[0] + 0.6 * (b[2] - b[0]);
+    let n = truth.keypoints.len() as f64;
+    let centre = truth
+        .keypoints
+        .iter()
+        .fold(Vector3::zeros(), |s, k| s + Vector3::new(k.x, k.y, 0.0))
+        / n;
+    let far = Truth {
+        mask: truth
+            .mask
+            .iter()
+            .enumerate()
+            .map(|(i, &m)| m && (i % w) as f64 + 0.5 >= split)
+            .collect(),
+        width: truth.width,
+        height: truth.height,
+        keypoints: truth
+            .keypoints
+            .iter()
+            .map(|k| {
+                Point2::new(
+                    centre.x + 0.94 * (k.x - centre.x),
+                    centre.y + 0.94 * (k.y - centre.y),
+                )
+            })
+            .collect(),
+    };
+    let depth_error_percent = |with_whole: bool| {
+        let p = predictor
+            .predict_with(
+                &image,
+                &camera,
+                &PredictOptions::default(),
+                |input, view| {
+                    let mut o = far.outputs(input, view)?;
+                    if with_whole {
+                        o.whole = Some(truth.outputs(input, view)?.mask);
+                    }
+                    Ok(o)
+                },
+            )
+            .unwrap();
+        assert_eq!(p.whole_mask.is_some(), with_whole);
+        let pose = p.estimate.expect("the occluded object is found").pose;
+        100.0 * (pose.t.z - gt.t.z) / gt.t.z
+    };
+    let (visible, whole) = (depth_error_percent(false), depth_error_percent(true));
+    eprintln!("depth error: {visible:+.2}% by the visible mask, {whole:+.2}% by the whole");
+    assert!(
+        whole.abs() < 1.0,
+        "{whole:+.2}% off by the whole silhouette"
+    );
+    assert!(
+        whole.abs() < 0.5 * visible.abs(),
+        "{whole:+.2}% by the whole silhouette against {visible:+.2}% by the visible mask"
+    );
 }

@@ -143,6 +143,12 @@ pub struct Args {
     /// The learning rate's floor, for either schedule.
     #[arg(long, default_value_t = 1e-5)]
     pub lr_min: f64,
+    /// Add the amodal head: a second mask of the object's whole silhouette, hidden parts
+    /// included, trained on the datasets' `mask/` (which `dpvl synth` writes), for the
+    /// silhouette fit to judge occluded objects by. With --init from a file without the head,
+    /// the head starts fresh and the rest warm.
+    #[arg(long)]
+    pub amodal: bool,
     /// Train segmentation + lambda * DPVL only, without the smooth-L1 vector loss (the
     /// paper's Sec. 3.4 claim that this does not converge); pass a larger --lambda with it.
     #[arg(long)]
@@ -204,6 +210,7 @@ pub fn run(a: Args) -> Result<()> {
             channel_gain: a.channel_gain,
             noise: a.noise,
         },
+        amodal: a.amodal,
         ..Default::default()
     };
     config.photometric.check().map_err(anyhow::Error::msg)?;
@@ -217,16 +224,20 @@ pub fn run(a: Args) -> Result<()> {
         .transpose()?;
     let (mesh, object) = resolve_object(&a.object, &a.data)?;
     let kps = object_keypoints(&mesh.vertices_f64()).map_err(anyhow::Error::msg)?;
-    let set = TrainingSet::open(&a.data, object.obj_id, kps)?;
+    let whole = |set: TrainingSet| match a.amodal {
+        true => set.with_full_masks(),
+        false => Ok(set),
+    };
+    let set = whole(TrainingSet::open(&a.data, object.obj_id, kps)?)?;
     let val = if a.val.is_empty() {
         None
     } else {
         let kps = set.keypoints_3d.clone();
-        Some(std::sync::Arc::new(TrainingSet::open(
+        Some(std::sync::Arc::new(whole(TrainingSet::open(
             &a.val,
             object.obj_id,
             kps,
-        )?))
+        )?)?))
     };
     let opts = RunOptions {
         resume: a.resume,
