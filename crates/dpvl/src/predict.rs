@@ -621,7 +621,7 @@ impl Predictor {
                 Some(m) => {
                     whole_search = DepthSearch {
                         outside_band: f64::INFINITY,
-                        ..search.clone()
+                        ..*search
                     };
                     (m, &whole_search)
                 }
