@@ -83,6 +83,10 @@ pub struct PredictOptions {
     /// After PnP, move the object along PnP's ray to where its rendered silhouette fits the
     /// predicted mask best (`silhouette_depth`; only with [`Predictor::silhouette_model`]).
     pub silhouette_depth: Option<DepthSearch>,
+    /// For a network with the amodal head: the silhouette fit judges by its whole mask when
+    /// the visible mask covers less than this share of it (the object is taken for partly
+    /// hidden), else by the visible mask. 0: never; infinity: always.
+    pub whole_mask_below: f64,
 }
 
 impl Default for PredictOptions {
@@ -99,6 +103,7 @@ impl Default for PredictOptions {
             zoom_input: None,
             test_time_windows: 0,
             silhouette_depth: Some(DepthSearch::default()),
+            whole_mask_below: f64::INFINITY,
         }
     }
 }
@@ -613,19 +618,23 @@ impl Predictor {
             &opts.silhouette_depth,
             &self.silhouette_model,
         ) {
-            // The whole silhouette, where the network gives it, is judged on both sides of its
-            // outline: no part of it is hidden, so the band that spares the visible mask's
-            // hidden side has nothing to spare.
+            // The whole silhouette, where the network gives it and takes the object for partly
+            // hidden, is judged on both sides of its outline: no part of it is hidden, so the
+            // band that spares the visible mask's hidden side has nothing to spare. (An empty
+            // whole mask is never used: 0 pixels times infinity is no number.)
             let whole_search;
+            let count = |m: &[bool]| m.iter().filter(|&&b| b).count() as f64;
+            let hidden =
+                |whole: &[bool]| count(&prediction.mask) < opts.whole_mask_below * count(whole);
             let (mask, search) = match &prediction.whole_mask {
-                Some(m) => {
+                Some(m) if hidden(m) => {
                     whole_search = DepthSearch {
                         outside_band: f64::INFINITY,
                         ..*search
                     };
                     (m, &whole_search)
                 }
-                None => (&prediction.mask, search),
+                _ => (&prediction.mask, search),
             };
             let at_depth = |p: &Pose| refine_depth(camera, model, p, mask, search).unwrap_or(*p);
             match &search.pose {

@@ -249,6 +249,10 @@ fn silhouette_settings_with_the_search_off_are_refused() {
             &["--silhouette-outside-band", "0.1"],
             "--no-silhouette-depth",
         ),
+        (
+            &["--silhouette-whole-below", "0.9"],
+            "--no-silhouette-depth",
+        ),
     ] {
         let mut args = vec![
             "predict",
@@ -269,6 +273,8 @@ fn silhouette_settings_with_the_search_off_are_refused() {
         &["--silhouette-one-start"][..],
         &["--silhouette-outside-band", "0.1"],
         &["--silhouette-outside-band", "inf"],
+        &["--silhouette-whole-below", "0"],
+        &["--silhouette-whole-below", "inf"],
     ] {
         let o = predict_nothing(ok);
         assert_eq!(
@@ -284,6 +290,12 @@ fn silhouette_settings_with_the_search_off_are_refused() {
         let err = String::from_utf8_lossy(&o.stderr);
         assert_eq!(o.status.code(), Some(2), "{bad}: {err}");
         assert!(err.contains("--silhouette-outside-band"), "{bad}: {err}");
+    }
+    for bad in ["-0.5", "NaN", "half"] {
+        let o = predict_nothing(&[&format!("--silhouette-whole-below={bad}")]);
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert_eq!(o.status.code(), Some(2), "{bad}: {err}");
+        assert!(err.contains("--silhouette-whole-below"), "{bad}: {err}");
     }
 }
 

@@ -62,6 +62,15 @@ pub fn parse_band(s: &str) -> std::result::Result<f64, String> {
     }
 }
 
+/// A clap parser for a threshold on a share: a number, 0 or more, `inf` included.
+pub fn parse_threshold(s: &str) -> std::result::Result<f64, String> {
+    match s.parse::<f64>() {
+        Ok(v) if v >= 0.0 => Ok(v),
+        Ok(v) => Err(format!("{v}: expected a number, 0 or more (inf: always)")),
+        Err(e) => Err(e.to_string()),
+    }
+}
+
 /// A clap parser for a weight: a finite number, 0 or more.
 pub fn parse_weight(s: &str) -> std::result::Result<f64, String> {
     match s.parse::<f64>() {
@@ -237,6 +246,11 @@ pub struct PredictFlags {
     /// ones with a keypoint left out (the search before those, for comparison).
     #[arg(long, conflicts_with_all = ["no_silhouette_pose", "no_silhouette_depth", "silhouette_one_start"])]
     pub silhouette_no_leave_one_out: bool,
+    /// For a model with the amodal head (`train --amodal`): the silhouette searches judge by
+    /// its whole mask when the visible mask covers less than this share of it, else by the
+    /// visible mask (0: never the whole mask; inf: always).
+    #[arg(long, value_parser = parse_threshold, conflicts_with = "no_silhouette_depth")]
+    pub silhouette_whole_below: Option<f64>,
     #[command(flatten)]
     pub run: RunFlags,
 }
@@ -274,6 +288,9 @@ impl PredictFlags {
                     .unwrap_or(DepthSearch::default().outside_band),
                 ..Default::default()
             }),
+            whole_mask_below: self
+                .silhouette_whole_below
+                .unwrap_or(crate::predict::PredictOptions::default().whole_mask_below),
             ..Default::default()
         }
     }
