@@ -146,7 +146,8 @@ pub struct Args {
     /// Add the amodal head: a second mask of the object's whole silhouette, hidden parts
     /// included, trained on the datasets' `mask/` (which `dpvl synth` writes), for the
     /// silhouette fit to judge occluded objects by. With --init from a file without the head,
-    /// the head starts fresh and the rest warm.
+    /// the head starts fresh and the rest warm. Experimental: its one warm start so far made
+    /// the ape worse (docs/EXPERIMENTS.md, "An amodal head").
     #[arg(long)]
     pub amodal: bool,
     /// Train segmentation + lambda * DPVL only, without the smooth-L1 vector loss (the
