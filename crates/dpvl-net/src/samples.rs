@@ -144,7 +144,7 @@ impl TrainingSet {
     pub fn with_full_masks(mut self) -> Result<TrainingSet> {
         if let Some(s) = self.samples.iter().find(|s| !s.mask_full.is_file()) {
             bail!(
-                "{}: missing whole-silhouette mask (the amodal head trains on BOP's mask/ folder, which `dpvl synth` writes)",
+                "{}: missing whole-silhouette mask (the amodal head trains on BOP's mask/ folder, which `dpvl synth` and `dpvl render-gt` write)",
                 s.mask_full.display()
             );
         }
@@ -152,7 +152,8 @@ impl TrainingSet {
         Ok(self)
     }
 
-    /// The image, visible mask and 2D keypoints of sample `i`.
+    /// The image, visible mask and 2D keypoints of sample `i`, and its whole silhouette when
+    /// the set loads them ([`TrainingSet::with_full_masks`]).
     pub fn load(&self, i: usize) -> Result<LabelledImage> {
         let s = &self.samples[i];
         let image = read_rgb(&s.rgb)?;

@@ -64,8 +64,8 @@ pub struct TrainConfig {
     /// and neither of the others).
     #[serde(default)]
     pub photometric: Photometric,
-    /// Whether the network has the amodal head, trained on the whole silhouettes (runs from
-    /// before it had none).
+    /// Whether the network has the amodal head, trained on the whole silhouettes (false for
+    /// runs saved before the field existed).
     #[serde(default)]
     pub amodal: bool,
 }
@@ -211,7 +211,10 @@ impl Model {
     fn initialise(&self, seed: u64) {
         use rand::{Rng, SeedableRng};
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
-        let vars = self.variables();
+        // The amodal head draws last, so that a network with it starts from the same shared
+        // weights as one without for the same seed.
+        let mut vars = self.variables();
+        vars.sort_by_key(|(n, _)| n.starts_with("amodal."));
         let is_bn = |name: &str| {
             let prefix = name.rsplit_once('.').map_or("", |p| p.0);
             vars.iter()
@@ -303,7 +306,8 @@ impl Model {
     }
 
     /// A warm start: as [`Model::load_weights`], except that an amodal head the file lacks
-    /// (a file from a network without one) keeps its fresh initialisation.
+    /// (a file from a network without one) keeps its fresh initialisation, and a head this
+    /// network lacks is left in the file.
     pub fn load_warm_start(
         &mut self,
         tensors: &std::collections::HashMap<String, Tensor>,
@@ -319,7 +323,8 @@ impl Model {
         new_amodal_head: bool,
     ) -> Result<()> {
         let file_has_amodal = tensors.keys().any(|k| k.starts_with("model.amodal."));
-        if file_has_amodal && !self.net.has_amodal() {
+        // A warm start may drop the head (its keys are then left unread); a strict load may not.
+        if file_has_amodal && !self.net.has_amodal() && !new_amodal_head {
             bail!(
                 "{}: its network has the amodal head, this one has not",
                 source.display()
@@ -663,10 +668,16 @@ pub fn train(
             MAX_BATCH_PIXELS as f64 / 1e6
         );
     }
-    std::fs::create_dir_all(run).with_context(|| format!("cannot create {}", run.display()))?;
-    if cfg.amodal && !set.full_masks {
-        bail!("an amodal run needs the training set's whole silhouettes (TrainingSet::with_full_masks)");
+    // Checked before anything is written: a batch without its target would fail only at the
+    // first step, a validation set without it only after the first epoch.
+    let mut sets = std::iter::once(set).chain(opts.validation.as_ref().map(|v| &*v.set));
+    if sets.any(|s| s.full_masks != cfg.amodal) {
+        bail!(match cfg.amodal {
+            true => "an amodal run needs the whole silhouettes of its training and validation sets (TrainingSet::with_full_masks)",
+            false => "whole silhouettes were loaded for a run without the amodal head",
+        });
     }
+    std::fs::create_dir_all(run).with_context(|| format!("cannot create {}", run.display()))?;
     let mut model = Model::with_amodal(device, cfg.seed, cfg.amodal);
     model.set_precision(opts.precision, opts.channels_last);
     let (names, params): (Vec<String>, Vec<Tensor>) = model.parameters().into_iter().unzip();
@@ -1028,7 +1039,8 @@ mod tests {
 
     /// A warm start of an amodal network from a file without the head: every shared weight
     /// is the file's and the head keeps its fresh draw. A strict load refuses the same file,
-    /// and a network without the head refuses a file with one.
+    /// and a network without the head refuses a file with one, unless warm-started. The head
+    /// leaves the shared weights' initialisation as it is.
     #[test]
     fn an_amodal_warm_start_takes_the_shared_weights_and_a_fresh_head() {
         let source = Model::new(Device::Cpu, 1);
@@ -1064,10 +1076,19 @@ mod tests {
             .to_string();
         assert!(e.contains("amodal"), "{e}");
         let e = Model::new(Device::Cpu, 3)
-            .load_warm_start(&file(&m), path)
+            .load_weights(&file(&m), path)
             .unwrap_err()
             .to_string();
         assert!(e.contains("amodal head"), "{e}");
+        // A warm start may drop the head: the rest is the file's.
+        let mut plain = Model::new(Device::Cpu, 3);
+        plain.load_warm_start(&file(&m), path).unwrap();
+        assert!(plain.same_values(&source));
+        // The head draws after the shared weights: the same seed, the same start.
+        let with_head = Model::with_amodal(Device::Cpu, 7, true).vs.variables();
+        for (name, t) in Model::new(Device::Cpu, 7).vs.variables() {
+            assert!(t.equal(&with_head[&name]), "{name} moved with the head");
+        }
     }
 
     /// The amodal head's cross-entropy on the whole silhouettes joins the segmentation task,

@@ -84,8 +84,9 @@ pub struct PredictOptions {
     /// predicted mask best (`silhouette_depth`; only with [`Predictor::silhouette_model`]).
     pub silhouette_depth: Option<DepthSearch>,
     /// For a network with the amodal head: the silhouette fit judges by its whole mask when
-    /// the visible mask covers less than this share of it (the object is taken for partly
-    /// hidden), else by the visible mask. 0: never; infinity: always.
+    /// the visible mask has fewer than this share of the whole mask's pixels (the object is
+    /// taken for partly hidden), else by the visible mask. 0: never; infinity: whenever the
+    /// whole mask is at least as large as the visible one.
     pub whole_mask_below: f64,
 }
 
@@ -138,7 +139,8 @@ pub struct Prediction {
     /// The object's box as the locator found it (zoom-in checkpoints only).
     pub located: Option<BoxPx>,
     /// The amodal head's mask in the image, `height * width`: the object's whole silhouette,
-    /// hidden parts included (networks with the head only). The silhouette fit judges by it.
+    /// hidden parts included (networks with the head only). The silhouette fit judges by it
+    /// where [`PredictOptions::whole_mask_below`] says the object is partly hidden.
     pub whole_mask: Option<Vec<bool>>,
 }
 
@@ -379,7 +381,7 @@ impl Predictor {
                     .window
                     .whole
                     .as_ref()
-                    .map(|m| mask_to_image(m, &z.window.crop, (w, h)));
+                    .map(|m| whole_to_image(m, &z.window.crop, (w, h), opts));
                 // Without a pose from any candidate, the one with the most object is kept,
                 // for its reason and its mask.
                 let key = (p.estimate.as_ref().map_or(-1.0, |e| e.score), pixels);
@@ -430,7 +432,9 @@ impl Predictor {
             opts,
             timings,
         )?;
-        p.whole_mask = out.whole;
+        p.whole_mask = out
+            .whole
+            .map(|m| keep_large_components(&m, w as usize, h as usize, opts.min_component_share));
         Ok(p)
     }
 
@@ -558,7 +562,10 @@ impl Predictor {
                 *o |= m;
             }
             if let (Some(all), Some(m)) = (whole_mask.as_mut(), &win.whole) {
-                for (o, m) in all.iter_mut().zip(mask_to_image(m, &win.crop, image_size)) {
+                for (o, m) in all
+                    .iter_mut()
+                    .zip(whole_to_image(m, &win.crop, image_size, opts))
+                {
                     *o |= m;
                 }
             }
@@ -624,8 +631,11 @@ impl Predictor {
             // whole mask is never used: 0 pixels times infinity is no number.)
             let whole_search;
             let count = |m: &[bool]| m.iter().filter(|&&b| b).count() as f64;
-            let hidden =
-                |whole: &[bool]| count(&prediction.mask) < opts.whole_mask_below * count(whole);
+            // A whole mask smaller than the visible one is a head that failed, not an object.
+            let hidden = |whole: &[bool]| {
+                let (seen, all) = (count(&prediction.mask), count(whole));
+                all >= seen && seen < opts.whole_mask_below * all
+            };
             let (mask, search) = match &prediction.whole_mask {
                 Some(m) if hidden(m) => {
                     whole_search = DepthSearch {
@@ -759,6 +769,13 @@ struct Voted<'a> {
     back: Option<&'a Crop>,
     mask: Vec<bool>,
     foreground_pixels: usize,
+}
+
+/// A window's whole mask in the image, cleaned as the visible mask is.
+fn whole_to_image(m: &[bool], crop: &Crop, size: (u32, u32), opts: &PredictOptions) -> Vec<bool> {
+    let n = crop.size as usize;
+    let kept = keep_large_components(m, n, n, opts.min_component_share);
+    mask_to_image(&kept, crop, size)
 }
 
 /// A network's output on one input: the argmax mask (`H * W`, row-major), the

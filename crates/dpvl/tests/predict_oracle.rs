@@ -674,7 +674,14 @@ fn the_whole_silhouette_places_an_occluded_object_at_its_distance() {
             })
             .collect(),
     };
-    let depth_error_percent = |with_whole: bool, whole_mask_below: f64| {
+    // The head's whole mask: none, the truth, or a failed head's few pixels.
+    #[derive(Clone, Copy, PartialEq)]
+    enum Whole {
+        None,
+        Truth,
+        Tiny,
+    }
+    let depth_error_percent = |with_whole: Whole, whole_mask_below: f64| {
         let opts = PredictOptions {
             whole_mask_below,
             ..Default::default()
@@ -682,26 +689,30 @@ fn the_whole_silhouette_places_an_occluded_object_at_its_distance() {
         let p = predictor
             .predict_with(&image, &camera, &opts, |input, view| {
                 let mut o = far.outputs(input, view)?;
-                if with_whole {
-                    o.whole = Some(truth.outputs(input, view)?.mask);
-                }
+                o.whole = match with_whole {
+                    Whole::None => None,
+                    Whole::Truth => Some(truth.outputs(input, view)?.mask),
+                    Whole::Tiny => Some((0..o.mask.len()).map(|i| i < 5).collect()),
+                };
                 Ok(o)
             })
             .unwrap();
-        assert_eq!(p.whole_mask.is_some(), with_whole);
+        assert_eq!(p.whole_mask.is_some(), with_whole != Whole::None);
         let pose = p.estimate.expect("the occluded object is found").pose;
         100.0 * (pose.t.z - gt.t.z) / gt.t.z
     };
-    let visible = depth_error_percent(false, f64::INFINITY);
-    let whole = depth_error_percent(true, f64::INFINITY);
+    let visible = depth_error_percent(Whole::None, f64::INFINITY);
+    let whole = depth_error_percent(Whole::Truth, f64::INFINITY);
+    // A whole mask smaller than the visible one is not judged by.
+    assert_eq!(depth_error_percent(Whole::Tiny, f64::INFINITY), visible);
     eprintln!("depth error: {visible:+.2}% by the visible mask, {whole:+.2}% by the whole");
     // A threshold under the share that shows keeps the visible mask, one above it takes the
     // whole.
     let count = |m: &[bool]| m.iter().filter(|&&b| b).count() as f64;
     let shows = count(&far.mask) / count(&truth.mask);
     assert!((0.1..0.5).contains(&shows), "{shows}");
-    assert_eq!(depth_error_percent(true, 0.8 * shows), visible);
-    assert_eq!(depth_error_percent(true, 1.2 * shows), whole);
+    assert_eq!(depth_error_percent(Whole::Truth, 0.8 * shows), visible);
+    assert_eq!(depth_error_percent(Whole::Truth, 1.2 * shows), whole);
     assert!(
         whole.abs() < 1.0,
         "{whole:+.2}% off by the whole silhouette"

@@ -247,8 +247,9 @@ pub struct PredictFlags {
     #[arg(long, conflicts_with_all = ["no_silhouette_pose", "no_silhouette_depth", "silhouette_one_start"])]
     pub silhouette_no_leave_one_out: bool,
     /// For a model with the amodal head (`train --amodal`): the silhouette searches judge by
-    /// its whole mask when the visible mask covers less than this share of it, else by the
-    /// visible mask (0: never the whole mask; inf: always).
+    /// its whole mask when the visible mask has fewer than this share of its pixels, else by
+    /// the visible mask (0: never the whole mask; inf, the default: whenever the whole mask is
+    /// at least as large as the visible one).
     #[arg(long, value_parser = parse_threshold, conflicts_with = "no_silhouette_depth")]
     pub silhouette_whole_below: Option<f64>,
     #[command(flatten)]
