@@ -10,9 +10,10 @@
 # missing: they take seconds). Extra flags go to every `dpvl eval` (for example
 # --silhouette-no-leave-one-out, to compare with the search before it). Environment: DPVL (the
 # binary, default target/release/dpvl), SHARED (default ../shared next to the repo), SETS (a
-# subset of: ape_held ape_proc ape_val ape_val_proc ape_lmo, the same with drill_).
+# subset of: ape_held ape_proc ape_val ape_val_proc ape_lmo, the same with drill_), APE and
+# DRILLER (the weights to score, default the shipped files: for a candidate before it ships).
 set -euo pipefail
-[ $# -ge 2 ] || { sed -n 2,13p "$0"; exit 2; }
+[ $# -ge 2 ] || { sed -n 2,14p "$0"; exit 2; }
 ROOT=$1 OUT=$2
 shift 2
 REPO=$(cd "$(dirname "$0")/.." && pwd)
@@ -26,8 +27,8 @@ first=plain # eval's first table is --pnp's mode
 export DPVL SHARED
 for set in $SETS; do
     case $set in
-    ape_*) model=$REPO/models/ape.safetensors obj=1 data_obj=ape prefix= ;;
-    drill_*) model=$REPO/models/driller.safetensors obj=8 data_obj=driller prefix=drill_ ;;
+    ape_*) model=${APE:-$REPO/models/ape.safetensors} obj=1 data_obj=ape prefix= ;;
+    drill_*) model=${DRILLER:-$REPO/models/driller.safetensors} obj=8 data_obj=driller prefix=drill_ ;;
     *) echo "score_models.sh: no set $set" >&2; exit 2 ;;
     esac
     case $set in
