@@ -17,12 +17,15 @@
 #   train_occ   2,000 occlusion-heavy training images on the training photos (synth --occlusion
 #               0.8; the training occluders plus eggbox and holepuncher)
 #   train_occ_proc  1,000 of them on procedural backgrounds
+#   train_more  4,000 more training images like train's, at a seed of their own (more distinct
+#               images instead of more epochs of the same ones)
+#   train_occ_more  2,000 more like train_occ's, at a seed of their own
 # Without SET names the first four are made; a set whose folder exists is skipped. The photos are
 # linked, never copied (they are for research use only). Environment: DPVL (the binary,
 # default target/release/dpvl), SHARED (default ../shared next to the repo), COUNT_SCALE
 # (divides the training sets' counts, for a quick try; default 1).
 set -euo pipefail
-[ $# -ge 2 ] || { sed -n 2,23p "$0"; exit 2; }
+[ $# -ge 2 ] || { sed -n 2,26p "$0"; exit 2; }
 OBJ=$1 ROOT=$2 VIEWS=${3:-sphere}
 shift $(($# >= 3 ? 3 : 2))
 REPO=$(cd "$(dirname "$0")/.." && pwd)
@@ -33,9 +36,9 @@ D=$SHARED/data/lmo/models
 P=$SHARED/data/backgrounds/photos
 
 case $OBJ in
-ape) MODEL=$REPO/assets/models/obj_000001.ply PREFIX= SEEDS=(1 21 2 3 6 7 51 52)
+ape) MODEL=$REPO/assets/models/obj_000001.ply PREFIX= SEEDS=(1 21 2 3 6 7 51 52 101 151)
     OCCLUDERS=("$D/obj_000005.ply" "$D/obj_000009.ply" "$D/obj_000008.ply") ;;
-driller) MODEL=$D/obj_000008.ply PREFIX=drill_ SEEDS=(11 31 12 13 16 17 41 42)
+driller) MODEL=$D/obj_000008.ply PREFIX=drill_ SEEDS=(11 31 12 13 16 17 41 42 111 141)
     OCCLUDERS=("$D/obj_000001.ply" "$D/obj_000005.ply" "$D/obj_000009.ply") ;;
 *) echo "make_data.sh: object must be ape or driller, not $OBJ" >&2; exit 2 ;;
 esac
@@ -83,6 +86,8 @@ for set in "${WANT[@]}"; do
     val_proc) make_set val_proc "${SEEDS[5]}" 150 --distractors "${HELD_OCCLUDERS[@]}" ;;
     train_occ) make_set train_occ "${SEEDS[6]}" $((2000 / SCALE)) --occlusion 0.8 --distractors "${OCC_OCCLUDERS[@]}" --backgrounds "$B/train" ;;
     train_occ_proc) make_set train_occ_proc "${SEEDS[7]}" $((1000 / SCALE)) --occlusion 0.8 --distractors "${OCC_OCCLUDERS[@]}" ;;
-    *) echo "make_data.sh: no set $set (train, train_proc, held, held_proc, val, val_proc, train_occ, train_occ_proc)" >&2; exit 2 ;;
+    train_more) make_set train_more "${SEEDS[8]}" $((4000 / SCALE)) --distractors "${OCCLUDERS[@]}" --backgrounds "$B/train" ;;
+    train_occ_more) make_set train_occ_more "${SEEDS[9]}" $((2000 / SCALE)) --occlusion 0.8 --distractors "${OCC_OCCLUDERS[@]}" --backgrounds "$B/train" ;;
+    *) echo "make_data.sh: no set $set (train, train_proc, held, held_proc, val, val_proc, train_occ, train_occ_proc, train_more, train_occ_more)" >&2; exit 2 ;;
     esac
 done
