@@ -40,7 +40,8 @@ mkdir -p "$OUT"
 # the paper's Fig. 4 claim (DPVL converges faster) at the recipe that leaves the plateau, and its
 # zoom64 twin the smallest input at that recipe, its batch-32 twin (learning rate 2e-3) the
 # batch arm at that recipe, and zoom96_cosine (precision auto) its bf16 arm, for a CPU with
-# native bf16.
+# native bf16. zoom128_cosine_fp32 and native128_cosine_fp32 are the input-size arms at that
+# recipe: the zoom-in crop at 128, and today's native-scale 128 window.
 ARMS="
 zoom96_fp32|--size zoom96 --batch 16 --lr 1e-3 --precision fp32
 native128|--size 128x128 --batch 8 --lr 5e-4
@@ -59,6 +60,8 @@ zoom96_cosine_lambda0_fp32|--size zoom96 --batch 16 --lr 1e-3 --lambda 0 --preci
 zoom64_cosine_fp32|--size zoom64 --batch 16 --lr 1e-3 --precision fp32 --cosine-steps @BUDGET_STEPS@
 zoom96_cosine_b32_fp32|--size zoom96 --batch 32 --lr 2e-3 --precision fp32 --cosine-steps @BUDGET_STEPS@
 zoom96_cosine|--size zoom96 --batch 16 --lr 1e-3 --cosine-steps @BUDGET_STEPS@
+zoom128_cosine_fp32|--size zoom128 --batch 16 --lr 1e-3 --precision fp32 --cosine-steps @BUDGET_STEPS@
+native128_cosine_fp32|--size 128x128 --batch 16 --lr 1e-3 --precision fp32 --cosine-steps @BUDGET_STEPS@
 "
 COMMON=(--object "$OBJ" --background-crops 0.1 --warmup-steps 200 --seed 0 --checkpoint-every 200 --val "$HELD" --val-count 50)
 
