@@ -109,6 +109,18 @@ impl TrainingSet {
                     _ => {}
                 }
                 let camera = ds.camera(im)?;
+                // A keypoint behind the camera has no projection, so no vector target: it would
+                // surface only as a NaN loss at some later step, with no file named.
+                if keypoints_3d
+                    .iter()
+                    .any(|k| camera.project(&g.pose.transform(k)).is_none())
+                {
+                    bail!(
+                        "{}: the ground-truth pose of instance {gt_idx} of object {obj_id} puts a keypoint behind the camera (check scene_gt.json in {})",
+                        rgb.display(),
+                        scene.dir.display()
+                    );
+                }
                 samples.push(SampleRef {
                     rgb,
                     mask_visib,

@@ -758,7 +758,11 @@ pub fn train(
         crate::weights::load_backbone(&mut model, w)?;
     }
     let per_epoch = steps_per_epoch(set, cfg.batch);
-    let total_steps = (cfg.epochs * per_epoch).min(max_steps.unwrap_or(usize::MAX));
+    // Saturating: an absurd --epochs means "until --max-steps or --minutes", not 0 steps.
+    let total_steps = cfg
+        .epochs
+        .saturating_mul(per_epoch)
+        .min(max_steps.unwrap_or(usize::MAX));
     let log = log_path(run);
     truncate_log(&log, LOG_HEADER, 0, start)?;
     let val_log = val_log_path(run);

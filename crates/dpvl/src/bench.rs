@@ -311,6 +311,19 @@ pub fn bench_train(
     use dpvl_net::samples::Batch;
     use dpvl_net::train::{losses, Model};
     use tch::{Device, Kind, Tensor};
+    // The same bound `dpvl train` puts on a step, checked before the tensors are made: an
+    // allocation that cannot be met would otherwise be a multi-terabyte one that the system
+    // may grant and then thrash on.
+    let pixels = (batch as u64)
+        .saturating_mul(h.max(0) as u64)
+        .saturating_mul(w.max(0) as u64);
+    if pixels > dpvl_net::samples::MAX_BATCH_PIXELS {
+        anyhow::bail!(
+            "a batch of {batch} windows of {h}x{w} is {:.0} Mpx, more than the {:.0} Mpx one training step may hold: use a smaller --batch or --size",
+            pixels as f64 / 1e6,
+            dpvl_net::samples::MAX_BATCH_PIXELS as f64 / 1e6
+        );
+    }
     let mut model = Model::new(Device::Cpu, 0);
     model.set_precision(precision, channels_last);
     let params: Vec<Tensor> = model.parameters().into_iter().map(|(_, t)| t).collect();

@@ -31,8 +31,8 @@ pub struct CheckpointEval {
     /// Zoom-in checkpoints: the locator's box on each image against the truth, to see which
     /// instances it misses (small ones, occluded ones, or clutter it prefers).
     pub locator_checks: Vec<LocatorCheck>,
-    /// Images that could not be read ("path: why"). Each counts as a miss (not found), so one
-    /// bad file in a long run neither aborts it nor flatters the score.
+    /// Images that could not be read, or are missing ("path: why"). Each counts as a miss (not
+    /// found), so one bad file in a long run neither aborts it nor flatters the score.
     pub unreadable: Vec<String>,
 }
 
@@ -147,13 +147,9 @@ impl DiagnosticSums {
         check.best_iou = visible
             .iter()
             .map(|v| {
-                let b = v.bbox_visib;
-                let b = [
-                    b[0] as f64,
-                    b[1] as f64,
-                    (b[0] + b[2]) as f64,
-                    (b[1] + b[3]) as f64,
-                ];
+                // In f64: the file's integers may be anything, and their sum must not overflow.
+                let b = v.bbox_visib.map(|c| c as f64);
+                let b = [b[0], b[1], b[0] + b[2], b[1] + b[3]];
                 dpvl_geometry::crop::box_iou(&found, &b)
             })
             .fold(0.0, f64::max);
@@ -334,8 +330,9 @@ pub fn evaluate_checkpoints_in_modes(
     let mut unreadable = vec![];
     for (n, (pi, scene, im)) in jobs.iter().enumerate() {
         let predictor = &predictors[*pi];
-        let path = scene.rgb_path(im.im_id)?;
-        let img = match read_rgb(&path) {
+        // A missing image is scored like an undecodable one: one bad file costs one miss, not
+        // the run and every prediction made before it.
+        let img = match scene.rgb_path(im.im_id).and_then(|path| read_rgb(&path)) {
             Ok(img) => img,
             Err(e) => {
                 pb.println(format!("eval: {e:#}; scored as not found"));
@@ -636,5 +633,17 @@ mod tests {
         let d = sums.finish();
         assert!((d.locator_recall.unwrap() - 1.0 / 3.0).abs() < 1e-12);
         assert!((d.locator_false_positives_per_image.unwrap() - 1.0 / 3.0).abs() < 1e-12);
+    }
+
+    /// A box whose corner sum would overflow an i64 (a corrupt scene_gt_info.json) is scored
+    /// as a box far away, without a panic (tests build with overflow checks on).
+    #[test]
+    fn an_absurd_visible_box_is_scored_without_overflow() {
+        let truth: Vec<Point2<f64>> = vec![];
+        let absurd = info([i64::MAX, i64::MAX, i64::MAX, 5], 80, 0.3);
+        let mut p = prediction(&truth, None);
+        p.located = Some([0.0, 0.0, 40.0, 20.0]);
+        let c = DiagnosticSums::default().add_location(&p, &[&absurd], (1, 1));
+        assert_eq!(c.best_iou, 0.0);
     }
 }

@@ -18,7 +18,11 @@ fn main() {
         }
     }));
     let cli = dpvl::commands::Cli::parse();
-    if let Err(e) = dpvl::commands::run(cli) {
+    // The commands guard their big allocations with a message of their own; this catches any
+    // other one (a benchmark's, a batch moved to the GPU), which would otherwise end the process
+    // silently, its panic message kept from the hook above.
+    let result = dpvl_net::network::guard_memory("the command", || dpvl::commands::run(cli));
+    if let Err(e) = result {
         eprintln!("error: {e:#}");
         std::process::exit(1);
     }

@@ -32,14 +32,27 @@ pub struct SynthOptions {
     pub overwrite: bool,
 }
 
+/// Written first into every dataset synth makes: `--overwrite` clears only a folder that has it,
+/// so that a hand-made BOP dataset whose top level happens to be `train`, `models` and
+/// `camera.json` is never taken for ours.
+pub const SYNTH_MARKER: &str = ".dpvl-synth";
+
 /// What `dpvl synth` writes in its output folder.
-const SYNTH_OUTPUTS: [&str; 3] = ["train", "models", "camera.json"];
+const SYNTH_OUTPUTS: [&str; 4] = ["train", "models", "camera.json", SYNTH_MARKER];
 
 /// Makes sure writing a dataset into `out` destroys nothing it should not: a new or empty
-/// folder is used as it is; a non-empty one only with `overwrite`, and only when everything
-/// in it is what synth writes, which is then removed (so that no old annotation outlives the
-/// images it described).
+/// folder is used as it is; a non-empty one only with `overwrite`, and only when synth wrote it
+/// (its marker is there) and everything at its top is what synth writes, which is then removed
+/// (so that no old annotation outlives the images it described). The marker is then written
+/// anew, before any image, so that a run stopped halfway is still ours to replace.
 pub fn prepare_output(out: &Path, overwrite: bool) -> Result<()> {
+    clear_output(out, overwrite)?;
+    std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
+    std::fs::write(out.join(SYNTH_MARKER), "written by dpvl synth\n")
+        .with_context(|| format!("cannot write {}", out.join(SYNTH_MARKER).display()))
+}
+
+fn clear_output(out: &Path, overwrite: bool) -> Result<()> {
     if !out.exists() {
         return Ok(());
     }
@@ -69,6 +82,12 @@ pub fn prepare_output(out: &Path, overwrite: bool) -> Result<()> {
             "--overwrite: {} also holds {} that dpvl synth did not write; nothing was removed. Choose another --out",
             out.display(),
             foreign.iter().map(|s| s.as_str()).collect::<Vec<_>>().join(", ")
+        );
+    }
+    if !out.join(SYNTH_MARKER).is_file() {
+        bail!(
+            "--overwrite: {} has no {SYNTH_MARKER}, so dpvl synth did not write it (or an older dpvl did); nothing was removed. Remove it yourself, or choose another --out",
+            out.display()
         );
     }
     for e in &entries {
@@ -146,6 +165,23 @@ pub fn synth(
             bail!("--upright {d}: expected degrees between 0 and 180");
         }
     }
+    // No input may live in the folder synth writes and --overwrite clears: the photos are read
+    // one by one as the images are made, so clearing their folder would lose them halfway, and
+    // a mesh there would be deleted (and written back under another name).
+    if let Ok(out_dir) = out.canonicalize() {
+        let inputs = std::iter::once(("--model", model))
+            .chain(distractors.iter().map(|d| ("--distractors", d.as_path())))
+            .chain(backgrounds.map(|b| ("--backgrounds", b)));
+        for (flag, input) in inputs {
+            if input.canonicalize().is_ok_and(|i| i.starts_with(&out_dir)) {
+                bail!(
+                    "{flag} {} is inside --out {}, which synth writes (and --overwrite clears); choose another --out",
+                    input.display(),
+                    out.display()
+                );
+            }
+        }
+    }
     let target = load_object(model, 1)?;
     warn_if_not_millimetres(model, target.mesh.diameter());
     let mut others = Vec::new();
@@ -159,17 +195,6 @@ pub fn synth(
             );
         }
         others.push(d);
-    }
-    // The photos are read one by one as the images are made, so clearing the folder they are
-    // in would lose them halfway.
-    if let (Some(dir), Ok(o)) = (backgrounds, out.canonicalize()) {
-        if dir.canonicalize().is_ok_and(|d| d.starts_with(&o)) {
-            bail!(
-                "--backgrounds {} is inside --out {}, which synth writes (and --overwrite clears); choose another --out",
-                dir.display(),
-                out.display()
-            );
-        }
     }
     let backgrounds = match backgrounds {
         Some(dir) => Backgrounds::from_folder(dir).map_err(anyhow::Error::msg)?,

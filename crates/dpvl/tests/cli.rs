@@ -196,6 +196,15 @@ fn benchmarks_refuse_zero_runs_and_find_their_cases_anywhere() {
         assert_eq!(o.status.code(), Some(2), "{args:?}: {err}");
         assert!(err.contains("must be at least 1"), "{args:?}: {err}");
     }
+    // A training batch no step could hold (here 5 TB of images alone) is refused before any
+    // tensor is made, as `dpvl train` refuses it, rather than left to the allocator.
+    let o = dpvl(
+        &["bench", "train", "--batch", "100000", "--size", "2048x2048"],
+        "",
+    );
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(1), "{err}");
+    assert!(err.contains("Mpx one training step may hold"), "{err}");
     let o = std::process::Command::new(env!("CARGO_BIN_EXE_dpvl"))
         .args(["bench", "pnp", "--repeats", "1", "--json"])
         .current_dir(std::env::temp_dir())

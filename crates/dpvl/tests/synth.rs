@@ -417,6 +417,36 @@ fn synth_into_an_existing_folder_destroys_nothing_it_did_not_write() {
         "is inside --out",
     );
     assert!(tree_bytes(&rgb) == before, "the backgrounds were touched");
+    // A mesh inside --out (here the dataset's own model, or a distractor there) would be
+    // deleted by --overwrite and written back under another name: refused, and kept.
+    let own = out.join("models/obj_000001.ply");
+    let before = tree_bytes(&out);
+    let mut with_model = vec![
+        "synth",
+        "--model",
+        own.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "--count",
+        "2",
+        "--mode",
+        "render",
+        "--overwrite",
+    ];
+    fails_cleanly(&dpvl(&with_model), "--model");
+    with_model[2] = APE;
+    with_model.extend_from_slice(&["--distractors", own.to_str().unwrap()]);
+    fails_cleanly(&dpvl(&with_model), "--distractors");
+    assert!(tree_bytes(&out) == before, "the dataset was touched");
+    // A dataset that looks like ours at its top but has no marker (hand-made, or by an older
+    // dpvl) is not ours to clear.
+    std::fs::remove_file(out.join(dpvl::synth::SYNTH_MARKER)).unwrap();
+    let before = tree_bytes(&out);
+    fails_cleanly(&args(&["--overwrite"]), "nothing was removed");
+    assert!(
+        tree_bytes(&out) == before,
+        "an unmarked dataset was touched"
+    );
     std::fs::remove_dir_all(&dir).unwrap();
 }
 

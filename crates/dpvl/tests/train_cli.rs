@@ -41,13 +41,20 @@ fn a_short_run_checkpoints_logs_plots_and_resumes() {
         "2",
         "--val",
         data.to_str().unwrap(),
+        // Far more than the 6 held-out images: each is scored once, not a million crops an epoch.
         "--val-count",
-        "1",
+        "1000000",
     ]);
-    let out = ok(&dpvl(&first));
+    let o = dpvl(&first);
+    let out = ok(&o);
     assert!(
         out.contains("trained to step 2") && out.contains("segmentation IoU"),
         "{out}"
+    );
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        err.contains("--val-count 1000000: the held-out set has"),
+        "{err}"
     );
     for f in [
         "checkpoint.safetensors",
@@ -283,6 +290,55 @@ fn running_out_of_memory_is_an_error_not_a_panic() {
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(err.contains("smaller image, --size or --batch"), "{err}");
     assert!(!err.contains("frame #"), "no C++ backtrace: {err}");
+}
+
+/// An allocation failure outside the commands' own guards ends with a message and exit 1, not
+/// a silent exit 101: here `bench train`'s synthetic vector targets (4.8 GB for a batch of 16 at
+/// 2048x2048, at the pixel bound, so allowed) under an 8 GB address-space limit, of which the
+/// loaded libraries take about 3, made before the network's own guarded forward pass.
+#[test]
+fn running_out_of_memory_in_a_benchmark_is_an_error_too() {
+    let o = std::process::Command::new("bash")
+        .arg("-c")
+        .arg(format!(
+            "ulimit -v 8000000 && exec {} bench train --batch 16 --size 2048x2048 --steps 1 --warmup 0 --precision fp32",
+            env!("CARGO_BIN_EXE_dpvl"),
+        ))
+        .output()
+        .unwrap();
+    fails_cleanly(&o, "the command ran out of memory");
+}
+
+/// A ground-truth pose that puts a keypoint behind the camera (a corrupt scene_gt.json) is
+/// refused when the data is opened, naming the file, instead of becoming a NaN loss later.
+#[test]
+fn a_pose_behind_the_camera_is_refused_naming_the_image() {
+    let dir = tmp("behind");
+    let data = dir.join("data");
+    synth_ape(&data, &["--mode", "render"]);
+    let gt_path = data.join("train/000000/scene_gt.json");
+    let mut gt: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&gt_path).unwrap()).unwrap();
+    for (_, instances) in gt.as_object_mut().unwrap() {
+        let t = &mut instances[0]["cam_t_m2c"][2];
+        *t = serde_json::json!(-t.as_f64().unwrap());
+    }
+    std::fs::write(&gt_path, gt.to_string()).unwrap();
+    let o = dpvl(&[
+        "train",
+        "--data",
+        data.to_str().unwrap(),
+        "--object",
+        "1",
+        "--out",
+        dir.join("run").to_str().unwrap(),
+        "--max-steps",
+        "1",
+    ]);
+    fails_cleanly(&o, "behind the camera");
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("rgb/00000"), "{err}");
+    std::fs::remove_dir_all(&dir).unwrap();
 }
 
 /// With no --size, `dpvl train` uses the recipe the shipped models and the zoom-in study use:

@@ -158,7 +158,12 @@ fn demo(
     };
     // A seed far from any the shipped model or the short run trained on: other poses,
     // occluders, lights and backgrounds.
-    synth(&test_dir, a.test_images, a.seed + 1_000_003, "held-out")?;
+    synth(
+        &test_dir,
+        a.test_images,
+        a.seed.wrapping_add(1_000_003),
+        "held-out",
+    )?;
 
     // The trained model first: it is what a user came for; the short run only shows training.
     let modes = [a.pnp, a.pnp.other()];

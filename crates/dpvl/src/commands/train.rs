@@ -240,6 +240,20 @@ pub fn run(a: Args) -> Result<()> {
             kps,
         )?)?))
     };
+    // More held-out images than the set has would score the same images again and again, and
+    // an absurd count would make every epoch's end a hang that no --minutes budget stops.
+    let val_count = match &val {
+        Some(v) if a.val_count > v.samples.len() => {
+            eprintln!(
+                "--val-count {}: the held-out set has {} instances of the object, so {} are scored",
+                a.val_count,
+                v.samples.len(),
+                v.samples.len()
+            );
+            v.samples.len()
+        }
+        _ => a.val_count,
+    };
     let opts = RunOptions {
         resume: a.resume,
         device,
@@ -250,7 +264,7 @@ pub fn run(a: Args) -> Result<()> {
         // The held-out losses after every epoch, into val_log.csv.
         validation: val.as_ref().map(|v| dpvl_net::train::Validation {
             set: v.clone(),
-            crops: a.val_count,
+            crops: val_count,
         }),
         precision,
         channels_last: true,
@@ -291,14 +305,14 @@ pub fn run(a: Args) -> Result<()> {
     })?;
     pb.finish_and_clear();
     if let Some(val) = &val {
-        let iou = dpvl_net::train::segmentation_iou(&model, val, a.val_count)?;
-        let n = a.val_count.min(val.samples.len());
+        let iou = dpvl_net::train::segmentation_iou(&model, val, val_count)?;
+        let n = val_count;
         // And on crops like the training ones, when training used one fixed size.
         let crops = match config.size.fixed() {
             Some((h, w)) => Some((
                 h,
                 w,
-                dpvl_net::train::segmentation_iou_crops(&model, val, a.val_count, config.size)?,
+                dpvl_net::train::segmentation_iou_crops(&model, val, val_count, config.size)?,
             )),
             None => None,
         };
