@@ -309,6 +309,34 @@ fn running_out_of_memory_in_a_benchmark_is_an_error_too() {
     fails_cleanly(&o, "the command ran out of memory");
 }
 
+/// An absurd --epochs means "until --max-steps", not an overflow (a panic in a debug build, 0
+/// steps and "nothing to do" in a release one).
+#[test]
+fn an_absurd_epoch_count_trains_to_max_steps() {
+    let dir = tmp("epochs");
+    let data = dir.join("data");
+    synth_ape(&data, &["--mode", "render"]);
+    let out = ok(&dpvl(&[
+        "train",
+        "--data",
+        data.to_str().unwrap(),
+        "--object",
+        "1",
+        "--out",
+        dir.join("run").to_str().unwrap(),
+        "--size",
+        "64x64",
+        "--batch",
+        "1",
+        "--epochs",
+        "18446744073709551615",
+        "--max-steps",
+        "1",
+    ]));
+    assert!(out.contains("trained to step 1"), "{out}");
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
 /// A ground-truth pose that puts a keypoint behind the camera (a corrupt scene_gt.json) is
 /// refused when the data is opened, naming the file, instead of becoming a NaN loss later.
 #[test]
