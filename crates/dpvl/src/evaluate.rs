@@ -31,8 +31,9 @@ pub struct CheckpointEval {
     /// Zoom-in checkpoints: the locator's box on each image against the truth, to see which
     /// instances it misses (small ones, occluded ones, or clutter it prefers).
     pub locator_checks: Vec<LocatorCheck>,
-    /// Images that could not be read, or are missing ("path: why"). Each counts as a miss (not
-    /// found), so one bad file in a long run neither aborts it nor flatters the score.
+    /// Images that could not be read, are missing, or do not fit their camera ("path: why").
+    /// Each counts as a miss (not found), so one bad file in a long run neither aborts it nor
+    /// flatters the score.
     pub unreadable: Vec<String>,
 }
 
@@ -330,10 +331,12 @@ pub fn evaluate_checkpoints_in_modes(
     let mut unreadable = vec![];
     for (n, (pi, scene, im)) in jobs.iter().enumerate() {
         let predictor = &predictors[*pi];
-        // A missing image is scored like an undecodable one: one bad file costs one miss, not
-        // the run and every prediction made before it.
-        let img = match scene.rgb_path(im.im_id).and_then(|path| read_rgb(&path)) {
-            Ok(img) => img,
+        // A missing image is scored like an undecodable one, and so is one that does not fit
+        // its camera (another size than camera.json gives, or an unusable cam_K): one bad file
+        // costs one miss, not the run and every prediction made before it.
+        let read = read_image(&ds, scene, im);
+        let (img, camera) = match read {
+            Ok(read) => read,
             Err(e) => {
                 pb.println(format!("eval: {e:#}; scored as not found"));
                 unreadable.push(format!("{e:#}"));
@@ -343,7 +346,6 @@ pub fn evaluate_checkpoints_in_modes(
                 continue;
             }
         };
-        let camera = ds.camera(im)?;
         let p = predictor
             .predict(&img, &camera, &a.options)
             .with_context(|| format!("scene {} image {}", scene.id, im.im_id))?;
@@ -451,6 +453,29 @@ pub fn evaluate_checkpoints_in_modes(
         .map(|(s, (mode, out))| finish(s, *mode, out))
         .collect::<Result<Vec<_>>>()?;
     Ok((main, others))
+}
+
+/// An image of `ds` and its camera, or why it cannot be scored: missing, undecodable, or
+/// another size than the dataset's camera (its camera.json, or 640x480 without one).
+fn read_image(
+    ds: &BopDataset,
+    scene: &dpvl_data::bop::Scene,
+    im: &dpvl_data::bop::SceneImage,
+) -> Result<(image::RgbImage, dpvl_geometry::Camera)> {
+    let path = scene.rgb_path(im.im_id)?;
+    let img = read_rgb(&path)?;
+    let camera = ds.camera(im).with_context(|| path.display().to_string())?;
+    if img.dimensions() != (camera.width, camera.height) {
+        bail!(
+            "{}: the image is {}x{} but the dataset's camera is for {}x{} images",
+            path.display(),
+            img.width(),
+            img.height(),
+            camera.width,
+            camera.height
+        );
+    }
+    Ok((img, camera))
 }
 
 /// The dataset with only the (scene, image, object) instances that were predicted, so that

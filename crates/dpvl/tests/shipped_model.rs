@@ -78,20 +78,23 @@ fn dpvl_predict_runs_on_the_shipped_model() {
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
-/// `dpvl eval --checkpoint` over a dataset with a corrupt image and a missing one: the run goes
-/// on, each counts as a miss (so it does not flatter the score) and is named in the report; when no
+/// `dpvl eval --checkpoint` over a dataset with a corrupt image, a missing one and one of another
+/// size than its camera: the run goes on, each counts as a miss (so it does not flatter the score) and is named in the report; when no
 /// image can be read, the run fails with a clear error instead of printing a 0% table.
 #[test]
 fn eval_scores_an_unreadable_image_as_a_miss() {
     let dir = std::env::temp_dir().join(format!("dpvl-shipped-corrupt-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
     let data = dir.join("data");
-    let ds = common::procedural_ape_images(&data, 3, 4_000_101);
+    let ds = common::procedural_ape_images(&data, 4, 4_000_101);
     let corrupt = ds.scenes[0].rgb_path(1).unwrap();
     std::fs::write(&corrupt, b"not a png").unwrap();
     // And one image the annotations name but the disk lacks.
     let missing = ds.scenes[0].rgb_path(2).unwrap();
     std::fs::remove_file(&missing).unwrap();
+    // And one that decodes but is not the 640x480 that the dataset's camera.json says.
+    let small = ds.scenes[0].rgb_path(3).unwrap();
+    image::RgbImage::new(320, 240).save(&small).unwrap();
     let eval = |out: &str| {
         let out = dir.join(out);
         common::dpvl(&[
@@ -107,24 +110,25 @@ fn eval_scores_an_unreadable_image_as_a_miss() {
     };
     let stdout = common::ok(&eval("eval"));
     let j: serde_json::Value = serde_json::from_str(&stdout).unwrap();
-    assert_eq!(j["images"], 3, "{j}");
+    assert_eq!(j["images"], 4, "{j}");
     let unreadable = j["unreadable"].as_array().unwrap();
-    assert_eq!(unreadable.len(), 2, "{j}");
-    for (said, file) in unreadable.iter().zip([&corrupt, &missing]) {
+    assert_eq!(unreadable.len(), 3, "{j}");
+    for (said, file) in unreadable.iter().zip([&corrupt, &missing, &small]) {
         let name = file.file_name().unwrap().to_str().unwrap();
         assert!(said.as_str().unwrap().contains(name), "{j}");
     }
     assert!(unreadable[1].as_str().unwrap().contains("not found"), "{j}");
+    assert!(unreadable[2].as_str().unwrap().contains("320x240"), "{j}");
     let (estimates, not_found) = (
         j["estimates"].as_u64().unwrap(),
         j["not_found"].as_u64().unwrap(),
     );
-    assert!(not_found >= 2 && estimates + not_found == 3, "{j}");
+    assert!(not_found >= 3 && estimates + not_found == 4, "{j}");
     std::fs::write(ds.scenes[0].rgb_path(0).unwrap(), b"").unwrap();
-    common::fails_cleanly(&eval("eval_none"), "none of its 3 images");
+    common::fails_cleanly(&eval("eval_none"), "none of its 4 images");
     // A rerun into eval's own folder may replace its files (checked before any image is
     // read); a folder holding the user's own report.json is refused, and the file is kept.
-    common::fails_cleanly(&eval("eval"), "none of its 3 images");
+    common::fails_cleanly(&eval("eval"), "none of its 4 images");
     let theirs = dir.join("mine");
     std::fs::create_dir_all(&theirs).unwrap();
     std::fs::write(theirs.join("report.json"), "{\"my\": \"report\"}").unwrap();
