@@ -15,9 +15,10 @@
 # Environment: STUDY (the runs' root, default ~/.cache/dpvl-runs/study), DPVL (the binary,
 # default target/release/dpvl), MINUTES (the wall-clock budget, default 45), CHUNK (minutes
 # between scores, default 15), SAMPLES (the samples budget, default: what the first arm run
-# reached in MINUTES), NICE (default 19).
+# reached in MINUTES), NICE (default 19), WALL_ONLY (1: stop at the wall-clock budget, without
+# going on to the samples budget; a snapshot taken on the way is still scored).
 set -euo pipefail
-[ $# -ge 3 ] || { sed -n 2,18p "$0"; exit 2; }
+[ $# -ge 3 ] || { sed -n 2,19p "$0"; exit 2; }
 OBJ=$1 TRAIN=$2 HELD=$3
 shift 3
 STUDY=${STUDY:-$HOME/.cache/dpvl-runs/study}
@@ -150,7 +151,7 @@ while IFS='|' read -r name flags; do
         echo "samples budget: $SAMPLES (from $name)"
     fi
     # An arm slower than the first goes on past its budget to the same samples.
-    if [ ! -f "$run/samples_$SAMPLES/checkpoint.safetensors" ]; then
+    if [ "${WALL_ONLY:-0}" != 1 ] && [ ! -f "$run/samples_$SAMPLES/checkpoint.safetensors" ]; then
         target=$(((SAMPLES + batch - 1) / batch))
         if [ "$(steps_done "$run/train")" -lt "$target" ]; then
             echo "$(date -u +%H:%M) $name: on to $SAMPLES samples"
