@@ -371,7 +371,8 @@ fn the_demo_runs_end_to_end_and_writes_its_report() {
     assert!(stdout.contains("models/ape.safetensors"), "{stdout}");
     assert!(report.contains("run/curves.png") && out.join("run/curves.png").is_file());
     assert!(out.join("eval/results.csv").is_file());
-    // A rerun clears its own folder; a foreign folder is refused.
+    // A rerun clears its own folder; a foreign folder is refused. The largest seed guards
+    // the held-out set's seed, which is derived from it (an overflow panics in this build).
     ok(&dpvl(&[
         "demo",
         "--out",
@@ -384,6 +385,8 @@ fn the_demo_runs_end_to_end_and_writes_its_report() {
         "1",
         "--max-steps",
         "1",
+        "--seed",
+        "18446744073709551615",
     ]));
     let foreign = tmp("foreign");
     std::fs::write(foreign.join("keep.txt"), "mine").unwrap();
