@@ -366,11 +366,11 @@ fn render_gt_writes_masks_for_lmo() {
 fn synth_into_an_existing_folder_destroys_nothing_it_did_not_write() {
     let dir = tmp("synth-existing");
     let out = dir.join("ds");
-    let args = |extra: &[&str]| {
+    let synth = |model: &str, extra: &[&str]| {
         let mut a = vec![
             "synth",
             "--model",
-            APE,
+            model,
             "--out",
             out.to_str().unwrap(),
             "--count",
@@ -381,6 +381,7 @@ fn synth_into_an_existing_folder_destroys_nothing_it_did_not_write() {
         a.extend_from_slice(extra);
         dpvl(&a)
     };
+    let args = |extra: &[&str]| synth(APE, extra);
     common::ok(&args(&["--seed", "1"]));
     fails_cleanly(&args(&["--seed", "2"]), "is not empty; pass --overwrite");
     common::ok(&args(&["--seed", "3", "--overwrite"]));
@@ -421,22 +422,12 @@ fn synth_into_an_existing_folder_destroys_nothing_it_did_not_write() {
     // deleted by --overwrite and written back under another name: refused, and kept.
     let own = out.join("models/obj_000001.ply");
     let before = tree_bytes(&out);
-    let mut with_model = vec![
-        "synth",
-        "--model",
-        own.to_str().unwrap(),
-        "--out",
-        out.to_str().unwrap(),
-        "--count",
-        "2",
-        "--mode",
-        "render",
-        "--overwrite",
-    ];
-    fails_cleanly(&dpvl(&with_model), "--model");
-    with_model[2] = APE;
-    with_model.extend_from_slice(&["--distractors", own.to_str().unwrap()]);
-    fails_cleanly(&dpvl(&with_model), "--distractors");
+    let own = own.to_str().unwrap();
+    fails_cleanly(&synth(own, &["--overwrite"]), "--model");
+    fails_cleanly(
+        &synth(APE, &["--overwrite", "--distractors", own]),
+        "--distractors",
+    );
     assert!(tree_bytes(&out) == before, "the dataset was touched");
     // A dataset that looks like ours at its top but has no marker (hand-made, or by an older
     // dpvl) is not ours to clear.

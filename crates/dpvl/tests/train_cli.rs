@@ -4,6 +4,21 @@
 mod common;
 use common::{dpvl, fails_cleanly, ok, tmp, APE};
 
+/// `dpvl train` on the ape (object 1) of `data` into `out`, with `extra` flags.
+fn train(data: &std::path::Path, out: &std::path::Path, extra: &[&str]) -> std::process::Output {
+    let mut args = vec![
+        "train",
+        "--data",
+        data.to_str().unwrap(),
+        "--object",
+        "1",
+        "--out",
+        out.to_str().unwrap(),
+    ];
+    args.extend_from_slice(extra);
+    dpvl(&args)
+}
+
 #[test]
 fn a_short_run_checkpoints_logs_plots_and_resumes() {
     let dir = tmp("run");
@@ -316,23 +331,20 @@ fn an_absurd_epoch_count_trains_to_max_steps() {
     let dir = tmp("epochs");
     let data = dir.join("data");
     synth_ape(&data, &["--mode", "render"]);
-    let out = ok(&dpvl(&[
-        "train",
-        "--data",
-        data.to_str().unwrap(),
-        "--object",
-        "1",
-        "--out",
-        dir.join("run").to_str().unwrap(),
-        "--size",
-        "64x64",
-        "--batch",
-        "1",
-        "--epochs",
-        "18446744073709551615",
-        "--max-steps",
-        "1",
-    ]));
+    let out = ok(&train(
+        &data,
+        &dir.join("run"),
+        &[
+            "--size",
+            "64x64",
+            "--batch",
+            "1",
+            "--epochs",
+            "18446744073709551615",
+            "--max-steps",
+            "1",
+        ],
+    ));
     assert!(out.contains("trained to step 1"), "{out}");
     std::fs::remove_dir_all(&dir).unwrap();
 }
@@ -352,17 +364,7 @@ fn a_pose_behind_the_camera_is_refused_naming_the_image() {
         *t = serde_json::json!(-t.as_f64().unwrap());
     }
     std::fs::write(&gt_path, gt.to_string()).unwrap();
-    let o = dpvl(&[
-        "train",
-        "--data",
-        data.to_str().unwrap(),
-        "--object",
-        "1",
-        "--out",
-        dir.join("run").to_str().unwrap(),
-        "--max-steps",
-        "1",
-    ]);
+    let o = train(&data, &dir.join("run"), &["--max-steps", "1"]);
     fails_cleanly(&o, "behind the camera");
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(err.contains("rgb/00000"), "{err}");
@@ -377,19 +379,7 @@ fn the_default_recipe_is_zoom96_with_a_tenth_of_negative_windows() {
     let data = dir.join("data");
     synth_ape(&data, &[]);
     let run = dir.join("run");
-    ok(&dpvl(&[
-        "train",
-        "--data",
-        data.to_str().unwrap(),
-        "--object",
-        "1",
-        "--out",
-        run.to_str().unwrap(),
-        "--batch",
-        "2",
-        "--max-steps",
-        "1",
-    ]));
+    ok(&train(&data, &run, &["--batch", "2", "--max-steps", "1"]));
     let (meta, _) =
         dpvl_net::checkpoint::load(&run.join("checkpoint.safetensors")).expect("a checkpoint");
     let size: dpvl_net::samples::BatchSize =
