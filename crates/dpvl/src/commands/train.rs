@@ -306,7 +306,6 @@ pub fn run(a: Args) -> Result<()> {
     pb.finish_and_clear();
     if let Some(val) = &val {
         let iou = dpvl_net::train::segmentation_iou(&model, val, val_count)?;
-        let n = val_count;
         // And on crops like the training ones, when training used one fixed size.
         let crops = match config.size.fixed() {
             Some((h, w)) => Some((
@@ -318,7 +317,7 @@ pub fn run(a: Args) -> Result<()> {
         };
         let report = serde_json::json!({
             "segmentation_iou_whole_images": iou,
-            "images": n,
+            "images": val_count,
             "segmentation_iou_crops": crops.map(|c| c.2),
             "crop_size": crops.map(|c| format!("{}x{}", c.0, c.1)),
             "data": a.val,
@@ -327,9 +326,9 @@ pub fn run(a: Args) -> Result<()> {
             a.out.join("val.json"),
             serde_json::to_string_pretty(&report)?,
         )?;
-        println!("held-out segmentation IoU {iou:.3} on {n} whole images");
+        println!("held-out segmentation IoU {iou:.3} on {val_count} whole images");
         if let Some((h, w, c)) = crops {
-            println!("held-out segmentation IoU {c:.3} on {n} {h}x{w} crops around the object (as in training, unaugmented)");
+            println!("held-out segmentation IoU {c:.3} on {val_count} {h}x{w} crops around the object (as in training, unaugmented)");
         }
     }
     let plot = crate::plot::plot_training_log(
