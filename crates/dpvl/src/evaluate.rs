@@ -1,9 +1,12 @@
 //! Running checkpoints over a BOP test set (`dpvl eval --checkpoint`, `dpvl demo`): the
 //! pipeline on every image, the BOP-challenge
 //! results CSV, its score by [`crate::eval::evaluate`] (the same code `dpvl eval --results`
-//! runs on that CSV), the table, a JSON report and a sample of overlays.
+//! runs on that CSV), the table, a JSON report and a sample of overlays. Each image's part is
+//! journaled as it is scored (`OUT/progress.jsonl`, [`crate::journal`]), so that a killed run
+//! goes on with `--resume` where it stopped.
 
 use crate::eval::{evaluate, format_table, EvalReport};
+use crate::journal::Journal;
 use crate::overlay::write_overlay;
 use crate::predict::{PredictOptions, Predictor};
 use crate::silhouette_depth::SilhouetteModel;
@@ -12,7 +15,8 @@ use dpvl_data::bop::read_rgb;
 use dpvl_data::{BopDataset, BopResult};
 use dpvl_geometry::metrics::Thresholds;
 use indicatif::{ProgressBar, ProgressStyle};
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
+use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
 /// What an evaluation run wrote and found.
@@ -38,7 +42,7 @@ pub struct CheckpointEval {
 }
 
 /// The located box of one image against the object's visible instances.
-#[derive(Clone, Debug, Serialize)]
+#[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct LocatorCheck {
     pub scene_id: u32,
     pub im_id: u32,
@@ -90,62 +94,56 @@ struct DiagnosticSums {
     false_located: (usize, usize),
 }
 
-impl DiagnosticSums {
-    fn add(&mut self, p: &crate::predict::Prediction, truth: &[nalgebra::Point2<f64>]) {
-        if let Some(c) = p.field.as_ref().and_then(|f| f.consistency(truth)) {
-            self.consistency.0 += c;
-            self.consistency.1 += 1;
-        }
-        if let Some(c) = p.field.as_ref().and_then(|f| f.share_within(truth, 10.0)) {
-            self.within_10deg.0 += c;
-            self.within_10deg.1 += 1;
-        }
-        if let Ok(e) = &p.estimate {
-            let n = e.keypoints.len().max(1) as f64;
-            let err: f64 = e
-                .keypoints
-                .iter()
-                .zip(truth)
-                .map(|(k, t)| (k.location - t).norm())
-                .sum();
-            let spread: f64 = e
-                .keypoints
-                .iter()
-                .map(|k| k.covariance.trace().max(0.0).sqrt())
-                .sum();
-            self.error.0 += err / n;
-            self.error.1 += 1;
-            self.errors.push(err / n);
-            self.spread.0 += spread / n;
-            self.spread.1 += 1;
-        } else {
-            self.errors.push(f64::INFINITY);
-        }
-    }
+/// One image's share of [`KeypointDiagnostics`]: what [`DiagnosticSums`] adds up.
+#[derive(Clone, Debug, Default, Serialize, Deserialize)]
+struct ImageDiagnostics {
+    consistency: Option<f64>,
+    within_10deg: Option<f64>,
+    /// The mean keypoint error and hypothesis spread (px); none without an estimate.
+    error: Option<f64>,
+    spread: Option<f64>,
+}
 
-    /// The locator's box against the object's visible instances (boxes as BOP stores them:
-    /// x, y, w, h).
-    fn add_location(
-        &mut self,
-        p: &crate::predict::Prediction,
-        visible: &[&dpvl_data::bop::GtInfo],
-        (scene_id, im_id): (u32, u32),
-    ) -> LocatorCheck {
-        let largest = visible.iter().max_by_key(|v| v.px_count_visib);
-        let mut check = LocatorCheck {
-            scene_id,
-            im_id,
-            located: p.located,
-            best_iou: 0.0,
-            visib_fract: largest.map_or(0.0, |v| v.visib_fract),
-            px_count_visib: largest.map_or(0, |v| v.px_count_visib),
-        };
-        let Some(found) = p.located else {
-            self.located.1 += visible.len().min(1);
-            self.false_located.1 += 1;
-            return check;
-        };
-        check.best_iou = visible
+/// How the prediction's keypoints and field compare with the true keypoints `truth`.
+fn image_diagnostics(
+    p: &crate::predict::Prediction,
+    truth: &[nalgebra::Point2<f64>],
+) -> ImageDiagnostics {
+    let field = p.field.as_ref();
+    let mut d = ImageDiagnostics {
+        consistency: field.and_then(|f| f.consistency(truth)),
+        within_10deg: field.and_then(|f| f.share_within(truth, 10.0)),
+        ..Default::default()
+    };
+    if let Ok(e) = &p.estimate {
+        let n = e.keypoints.len().max(1) as f64;
+        let err: f64 = e
+            .keypoints
+            .iter()
+            .zip(truth)
+            .map(|(k, t)| (k.location - t).norm())
+            .sum();
+        let spread: f64 = e
+            .keypoints
+            .iter()
+            .map(|k| k.covariance.trace().max(0.0).sqrt())
+            .sum();
+        d.error = Some(err / n);
+        d.spread = Some(spread / n);
+    }
+    d
+}
+
+/// The locator's box against the object's visible instances (boxes as BOP stores them:
+/// x, y, w, h).
+fn locator_check(
+    p: &crate::predict::Prediction,
+    visible: &[&dpvl_data::bop::GtInfo],
+    (scene_id, im_id): (u32, u32),
+) -> LocatorCheck {
+    let largest = visible.iter().max_by_key(|v| v.px_count_visib);
+    let best_iou = p.located.map_or(0.0, |found| {
+        visible
             .iter()
             .map(|v| {
                 // In f64: the file's integers may be anything, and their sum must not overflow.
@@ -153,15 +151,52 @@ impl DiagnosticSums {
                 let b = [b[0], b[1], b[0] + b[2], b[1] + b[3]];
                 dpvl_geometry::crop::box_iou(&found, &b)
             })
-            .fold(0.0, f64::max);
-        let hit = check.best_iou >= 0.5;
-        if !visible.is_empty() {
+            .fold(0.0, f64::max)
+    });
+    LocatorCheck {
+        scene_id,
+        im_id,
+        located: p.located,
+        best_iou,
+        visib_fract: largest.map_or(0.0, |v| v.visib_fract),
+        px_count_visib: largest.map_or(0, |v| v.px_count_visib),
+    }
+}
+
+impl DiagnosticSums {
+    fn add(&mut self, d: &ImageDiagnostics) {
+        if let Some(c) = d.consistency {
+            self.consistency.0 += c;
+            self.consistency.1 += 1;
+        }
+        if let Some(c) = d.within_10deg {
+            self.within_10deg.0 += c;
+            self.within_10deg.1 += 1;
+        }
+        match (d.error, d.spread) {
+            (Some(err), Some(spread)) => {
+                self.error.0 += err;
+                self.error.1 += 1;
+                self.errors.push(err);
+                self.spread.0 += spread;
+                self.spread.1 += 1;
+            }
+            _ => self.errors.push(f64::INFINITY),
+        }
+    }
+
+    /// Counts one locator check: a found instance, a miss, or a box on clutter. The check
+    /// alone carries what is counted (an image shows the object when its largest visible
+    /// instance has pixels), so a resumed run counts it the same from its journal.
+    fn count_location(&mut self, c: &LocatorCheck) {
+        let shows_object = c.px_count_visib > 0;
+        let hit = c.located.is_some() && c.best_iou >= 0.5;
+        if shows_object {
             self.located.0 += hit as usize;
             self.located.1 += 1;
         }
-        self.false_located.0 += !hit as usize;
+        self.false_located.0 += (c.located.is_some() && !hit) as usize;
         self.false_located.1 += 1;
-        check
     }
 
     fn finish(&self) -> KeypointDiagnostics {
@@ -199,10 +234,67 @@ pub struct EvalArgs<'a> {
     /// Score only the first this many images (per object) that show the object.
     pub max_images: Option<usize>,
     pub progress: bool,
+    /// Go on from the images that an earlier run into `out`, stopped before its end, scored
+    /// (its `progress.jsonl`), when its settings were the same.
+    pub resume: bool,
 }
 
 pub fn evaluate_checkpoints(a: &EvalArgs) -> Result<CheckpointEval> {
     Ok(evaluate_checkpoints_in_modes(a, &[])?.0)
+}
+
+/// One image's part of an evaluation, as its journal keeps it: all that the scores, the
+/// diagnostics and the timings take from the image, so that a resumed run adds up the same
+/// numbers as one never stopped.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+struct ImageRecord {
+    scene_id: u32,
+    im_id: u32,
+    obj_id: u32,
+    /// Why the image could not be scored; it then counts as not found in every mode.
+    unreadable: Option<String>,
+    network_ms: f64,
+    voting_ms: f64,
+    /// One per PnP mode, the asked-for mode first.
+    modes: Vec<ModeRecord>,
+    /// Against the true keypoints, when the image has them.
+    keypoints: Option<ImageDiagnostics>,
+    /// Zoom-in checkpoints: the located box against the visible instances.
+    locator: Option<LocatorCheck>,
+}
+
+/// One PnP mode's outcome on one image.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+struct ModeRecord {
+    pnp_ms: f64,
+    /// BOP's row-major R and t (mm), the score and the seconds for the image; none: not found.
+    pose: Option<PoseRecord>,
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize)]
+struct PoseRecord {
+    r: [f64; 9],
+    t: [f64; 3],
+    score: f64,
+    time: f64,
+}
+
+impl ModeRecord {
+    fn new(p: &crate::predict::Prediction) -> ModeRecord {
+        let t = &p.timings;
+        ModeRecord {
+            pnp_ms: t.pnp_ms,
+            pose: p.estimate.as_ref().ok().map(|e| {
+                let (r, tr) = e.pose.to_bop();
+                PoseRecord {
+                    r,
+                    t: tr,
+                    score: e.score,
+                    time: (t.network_ms + t.voting_ms + t.pnp_ms) / 1e3,
+                }
+            }),
+        }
+    }
 }
 
 /// The poses of one PnP mode over the images, as they come.
@@ -214,27 +306,155 @@ struct Scored {
 }
 
 impl Scored {
-    fn add(&mut self, scene_id: u32, im_id: u32, obj_id: u32, p: &crate::predict::Prediction) {
-        self.pnp_ms += p.timings.pnp_ms;
-        match &p.estimate {
-            Ok(e) => self.results.push(BopResult {
+    fn add(&mut self, scene_id: u32, im_id: u32, obj_id: u32, m: &ModeRecord) {
+        self.pnp_ms += m.pnp_ms;
+        match &m.pose {
+            Some(p) => self.results.push(BopResult {
                 scene_id,
                 im_id,
                 obj_id,
-                score: e.score,
-                pose: e.pose,
-                time: (p.timings.network_ms + p.timings.voting_ms + p.timings.pnp_ms) / 1e3,
+                score: p.score,
+                pose: dpvl_geometry::Pose::from_bop(&p.r, &p.t),
+                time: p.time,
             }),
-            Err(_) => self.not_found += 1,
+            None => self.not_found += 1,
         }
     }
+}
+
+/// Everything an evaluation adds up over its images.
+struct Tally {
+    /// One per PnP mode, the asked-for mode first.
+    modes: Vec<Scored>,
+    network_ms: f64,
+    voting_ms: f64,
+    diagnostics: DiagnosticSums,
+    locator_checks: Vec<LocatorCheck>,
+    unreadable: Vec<String>,
+}
+
+impl Tally {
+    fn new(modes: usize) -> Tally {
+        Tally {
+            modes: (0..modes).map(|_| Scored::default()).collect(),
+            network_ms: 0.0,
+            voting_ms: 0.0,
+            diagnostics: DiagnosticSums::default(),
+            locator_checks: vec![],
+            unreadable: vec![],
+        }
+    }
+
+    fn add(&mut self, r: &ImageRecord) {
+        if let Some(why) = &r.unreadable {
+            self.unreadable.push(why.clone());
+        }
+        self.network_ms += r.network_ms;
+        self.voting_ms += r.voting_ms;
+        for (s, m) in self.modes.iter_mut().zip(&r.modes) {
+            s.add(r.scene_id, r.im_id, r.obj_id, m);
+        }
+        if let Some(c) = &r.locator {
+            self.diagnostics.count_location(c);
+            self.locator_checks.push(c.clone());
+        }
+        if let Some(d) = &r.keypoints {
+            self.diagnostics.add(d);
+        }
+    }
+}
+
+/// The file in `out` that records each image as it is scored.
+const JOURNAL: &str = "progress.jsonl";
+
+/// What a journal must have been written with to be resumed: the same checkpoint files
+/// (path, size and time: one re-exported in between is another model), dataset, objects,
+/// image cap, device, precision, options, PnP modes and overlay count.
+fn journal_settings(
+    a: &EvalArgs,
+    other_modes: &[(crate::predict::PnpMode, &Path)],
+) -> Result<serde_json::Value> {
+    let canonical = |p: &Path| {
+        std::fs::canonicalize(p)
+            .unwrap_or_else(|_| p.to_owned())
+            .display()
+            .to_string()
+    };
+    let mut checkpoints = vec![];
+    for c in a.checkpoints {
+        let m = std::fs::metadata(c).with_context(|| format!("cannot read {}", c.display()))?;
+        let modified = m
+            .modified()
+            .ok()
+            .and_then(|t| t.duration_since(std::time::UNIX_EPOCH).ok())
+            .map(|d| d.as_nanos().to_string());
+        checkpoints.push(serde_json::json!({
+            "path": canonical(c),
+            "bytes": m.len(),
+            "modified": modified,
+        }));
+    }
+    Ok(serde_json::json!({
+        "dpvl": env!("CARGO_PKG_VERSION"),
+        "checkpoints": checkpoints,
+        "dataset": canonical(a.dataset),
+        "objects": a.objects,
+        "max_images": a.max_images,
+        "device": format!("{:?}", a.device),
+        "precision": format!("{:?}", a.precision),
+        "options": format!("{:?}", a.options),
+        "pnp": std::iter::once(a.options.pnp)
+            .chain(other_modes.iter().map(|m| m.0))
+            .map(|m| m.to_string())
+            .collect::<Vec<_>>(),
+        "overlays": a.overlays,
+    }))
+}
+
+/// The journaled records of an earlier run, by scene, image and object.
+type DoneRecords = HashMap<(u32, u32, u32), ImageRecord>;
+
+/// The journal in `out`, and the records of the images it already holds: a new one unless
+/// `resume` and there is one to resume.
+fn open_journal(
+    a: &EvalArgs,
+    other_modes: &[(crate::predict::PnpMode, &Path)],
+) -> Result<(Journal, DoneRecords)> {
+    let path = a.out.join(JOURNAL);
+    let settings = journal_settings(a, other_modes)?;
+    if a.resume && path.is_file() {
+        let (journal, records) = Journal::resume::<ImageRecord>(&path, &settings)?;
+        let done: HashMap<_, _> = records
+            .into_iter()
+            .map(|r| ((r.scene_id, r.im_id, r.obj_id), r))
+            .collect();
+        eprintln!(
+            "eval: resuming from {}: {} image(s) already scored",
+            path.display(),
+            done.len()
+        );
+        return Ok((journal, done));
+    }
+    if a.resume {
+        eprintln!(
+            "eval: starting fresh (--resume, but {} has no {JOURNAL})",
+            a.out.display()
+        );
+    }
+    Ok((Journal::create(&path, &settings)?, HashMap::new()))
 }
 
 /// Marks a folder as `eval`'s own, so that a rerun may replace its outputs.
 const EVAL_MARKER: &str = ".dpvl-eval";
 
 /// What `eval --checkpoint` writes in its output folder.
-const EVAL_OUTPUTS: [&str; 4] = ["results.csv", "report.json", "table.txt", "overlays"];
+const EVAL_OUTPUTS: [&str; 5] = [
+    "results.csv",
+    "report.json",
+    "table.txt",
+    "overlays",
+    JOURNAL,
+];
 
 /// Creates `out` for an evaluation's files. A folder an earlier eval wrote may be written
 /// again; in any other, a file of the name eval writes is the user's and is kept.
@@ -323,89 +543,35 @@ pub fn evaluate_checkpoints_in_modes(
         )
         .expect("valid template"),
     );
-    let mut scored = Scored::default();
-    let mut others: Vec<Scored> = other_modes.iter().map(|_| Scored::default()).collect();
-    let mut timings = [0f64; 2];
-    let mut diagnostics = DiagnosticSums::default();
-    let mut locator_checks = vec![];
-    let mut unreadable = vec![];
+    let (mut journal, done) = open_journal(a, other_modes)?;
+    let mut tally = Tally::new(1 + other_modes.len());
     for (n, (pi, scene, im)) in jobs.iter().enumerate() {
         let predictor = &predictors[*pi];
-        // A missing image is scored like an undecodable one, and so is one that does not fit
-        // its camera (another size than camera.json gives, or an unusable cam_K): one bad file
-        // costs one miss, not the run and every prediction made before it.
-        let read = read_image(&ds, scene, im);
-        let (img, camera) = match read {
-            Ok(read) => read,
-            Err(e) => {
-                pb.println(format!("eval: {e:#}; scored as not found"));
-                unreadable.push(format!("{e:#}"));
-                scored.not_found += 1;
-                others.iter_mut().for_each(|o| o.not_found += 1);
-                pb.inc(1);
-                continue;
+        let record = match done.get(&(scene.id, im.im_id, predictor.meta.obj_id)) {
+            // Scored before a kill, its overlay (if it had one) written before its record.
+            Some(r) => r.clone(),
+            None => {
+                let overlay =
+                    (a.overlays > 0 && n % every == 0 && n / every < a.overlays).then(|| {
+                        a.out.join("overlays").join(format!(
+                            "{:06}_{:06}_obj{:06}.png",
+                            scene.id, im.im_id, predictor.meta.obj_id
+                        ))
+                    });
+                let r = score_image(a, &ds, predictor, other_modes, (scene, im), overlay)?;
+                if let Some(why) = &r.unreadable {
+                    pb.println(format!("eval: {why}; scored as not found"));
+                }
+                journal.append(&r)?;
+                r
             }
         };
-        let p = predictor
-            .predict(&img, &camera, &a.options)
-            .with_context(|| format!("scene {} image {}", scene.id, im.im_id))?;
-        let gt = im
-            .instances
-            .iter()
-            .find(|g| g.obj_id == predictor.meta.obj_id)
-            .map(|g| g.pose);
-        if predictor.zoom.is_some() && a.options.zoom {
-            // The visible boxes of this object's instances that show at all.
-            let visible: Vec<&dpvl_data::bop::GtInfo> = im
-                .instances
-                .iter()
-                .enumerate()
-                .filter(|(_, g)| g.obj_id == predictor.meta.obj_id)
-                .filter_map(|(i, _)| im.info.as_ref().map(|info| &info[i]))
-                .filter(|info| info.px_count_visib > 0)
-                .collect();
-            locator_checks.push(diagnostics.add_location(&p, &visible, (scene.id, im.im_id)));
-        }
-        if let Some(gt) = &gt {
-            let truth: Option<Vec<_>> = predictor
-                .keypoints_3d
-                .iter()
-                .map(|k| camera.project(&gt.transform(k)))
-                .collect();
-            if let Some(truth) = truth {
-                diagnostics.add(&p, &truth);
-            }
-        }
-        timings[0] += p.timings.network_ms;
-        timings[1] += p.timings.voting_ms;
-        let obj_id = predictor.meta.obj_id;
-        scored.add(scene.id, im.im_id, obj_id, &p);
-        for (o, (mode, _)) in others.iter_mut().zip(other_modes) {
-            o.add(
-                scene.id,
-                im.im_id,
-                obj_id,
-                &predictor.with_pnp(
-                    &p,
-                    &camera,
-                    &PredictOptions {
-                        pnp: *mode,
-                        ..a.options.clone()
-                    },
-                ),
-            );
-        }
-        if a.overlays > 0 && n % every == 0 && n / every < a.overlays {
-            let path = a.out.join("overlays").join(format!(
-                "{:06}_{:06}_obj{:06}.png",
-                scene.id, im.im_id, predictor.meta.obj_id
-            ));
-            write_overlay(predictor, &img, &camera, &p, gt.as_ref(), &path)?;
-        }
-        pb.set_message(format!("{} estimates", scored.results.len()));
+        tally.add(&record);
+        pb.set_message(format!("{} estimates", tally.modes[0].results.len()));
         pb.inc(1);
     }
     pb.finish_and_clear();
+    let unreadable = &tally.unreadable;
     if unreadable.len() == jobs.len() {
         bail!(
             "{}: none of its {} images could be read (the first: {})",
@@ -419,7 +585,7 @@ pub fn evaluate_checkpoints_in_modes(
         .map(|(pi, s, im)| (s.id, im.im_id, predictors[*pi].meta.obj_id))
         .collect();
     let ds = restrict(&ds, &scored_jobs);
-    let diagnostics = diagnostics.finish();
+    let diagnostics = tally.diagnostics.finish();
     let n = jobs.len() as f64;
     let finish = |scored: Scored, pnp, out: &Path| -> Result<CheckpointEval> {
         let csv = out.join("results.csv");
@@ -431,13 +597,13 @@ pub fn evaluate_checkpoints_in_modes(
             images: jobs.len(),
             estimates: scored.results.len(),
             not_found: scored.not_found,
-            mean_network_ms: timings[0] / n,
-            mean_voting_ms: timings[1] / n,
+            mean_network_ms: tally.network_ms / n,
+            mean_voting_ms: tally.voting_ms / n,
             mean_pnp_ms: scored.pnp_ms / n,
             results_csv: csv,
             pnp,
             diagnostics: diagnostics.clone(),
-            locator_checks: locator_checks.clone(),
+            locator_checks: tally.locator_checks.clone(),
             unreadable: unreadable.clone(),
             report,
         };
@@ -446,13 +612,100 @@ pub fn evaluate_checkpoints_in_modes(
         dpvl_data::bop::write_json(&out.join("report.json"), &e)?;
         Ok(e)
     };
-    let main = finish(scored, a.options.pnp, a.out)?;
-    let others = others
-        .into_iter()
+    let mut modes = std::mem::take(&mut tally.modes).into_iter();
+    let main = finish(
+        modes.next().expect("the asked-for mode"),
+        a.options.pnp,
+        a.out,
+    )?;
+    let others = modes
         .zip(other_modes)
         .map(|(s, (mode, out))| finish(s, *mode, out))
         .collect::<Result<Vec<_>>>()?;
     Ok((main, others))
+}
+
+/// The predictor on one image: its record for the tally and the journal, and its overlay
+/// at `overlay`. An image that cannot be read is a record too (a miss), not an error.
+fn score_image(
+    a: &EvalArgs,
+    ds: &BopDataset,
+    predictor: &Predictor,
+    other_modes: &[(crate::predict::PnpMode, &Path)],
+    (scene, im): (&dpvl_data::bop::Scene, &dpvl_data::bop::SceneImage),
+    overlay: Option<PathBuf>,
+) -> Result<ImageRecord> {
+    let obj_id = predictor.meta.obj_id;
+    let mut record = ImageRecord {
+        scene_id: scene.id,
+        im_id: im.im_id,
+        obj_id,
+        unreadable: None,
+        network_ms: 0.0,
+        voting_ms: 0.0,
+        modes: vec![],
+        keypoints: None,
+        locator: None,
+    };
+    // A missing image is scored like an undecodable one, and so is one that does not fit
+    // its camera (another size than camera.json gives, or an unusable cam_K): one bad file
+    // costs one miss, not the run and every prediction made before it.
+    let (img, camera) = match read_image(ds, scene, im) {
+        Ok(read) => read,
+        Err(e) => {
+            record.unreadable = Some(format!("{e:#}"));
+            let miss = ModeRecord {
+                pnp_ms: 0.0,
+                pose: None,
+            };
+            record.modes = vec![miss; 1 + other_modes.len()];
+            return Ok(record);
+        }
+    };
+    let p = predictor
+        .predict(&img, &camera, &a.options)
+        .with_context(|| format!("scene {} image {}", scene.id, im.im_id))?;
+    let gt = im
+        .instances
+        .iter()
+        .find(|g| g.obj_id == obj_id)
+        .map(|g| g.pose);
+    if predictor.zoom.is_some() && a.options.zoom {
+        // The visible boxes of this object's instances that show at all.
+        let visible: Vec<&dpvl_data::bop::GtInfo> = im
+            .instances
+            .iter()
+            .enumerate()
+            .filter(|(_, g)| g.obj_id == obj_id)
+            .filter_map(|(i, _)| im.info.as_ref().map(|info| &info[i]))
+            .filter(|info| info.px_count_visib > 0)
+            .collect();
+        record.locator = Some(locator_check(&p, &visible, (scene.id, im.im_id)));
+    }
+    if let Some(gt) = &gt {
+        let truth: Option<Vec<_>> = predictor
+            .keypoints_3d
+            .iter()
+            .map(|k| camera.project(&gt.transform(k)))
+            .collect();
+        record.keypoints = truth.map(|truth| image_diagnostics(&p, &truth));
+    }
+    record.network_ms = p.timings.network_ms;
+    record.voting_ms = p.timings.voting_ms;
+    record.modes.push(ModeRecord::new(&p));
+    for (mode, _) in other_modes {
+        let options = PredictOptions {
+            pnp: *mode,
+            ..a.options.clone()
+        };
+        record
+            .modes
+            .push(ModeRecord::new(&predictor.with_pnp(&p, &camera, &options)));
+    }
+    if let Some(path) = overlay {
+        write_overlay(predictor, &img, &camera, &p, gt.as_ref(), &path)?;
+    }
+    Ok(record)
 }
 
 /// An image of `ds` and its camera, or why it cannot be scored: missing, undecodable, or
@@ -609,14 +862,14 @@ mod tests {
         let truth: Vec<Point2<f64>> = (0..9).map(|k| Point2::new(k as f64, 2.0)).collect();
         let mut sums = DiagnosticSums::default();
         for off in [Some(1.0), Some(3.0), None, Some(2.0)] {
-            sums.add(&prediction(&truth, off), &truth);
+            sums.add(&image_diagnostics(&prediction(&truth, off), &truth));
         }
         let d = sums.finish();
         // [1, 2, 3, inf]: the median is 2.5; the mean is over the estimates only.
         assert!((d.median_keypoint_error_px.unwrap() - 2.5).abs() < 1e-12);
         assert!((d.keypoint_error_px.unwrap() - 2.0).abs() < 1e-12);
-        sums.add(&prediction(&truth, None), &truth);
-        sums.add(&prediction(&truth, None), &truth);
+        sums.add(&image_diagnostics(&prediction(&truth, None), &truth));
+        sums.add(&image_diagnostics(&prediction(&truth, None), &truth));
         // [1, 2, 3, inf, inf, inf]: half the images have no pose.
         assert_eq!(sums.finish().median_keypoint_error_px, None);
     }
@@ -641,19 +894,24 @@ mod tests {
         );
         let visible = [&small, &large];
         let mut sums = DiagnosticSums::default();
+        let mut add_location = |p: &Prediction, ids| {
+            let c = locator_check(p, &visible, ids);
+            sums.count_location(&c);
+            c
+        };
         // On the large instance, shifted by a quarter of its width: IoU 30/50.
         let mut p = prediction(&truth, None);
         p.located = Some([110.0, 100.0, 150.0, 120.0]);
-        let c = sums.add_location(&p, &visible, (3, 7));
+        let c = add_location(&p, (3, 7));
         assert!((c.best_iou - 0.6).abs() < 1e-12, "{}", c.best_iou);
         assert_eq!((c.scene_id, c.im_id, c.px_count_visib), (3, 7, 700));
         assert!((c.visib_fract - 0.9).abs() < 1e-12);
         // On clutter: no overlap, a false positive.
         p.located = Some([300.0, 300.0, 340.0, 320.0]);
-        assert_eq!(sums.add_location(&p, &visible, (3, 8)).best_iou, 0.0);
+        assert_eq!(add_location(&p, (3, 8)).best_iou, 0.0);
         // Nothing located: a miss, and no box to report.
         p.located = None;
-        let c = sums.add_location(&p, &visible, (3, 9));
+        let c = add_location(&p, (3, 9));
         assert_eq!((c.located, c.best_iou), (None, 0.0));
         let d = sums.finish();
         assert!((d.locator_recall.unwrap() - 1.0 / 3.0).abs() < 1e-12);
@@ -668,7 +926,7 @@ mod tests {
         let absurd = info([i64::MAX, i64::MAX, i64::MAX, 5], 80, 0.3);
         let mut p = prediction(&truth, None);
         p.located = Some([0.0, 0.0, 40.0, 20.0]);
-        let c = DiagnosticSums::default().add_location(&p, &[&absurd], (1, 1));
+        let c = locator_check(&p, &[&absurd], (1, 1));
         assert_eq!(c.best_iou, 0.0);
     }
 }

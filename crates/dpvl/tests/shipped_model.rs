@@ -140,6 +140,114 @@ fn eval_scores_an_unreadable_image_as_a_miss() {
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
+/// `dpvl eval --resume` after a SIGKILL: the images scored before the kill are not run again
+/// (they are made unreadable on disk first, so running them again would score them as
+/// misses), a record the kill cut short is dropped, and the scores, diagnostics and poses are
+/// those of a run that was never stopped. A resume with other settings is refused, and the
+/// journal is kept.
+#[test]
+fn a_killed_eval_resumes_where_it_stopped() {
+    use std::process::{Command, Stdio};
+    let dir = common::tmp("eval-resume");
+    let data = dir.join("data");
+    let ds = common::procedural_ape_images(&data, 6, 4_000_111);
+    let args = |out: &str, extra: &[&str]| -> Vec<String> {
+        let base = [
+            "eval",
+            "--checkpoint",
+            dpvl::assets::SHIPPED_APE,
+            "--dataset",
+            data.to_str().unwrap(),
+            "--overlays",
+            "2",
+            "--json",
+            "--out",
+        ];
+        let out = dir.join(out);
+        let mut v: Vec<String> = base.iter().map(|s| s.to_string()).collect();
+        v.push(out.to_str().unwrap().into());
+        v.extend(extra.iter().map(|s| s.to_string()));
+        v
+    };
+    let run = |out: &str, extra: &[&str]| {
+        let a = args(out, extra);
+        common::dpvl(&a.iter().map(String::as_str).collect::<Vec<_>>())
+    };
+    let whole: serde_json::Value = serde_json::from_str(&common::ok(&run("whole", &[]))).unwrap();
+    assert_eq!(whole["images"], 6, "{whole}");
+
+    // The same run, killed once two images are in its journal.
+    let journal = dir.join("killed").join("progress.jsonl");
+    let records = || -> Vec<serde_json::Value> {
+        let text = std::fs::read_to_string(&journal).unwrap_or_default();
+        text.lines()
+            .skip(1)
+            .filter_map(|l| serde_json::from_str(l).ok())
+            .collect()
+    };
+    let mut child = Command::new(env!("CARGO_BIN_EXE_dpvl"))
+        .args(args("killed", &[]))
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    while records().len() < 2 {
+        assert!(
+            child.try_wait().unwrap().is_none(),
+            "eval ended before it could be killed"
+        );
+        std::thread::sleep(std::time::Duration::from_millis(10));
+    }
+    child.kill().unwrap();
+    child.wait().unwrap();
+    let done = records();
+    assert!((2..6).contains(&done.len()), "{} scored", done.len());
+    assert!(!dir.join("killed").join("results.csv").exists());
+    // A kill in the middle of a record's write.
+    let mut f = std::fs::OpenOptions::new()
+        .append(true)
+        .open(&journal)
+        .unwrap();
+    std::io::Write::write_all(&mut f, b"{\"scene_id\":0,\"im_").unwrap();
+    drop(f);
+    for r in &done {
+        let im = r["im_id"].as_u64().unwrap() as u32;
+        std::fs::write(ds.scenes[0].rgb_path(im).unwrap(), b"not a png").unwrap();
+    }
+
+    // Other settings: refused, the journal as it was.
+    let before = std::fs::read(&journal).unwrap();
+    common::fails_cleanly(
+        &run("killed", &["--resume", "--pnp", "uncertainty"]),
+        "other settings (options, pnp)",
+    );
+    assert_eq!(std::fs::read(&journal).unwrap(), before);
+
+    let resumed: serde_json::Value =
+        serde_json::from_str(&common::ok(&run("killed", &["--resume"]))).unwrap();
+    assert_eq!(resumed["unreadable"], serde_json::json!([]), "{resumed}");
+    for key in [
+        "images",
+        "estimates",
+        "not_found",
+        "report",
+        "diagnostics",
+        "locator_checks",
+    ] {
+        assert_eq!(resumed[key], whole[key], "{key}");
+    }
+    // The same poses, image by image (the last field, the time, differs between runs).
+    let poses = |out: &str| -> Vec<String> {
+        let csv = std::fs::read_to_string(dir.join(out).join("results.csv")).unwrap();
+        csv.lines()
+            .map(|l| l.rsplit_once(',').unwrap().0.to_string())
+            .collect()
+    };
+    assert_eq!(poses("killed"), poses("whole"));
+    assert_eq!(records().len(), 6, "the journal holds every image once");
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
 /// The shipped driller (`models/driller.safetensors`) is what models/README.md says it is:
 /// the LM-O driller's weights in fp16, a zoom-in model trained on 128-pixel windows (its last
 /// piece of training), predicting at that side with no flag.

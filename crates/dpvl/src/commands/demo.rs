@@ -184,6 +184,7 @@ fn demo(
             overlays: 6,
             max_images: None,
             progress: true,
+            resume: false,
         },
         &[(modes[1], other_out.as_path())],
     )?;

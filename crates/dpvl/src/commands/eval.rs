@@ -44,6 +44,11 @@ pub struct Args {
     /// once per image), into OUT/pnp_MODE/.
     #[arg(long)]
     pub both_pnp: bool,
+    /// With --checkpoint: go on from where a stopped run into --out left off (its
+    /// progress.jsonl), when it ran with the same checkpoints, dataset and flags; the images it
+    /// scored are not run again.
+    #[arg(long)]
+    pub resume: bool,
     /// Print JSON instead of the table.
     #[arg(long)]
     pub json: bool,
@@ -98,6 +103,7 @@ fn eval_checkpoints(a: &Args) -> Result<()> {
             overlays: a.overlays,
             max_images: a.max_images,
             progress: !a.json,
+            resume: a.resume,
         },
         &other_modes,
     )?;

@@ -526,6 +526,7 @@ fn run_variant(
             overlays: 4,
             max_images,
             progress: true,
+            resume: false,
         })
     };
     let heldout = scores(&eval_on(held_dir, "eval_heldout", None)?);
