@@ -248,6 +248,9 @@ pub fn evaluate_checkpoints(a: &EvalArgs) -> Result<CheckpointEval> {
 /// numbers as one never stopped.
 #[derive(Clone, Debug, Serialize, Deserialize)]
 struct ImageRecord {
+    /// Which of the run's checkpoints scored it (their order on the command line): two
+    /// checkpoints for one object score the same images.
+    checkpoint: usize,
     scene_id: u32,
     im_id: u32,
     obj_id: u32,
@@ -411,8 +414,8 @@ fn journal_settings(
     }))
 }
 
-/// The journaled records of an earlier run, by scene, image and object.
-type DoneRecords = HashMap<(u32, u32, u32), ImageRecord>;
+/// The journaled records of an earlier run, by checkpoint, scene, image and object.
+type DoneRecords = HashMap<(usize, u32, u32, u32), ImageRecord>;
 
 /// The journal in `out`, and the records of the images it already holds: a new one unless
 /// `resume` and there is one to resume.
@@ -422,11 +425,20 @@ fn open_journal(
 ) -> Result<(Journal, DoneRecords)> {
     let path = a.out.join(JOURNAL);
     let settings = journal_settings(a, other_modes)?;
-    if a.resume && path.is_file() {
+    // A kill before the header's newline left nothing to resume: no image was scored.
+    let has_header = |p: &Path| std::fs::read(p).is_ok_and(|b| b.contains(&b'\n'));
+    if a.resume && path.is_file() && !has_header(&path) {
+        eprintln!(
+            "eval: starting fresh ({} has no whole header: killed before it scored anything)",
+            path.display()
+        );
+    } else if a.resume && path.is_file() {
         let (journal, records) = Journal::resume::<ImageRecord>(&path, &settings)?;
+        // An image that could not be read is tried again: it may have been half copied.
         let done: HashMap<_, _> = records
             .into_iter()
-            .map(|r| ((r.scene_id, r.im_id, r.obj_id), r))
+            .filter(|r| r.unreadable.is_none())
+            .map(|r| ((r.checkpoint, r.scene_id, r.im_id, r.obj_id), r))
             .collect();
         eprintln!(
             "eval: resuming from {}: {} image(s) already scored",
@@ -435,7 +447,7 @@ fn open_journal(
         );
         return Ok((journal, done));
     }
-    if a.resume {
+    if a.resume && !path.is_file() {
         eprintln!(
             "eval: starting fresh (--resume, but {} has no {JOURNAL})",
             a.out.display()
@@ -547,7 +559,7 @@ pub fn evaluate_checkpoints_in_modes(
     let mut tally = Tally::new(1 + other_modes.len());
     for (n, (pi, scene, im)) in jobs.iter().enumerate() {
         let predictor = &predictors[*pi];
-        let record = match done.get(&(scene.id, im.im_id, predictor.meta.obj_id)) {
+        let record = match done.get(&(*pi, scene.id, im.im_id, predictor.meta.obj_id)) {
             // Scored before a kill, its overlay (if it had one) written before its record.
             Some(r) => r.clone(),
             None => {
@@ -558,7 +570,7 @@ pub fn evaluate_checkpoints_in_modes(
                             scene.id, im.im_id, predictor.meta.obj_id
                         ))
                     });
-                let r = score_image(a, &ds, predictor, other_modes, (scene, im), overlay)?;
+                let r = score_image(a, &ds, (*pi, predictor), other_modes, (scene, im), overlay)?;
                 if let Some(why) = &r.unreadable {
                     pb.println(format!("eval: {why}; scored as not found"));
                 }
@@ -630,13 +642,14 @@ pub fn evaluate_checkpoints_in_modes(
 fn score_image(
     a: &EvalArgs,
     ds: &BopDataset,
-    predictor: &Predictor,
+    (checkpoint, predictor): (usize, &Predictor),
     other_modes: &[(crate::predict::PnpMode, &Path)],
     (scene, im): (&dpvl_data::bop::Scene, &dpvl_data::bop::SceneImage),
     overlay: Option<PathBuf>,
 ) -> Result<ImageRecord> {
     let obj_id = predictor.meta.obj_id;
     let mut record = ImageRecord {
+        checkpoint,
         scene_id: scene.id,
         im_id: im.im_id,
         obj_id,

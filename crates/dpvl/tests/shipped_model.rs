@@ -203,11 +203,19 @@ fn a_killed_eval_resumes_where_it_stopped() {
     let done = records();
     assert!((2..6).contains(&done.len()), "{} scored", done.len());
     assert!(!dir.join("killed").join("results.csv").exists());
-    // A kill in the middle of a record's write.
+    // An image the killed run could not read (say, half copied then), whole now: tried again.
+    let next = (0..6u64)
+        .find(|i| done.iter().all(|r| r["im_id"] != *i))
+        .unwrap();
+    let mut unread = done[0].clone();
+    unread["im_id"] = next.into();
+    unread["unreadable"] = "half copied".into();
+    // And a kill in the middle of a record's write.
     let mut f = std::fs::OpenOptions::new()
         .append(true)
         .open(&journal)
         .unwrap();
+    std::io::Write::write_all(&mut f, format!("{unread}\n").as_bytes()).unwrap();
     std::io::Write::write_all(&mut f, b"{\"scene_id\":0,\"im_").unwrap();
     drop(f);
     for r in &done {
@@ -244,7 +252,19 @@ fn a_killed_eval_resumes_where_it_stopped() {
             .collect()
     };
     assert_eq!(poses("killed"), poses("whole"));
-    assert_eq!(records().len(), 6, "the journal holds every image once");
+    let scored = records()
+        .into_iter()
+        .filter(|r| r["unreadable"].is_null())
+        .count();
+    assert_eq!(scored, 6, "the journal holds every image once");
+
+    // Killed before its header was whole: nothing scored, so it starts fresh.
+    std::fs::write(&journal, b"{\"dpvl_jou").unwrap();
+    let fresh: serde_json::Value =
+        serde_json::from_str(&common::ok(&run("killed", &["--resume"]))).unwrap();
+    // Every image scored again: the ones corrupted above are now unreadable.
+    assert_eq!(fresh["images"], 6, "{fresh}");
+    assert_eq!(fresh["unreadable"].as_array().unwrap().len(), done.len());
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
