@@ -44,18 +44,24 @@ impl Journal {
     /// the file is not a journal, is corrupt before its last line, or was written with other
     /// settings (naming the ones that differ); the file is then left as it was.
     pub fn resume<T: DeserializeOwned>(path: &Path, settings: &Value) -> Result<(Journal, Vec<T>)> {
-        let text = std::fs::read_to_string(path)
-            .with_context(|| format!("cannot read {}", path.display()))?;
+        // Bytes, not a string: a kill can cut a line inside a multi-byte character.
+        let bytes =
+            std::fs::read(path).with_context(|| format!("cannot read {}", path.display()))?;
         let mut records = vec![];
         let mut kept = 0;
-        for (n, line) in text.split_inclusive('\n').enumerate() {
-            let complete = line.ends_with('\n');
+        for (n, line) in bytes.split_inclusive(|b| *b == b'\n').enumerate() {
+            let complete = line.ends_with(b"\n");
             let corrupt = |why: String| {
                 anyhow::anyhow!(
                     "{} line {}: {why}; it is not a journal dpvl can resume (rerun without --resume to start over)",
                     path.display(),
                     n + 1
                 )
+            };
+            let line = match std::str::from_utf8(line) {
+                Ok(line) => line,
+                Err(_) if !complete && n > 0 => break,
+                Err(e) => return Err(corrupt(format!("not UTF-8 ({e})"))),
             };
             if n == 0 {
                 let header: Value = serde_json::from_str(line)
@@ -94,7 +100,7 @@ impl Journal {
         let write = |e: std::io::Error| anyhow::anyhow!("cannot write {}: {e}", path.display());
         file.set_len(kept as u64).map_err(write)?;
         file.seek(SeekFrom::End(0)).map_err(write)?;
-        if !text[..kept].ends_with('\n') {
+        if !bytes[..kept].ends_with(b"\n") {
             file.write_all(b"\n").map_err(write)?;
         }
         Ok((
@@ -179,6 +185,15 @@ mod tests {
         assert_eq!(back.len(), 5);
         j.append(&json!({"image": 5, "error": 5.1})).unwrap();
         drop(j);
+        assert_eq!(
+            Journal::resume::<Value>(&path, &settings).unwrap().1.len(),
+            6
+        );
+        // Cut inside a multi-byte character (a path in an error message, say): still torn.
+        let mut f = OpenOptions::new().append(true).open(&path).unwrap();
+        f.write_all(&"{\"image\": 6, \"why\": \"caf\u{e9}".as_bytes()[..25])
+            .unwrap();
+        drop(f);
         assert_eq!(
             Journal::resume::<Value>(&path, &settings).unwrap().1.len(),
             6
