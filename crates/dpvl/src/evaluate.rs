@@ -425,33 +425,34 @@ fn open_journal(
 ) -> Result<(Journal, DoneRecords)> {
     let path = a.out.join(JOURNAL);
     let settings = journal_settings(a, other_modes)?;
-    // A kill before the header's newline left nothing to resume: no image was scored.
-    let has_header = |p: &Path| std::fs::read(p).is_ok_and(|b| b.contains(&b'\n'));
-    if a.resume && path.is_file() && !has_header(&path) {
-        eprintln!(
-            "eval: starting fresh ({} has no whole header: killed before it scored anything)",
-            path.display()
-        );
-    } else if a.resume && path.is_file() {
-        let (journal, records) = Journal::resume::<ImageRecord>(&path, &settings)?;
-        // An image that could not be read is tried again: it may have been half copied.
-        let done: HashMap<_, _> = records
-            .into_iter()
-            .filter(|r| r.unreadable.is_none())
-            .map(|r| ((r.checkpoint, r.scene_id, r.im_id, r.obj_id), r))
-            .collect();
-        eprintln!(
-            "eval: resuming from {}: {} image(s) already scored",
-            path.display(),
-            done.len()
-        );
-        return Ok((journal, done));
-    }
-    if a.resume && !path.is_file() {
-        eprintln!(
-            "eval: starting fresh (--resume, but {} has no {JOURNAL})",
-            a.out.display()
-        );
+    if a.resume {
+        // A kill before the header's newline left nothing to resume: no image was scored.
+        let has_header = std::fs::read(&path).is_ok_and(|b| b.contains(&b'\n'));
+        if !path.is_file() {
+            eprintln!(
+                "eval: starting fresh (--resume, but {} has no {JOURNAL})",
+                a.out.display()
+            );
+        } else if !has_header {
+            eprintln!(
+                "eval: starting fresh ({} has no whole header: killed before it scored anything)",
+                path.display()
+            );
+        } else {
+            let (journal, records) = Journal::resume::<ImageRecord>(&path, &settings)?;
+            // An image that could not be read is tried again: it may have been half copied.
+            let done: HashMap<_, _> = records
+                .into_iter()
+                .filter(|r| r.unreadable.is_none())
+                .map(|r| ((r.checkpoint, r.scene_id, r.im_id, r.obj_id), r))
+                .collect();
+            eprintln!(
+                "eval: resuming from {}: {} image(s) already scored",
+                path.display(),
+                done.len()
+            );
+            return Ok((journal, done));
+        }
     }
     Ok((Journal::create(&path, &settings)?, HashMap::new()))
 }
