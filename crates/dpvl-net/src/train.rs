@@ -60,6 +60,15 @@ pub struct TrainConfig {
     /// steps instead of PVNet's epoch decay.
     #[serde(default)]
     pub cosine_steps: Option<usize>,
+    /// Without `cosine_steps`, size the cosine to the run's budget when it starts: the steps
+    /// to `max_steps` or the epochs' end, or, with a deadline, as many as the speed measured
+    /// over the first steps fits before it (the fewer). The length found is stored in the
+    /// checkpoint's `cosine_steps`, so a resumed run stays on the same curve, and beyond it
+    /// the rate holds at `lr_min`. The zoom-in study's finding: one cosine over the whole
+    /// budget beat PVNet's decay and every shorter cosine at 45 minutes (docs/EXPERIMENTS.md,
+    /// "The recipe the study picks").
+    #[serde(default)]
+    pub cosine_to_budget: bool,
     /// Colour jitter, channel gains and sensor noise (runs from before it have PVNet's jitter
     /// and neither of the others).
     #[serde(default)]
@@ -75,6 +84,8 @@ impl TrainConfig {
     pub fn learning_rate(&self, step: usize, epoch: usize) -> f64 {
         let scheduled = match self.cosine_steps {
             Some(n) => cosine_learning_rate(self.lr, self.lr_min, n, step),
+            // Not sized yet (the first steps of a run with a deadline): the cosine's start.
+            None if self.cosine_to_budget => self.lr,
             None => learning_rate(
                 self.lr,
                 self.lr_decay,
@@ -145,6 +156,7 @@ impl Default for TrainConfig {
             vector_loss: true,
             warmup_steps: 0,
             cosine_steps: None,
+            cosine_to_budget: false,
             photometric: Photometric::default(),
             amodal: false,
         }
@@ -471,6 +483,35 @@ fn steps_per_epoch(set: &TrainingSet, batch: usize) -> usize {
     set.samples.len().div_ceil(batch.max(1)).max(1)
 }
 
+/// The training speed that sizes a cosine to a deadline: timed over [`ProbeTimer::STEPS`]
+/// steps after the first [`ProbeTimer::SKIP`] of a run (or of its resumption), which are slower
+/// while the allocator and the kernels warm up.
+struct ProbeTimer {
+    start: usize,
+    since: Option<Instant>,
+}
+
+impl ProbeTimer {
+    const SKIP: usize = 3;
+    const STEPS: usize = 20;
+
+    fn new(start: usize) -> Self {
+        ProbeTimer { start, since: None }
+    }
+
+    /// Called after each step, with the steps `done` in all: the mean seconds per step once
+    /// the probe's steps have run, else `None`.
+    fn seconds_per_step(&mut self, done: usize) -> Option<f64> {
+        let ran = done - self.start;
+        if ran == Self::SKIP {
+            self.since = Some(Instant::now());
+        }
+        let since = self.since?;
+        (ran == Self::SKIP + Self::STEPS)
+            .then(|| since.elapsed().as_secs_f64().max(1e-9) / Self::STEPS as f64)
+    }
+}
+
 /// How to run a training, beyond what the run is (those settings are in [`TrainConfig`]).
 #[derive(Clone, Debug)]
 pub struct RunOptions {
@@ -686,11 +727,17 @@ pub fn train(
     let mut start = 0;
     let mut gradnorm = (cfg.balance == Balance::GradNorm)
         .then(|| GradNorm::new(2, cfg.gradnorm_alpha, cfg.gradnorm_lr));
+    // The run's settings with its cosine's length once sized (`cosine_to_budget`): what the
+    // learning rate follows and what the checkpoints store.
+    let mut sched = cfg.clone();
     if resume && ckpt.is_file() {
         let (meta, tensors) = checkpoint::load(&ckpt)?;
         let saved: TrainConfig = serde_json::from_value(meta.config.clone())
             .with_context(|| format!("{}: unreadable config", ckpt.display()))?;
-        let changed = changed_settings(&saved, cfg)?;
+        if sched.cosine_to_budget && sched.cosine_steps.is_none() {
+            sched.cosine_steps = saved.cosine_steps;
+        }
+        let changed = changed_settings(&saved, &sched)?;
         if !changed.is_empty() {
             bail!(
                 "{} was trained with other settings: {}. Resume with the same ones (only --epochs, --max-steps, --minutes and --checkpoint-every may change)",
@@ -763,6 +810,18 @@ pub fn train(
         .epochs
         .saturating_mul(per_epoch)
         .min(max_steps.unwrap_or(usize::MAX));
+    if sched.cosine_to_budget && sched.cosine_steps.is_none() && deadline.is_none() {
+        sched.cosine_steps = Some(total_steps.max(1));
+    }
+    // A resumed run given more steps than its cosine was sized to (with a deadline, how many
+    // it gets is not known yet).
+    let beyond = |n: usize| cfg.cosine_to_budget && deadline.is_none() && n < total_steps;
+    if let Some(n) = sched.cosine_steps.filter(|&n| start > 0 && beyond(n)) {
+        eprintln!(
+            "the run's cosine was sized to {n} steps when it started; the steps after it train at the floor, {:e}",
+            cfg.lr_min
+        );
+    }
     let log = log_path(run);
     truncate_log(&log, LOG_HEADER, 0, start)?;
     let val_log = val_log_path(run);
@@ -777,36 +836,40 @@ pub fn train(
         photometric: cfg.photometric,
         ..Default::default()
     });
-    let save =
-        |model: &Model, adam: &Adam, gradnorm: &Option<GradNorm>, next_step: usize| -> Result<()> {
-            let mut named: Vec<(String, Tensor)> = model
-                .variables()
-                .into_iter()
-                .map(|(n, t)| (format!("model.{n}"), t))
-                .collect();
-            for (i, n) in names.iter().enumerate() {
-                named.push((format!("adam.m.{n}"), adam.m[i].shallow_clone()));
-                named.push((format!("adam.v.{n}"), adam.v[i].shallow_clone()));
-            }
-            let c = set.samples[0].camera;
-            let meta = Meta {
-                format: checkpoint::FORMAT.into(),
-                obj_id: object.obj_id,
-                keypoints_3d: set.keypoints_3d.iter().map(|k| [k.x, k.y, k.z]).collect(),
-                diameter: object.diameter,
-                symmetric: object.symmetric,
-                model_box: Some(object.model_box),
-                camera_k: c.k_row_major(),
-                image_size: set.image_size,
-                config: serde_json::to_value(cfg)?,
-                step: next_step,
-                adam_t: adam.t,
-                gradnorm: gradnorm.clone(),
-                precision: opts.precision,
-                zoom_input: None,
-            };
-            checkpoint::save(&ckpt, &meta, &named)
+    let save = |model: &Model,
+                adam: &Adam,
+                gradnorm: &Option<GradNorm>,
+                cfg: &TrainConfig,
+                next_step: usize|
+     -> Result<()> {
+        let mut named: Vec<(String, Tensor)> = model
+            .variables()
+            .into_iter()
+            .map(|(n, t)| (format!("model.{n}"), t))
+            .collect();
+        for (i, n) in names.iter().enumerate() {
+            named.push((format!("adam.m.{n}"), adam.m[i].shallow_clone()));
+            named.push((format!("adam.v.{n}"), adam.v[i].shallow_clone()));
+        }
+        let c = set.samples[0].camera;
+        let meta = Meta {
+            format: checkpoint::FORMAT.into(),
+            obj_id: object.obj_id,
+            keypoints_3d: set.keypoints_3d.iter().map(|k| [k.x, k.y, k.z]).collect(),
+            diameter: object.diameter,
+            symmetric: object.symmetric,
+            model_box: Some(object.model_box),
+            camera_k: c.k_row_major(),
+            image_size: set.image_size,
+            config: serde_json::to_value(cfg)?,
+            step: next_step,
+            adam_t: adam.t,
+            gradnorm: gradnorm.clone(),
+            precision: opts.precision,
+            zoom_input: None,
         };
+        checkpoint::save(&ckpt, &meta, &named)
+    };
 
     std::thread::scope(|scope| -> Result<()> {
         let (send, receive) = std::sync::mpsc::sync_channel::<Result<Batch>>(2);
@@ -819,6 +882,7 @@ pub fn train(
             }
         });
         let mut last_saved = start;
+        let mut probe = ProbeTimer::new(start);
         for step in start..total_steps {
             let t0 = Instant::now();
             let batch = receive
@@ -826,7 +890,7 @@ pub fn train(
                 .context("the batch producer stopped")??
                 .to_device(device);
             let epoch = step / per_epoch;
-            let lr = cfg.learning_rate(step, epoch);
+            let lr = sched.learning_rate(step, epoch);
             for p in &params {
                 let mut g = p.grad();
                 if g.defined() {
@@ -889,6 +953,13 @@ pub fn train(
             )?;
             on_step(&rec, total_steps);
             let done = step + 1;
+            if let (Some(d), None, true) = (deadline, sched.cosine_steps, cfg.cosine_to_budget) {
+                if let Some(per_step) = probe.seconds_per_step(done) {
+                    let left = d.saturating_duration_since(Instant::now()).as_secs_f64();
+                    let fits = done + (left / per_step) as usize;
+                    sched.cosine_steps = Some(fits.min(total_steps).max(done + 1));
+                }
+            }
             let out_of_time = deadline.is_some_and(|d| Instant::now() >= d);
             if let Some(v) = &opts.validation {
                 // Also when the time runs out, so that a run budgeted in minutes ends with the
@@ -900,7 +971,7 @@ pub fn train(
                 }
             }
             if done % cfg.checkpoint_every == 0 || done == total_steps || out_of_time {
-                save(&model, &adam, &gradnorm, done)?;
+                save(&model, &adam, &gradnorm, &sched, done)?;
                 last_saved = done;
             }
             if out_of_time {

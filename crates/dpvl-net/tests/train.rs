@@ -215,6 +215,115 @@ fn the_cosine_schedule_is_logged_resumed_and_fixed_for_the_run() {
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
+/// The cosine the checkpoint says the run follows.
+fn stored_cosine(run: &Path) -> Option<usize> {
+    let (meta, _) = dpvl_net::checkpoint::load(&checkpoint_path(run)).unwrap();
+    let cfg: TrainConfig = serde_json::from_value(meta.config).unwrap();
+    cfg.cosine_steps
+}
+
+/// `cosine_to_budget` sizes the cosine to the run's budget when it starts (here --max-steps),
+/// stores the length, and a resumed run given more steps stays on that curve (the floor after
+/// it) instead of sizing it again, which would bend the curve mid-run.
+#[test]
+fn a_cosine_sized_to_the_steps_is_kept_on_resume() {
+    let dir = tmp("cosine-budget");
+    let data = dataset(&dir, 6, Mode::Paste);
+    let set = training_set(&data, 1).unwrap();
+    let cfg = TrainConfig {
+        cosine_to_budget: true,
+        lr: 1e-3,
+        lr_min: 1e-4,
+        ..small_config()
+    };
+    let run = dir.join("run");
+    run_steps(&set, &cfg, &run, false, 4).unwrap();
+    assert_eq!(stored_cosine(&run), Some(4));
+    run_steps(&set, &cfg, &run, true, 6).unwrap();
+    assert_eq!(stored_cosine(&run), Some(4));
+    let cos = |s: f64| 1e-4 + 0.9e-3 * 0.5 * (1.0 + (std::f64::consts::PI * s / 4.0).cos());
+    assert_logged_rates(&run, &[cos(0.0), cos(1.0), cos(2.0), cos(3.0), 1e-4, 1e-4]);
+    // Without a budget in steps, the epochs' end is the budget: 2 epochs of 3 batches.
+    let epochs = TrainConfig { epochs: 2, ..cfg };
+    train(
+        &set,
+        &object(),
+        &epochs,
+        &dir.join("epochs"),
+        &RunOptions::default(),
+        |_, _| {},
+    )
+    .unwrap();
+    assert_eq!(stored_cosine(&dir.join("epochs")), Some(6));
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+/// With a deadline, the cosine is sized from the speed of the run's first steps: until then
+/// the rate is --lr, from then on it follows a cosine of the stored length, whose steps fit
+/// before the deadline, and a resumed run keeps that length.
+#[test]
+fn a_cosine_sized_to_a_deadline_is_measured_then_stored() {
+    let dir = tmp("cosine-deadline");
+    let data = dataset(&dir, 6, Mode::Paste);
+    let set = training_set(&data, 1).unwrap();
+    let cfg = TrainConfig {
+        cosine_to_budget: true,
+        lr: 1e-3,
+        lr_min: 1e-4,
+        epochs: 100_000,
+        checkpoint_every: 100_000,
+        ..small_config()
+    };
+    let run = dir.join("run");
+    // Long enough for the 23 steps of the probe and as many again in a debug build on a busy
+    // 2-core machine (0.2-0.4 s a step).
+    let budget = std::time::Duration::from_secs(25);
+    let t0 = std::time::Instant::now();
+    let opts = RunOptions {
+        deadline: Some(t0 + budget),
+        ..Default::default()
+    };
+    train(&set, &object(), &cfg, &run, &opts, |_, _| {}).unwrap();
+    let seconds = t0.elapsed().as_secs_f64();
+    let log = std::fs::read_to_string(run.join("log.csv")).unwrap();
+    let lrs = log_column(&log, "lr");
+    let n = stored_cosine(&run).expect("the cosine was not sized");
+    // Sized after 3 + 20 steps, to at least one step more.
+    assert!(
+        n > 23 && lrs.len() > 23,
+        "{n} steps sized, {} run",
+        lrs.len()
+    );
+    let cos =
+        |s: usize| 1e-4 + 0.9e-3 * 0.5 * (1.0 + (std::f64::consts::PI * s as f64 / n as f64).cos());
+    for (step, got) in lrs.iter().enumerate() {
+        let want = match step {
+            s if s < 23 => 1e-3,
+            s if s < n => cos(s),
+            _ => 1e-4,
+        };
+        assert!(
+            (got - want).abs() < 1e-12,
+            "step {step}: {got} against {want} ({n} steps)"
+        );
+    }
+    // The steps sized are those the speed fits: the run, stopped by its deadline, ran about
+    // as many. (Loose: a test machine's speed moves while tests share it.)
+    let ran = lrs.len() as f64;
+    assert!(
+        seconds >= budget.as_secs_f64() && (0.25..4.0).contains(&(n as f64 / ran)),
+        "{n} sized, {ran} run in {seconds:.1} s"
+    );
+    let more = RunOptions {
+        resume: true,
+        max_steps: Some(lrs.len() + 2),
+        ..Default::default()
+    };
+    train(&set, &object(), &cfg, &run, &more, |_, _| {}).unwrap();
+    assert_eq!(stored_cosine(&run), Some(n));
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
 /// A checkpoint whose optimiser state or GradNorm weights were damaged is refused on resume
 /// with an error naming it, instead of a panic inside libtorch or an index out of bounds.
 #[test]

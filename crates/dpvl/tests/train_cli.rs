@@ -397,3 +397,66 @@ fn the_default_recipe_is_zoom96_with_a_tenth_of_negative_windows() {
     assert_eq!((p.channel_gain, p.noise), (0.0, 0.0));
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+/// The schedule by default is one cosine sized to the run's budget (here --max-steps), which
+/// the checkpoint stores; `--schedule pvnet` is PVNet's decay, which a resume without
+/// `--schedule` keeps (as it does for runs saved before the choice existed); and a cosine
+/// length does not go with PVNet's decay.
+#[test]
+fn the_default_schedule_is_a_cosine_over_the_run_and_a_resume_keeps_its_own() {
+    let dir = tmp("schedule");
+    let data = dir.join("data");
+    synth_ape(&data, &[]);
+    let config = |run: &std::path::Path| {
+        let (meta, _) =
+            dpvl_net::checkpoint::load(&run.join("checkpoint.safetensors")).expect("a checkpoint");
+        meta.config
+    };
+    let cosine = dir.join("cosine");
+    ok(&train(
+        &data,
+        &cosine,
+        &["--batch", "2", "--max-steps", "2"],
+    ));
+    let c = config(&cosine);
+    assert_eq!(c["cosine_to_budget"].as_bool(), Some(true), "{c}");
+    assert_eq!(c["cosine_steps"].as_u64(), Some(2), "{c}");
+    // Resumed with more steps, it stays on its curve and says so.
+    let more = train(
+        &data,
+        &cosine,
+        &["--batch", "2", "--max-steps", "3", "--resume"],
+    );
+    ok(&more);
+    let err = String::from_utf8_lossy(&more.stderr);
+    assert!(err.contains("sized to 2 steps"), "{err}");
+    assert_eq!(config(&cosine)["cosine_steps"].as_u64(), Some(2));
+
+    let pvnet = dir.join("pvnet");
+    let flags = ["--batch", "2", "--max-steps", "1", "--schedule", "pvnet"];
+    ok(&train(&data, &pvnet, &flags));
+    let c = config(&pvnet);
+    assert_eq!(c["cosine_to_budget"].as_bool(), Some(false), "{c}");
+    assert!(c["cosine_steps"].is_null(), "{c}");
+    ok(&train(
+        &data,
+        &pvnet,
+        &["--batch", "2", "--max-steps", "2", "--resume"],
+    ));
+    assert_eq!(config(&pvnet)["cosine_to_budget"].as_bool(), Some(false));
+
+    let o = train(
+        &data,
+        &dir.join("both"),
+        &[
+            "--max-steps",
+            "1",
+            "--schedule",
+            "pvnet",
+            "--cosine-steps",
+            "5",
+        ],
+    );
+    fails_cleanly(&o, "--schedule pvnet");
+    std::fs::remove_dir_all(&dir).unwrap();
+}

@@ -218,6 +218,8 @@ fn demo(
         batch: 16,
         background_crops: 0.1,
         seed: a.seed,
+        // The recipe's one cosine over the run, sized to --train-minutes.
+        cosine_to_budget: true,
         ..Default::default()
     };
     let deadline = Instant::now() + budget;

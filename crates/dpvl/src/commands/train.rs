@@ -88,7 +88,8 @@ pub struct Args {
     pub resume: bool,
     #[command(flatten)]
     pub run: RunFlags,
-    /// Stop (with a checkpoint) after this many minutes.
+    /// Stop (with a checkpoint) after this many minutes (the cosine schedule is sized to
+    /// them).
     #[arg(long)]
     pub minutes: Option<f64>,
     /// Stop (with a checkpoint) after this many steps in all.
@@ -135,9 +136,15 @@ pub struct Args {
     /// with a scaled learning rate (0: none).
     #[arg(long, default_value_t = 0)]
     pub warmup_steps: usize,
-    /// Decay the learning rate along a cosine from --lr to --lr-min over this many steps
-    /// (then hold --lr-min), instead of PVNet's x0.85 every --lr-every-epochs. For runs
-    /// budgeted in steps: with --max-steps the same number, the run ends annealed.
+    /// The learning rate's schedule. cosine: from --lr to --lr-min along one cosine sized to
+    /// the run when it starts (to --max-steps or the epochs' end, or to the steps the speed
+    /// measured over its first steps fits in --minutes), so that the run ends annealed;
+    /// the zoom-in study's pick (docs/EXPERIMENTS.md, "The recipe the study picks"). pvnet:
+    /// x0.85 every --lr-every-epochs. Default: cosine for a new run, the run's own on
+    /// --resume.
+    #[arg(long, value_enum)]
+    pub schedule: Option<Schedule>,
+    /// The cosine's length in steps instead of the run's budget (then --lr-min is held).
     #[arg(long)]
     pub cosine_steps: Option<usize>,
     /// The learning rate's floor, for either schedule.
@@ -162,6 +169,44 @@ pub struct Args {
     /// How many held-out images to score (for both the losses and the IoU).
     #[arg(long, default_value_t = 50)]
     pub val_count: usize,
+}
+
+/// `--schedule`'s choices.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum Schedule {
+    Cosine,
+    Pvnet,
+}
+
+/// Whether the cosine is sized to the run's budget (`TrainConfig::cosine_to_budget`):
+/// `--schedule`, else the resumed run's own choice, else the cosine; an explicit
+/// `--cosine-steps` sets the length itself.
+fn cosine_to_budget(a: &Args) -> Result<bool> {
+    if a.cosine_steps.is_some() {
+        if a.schedule == Some(Schedule::Pvnet) {
+            bail!("--cosine-steps is the cosine's length: it does not go with --schedule pvnet");
+        }
+        return Ok(false);
+    }
+    let ckpt = dpvl_net::train::checkpoint_path(&a.out);
+    let schedule = match a.schedule {
+        Some(s) => s,
+        // A run saved before the choice existed has none in its config: PVNet's decay, or its
+        // --cosine-steps, which the resume must repeat.
+        None if a.resume && ckpt.is_file() => {
+            let (meta, _) = dpvl_net::checkpoint::load(&ckpt)?;
+            match meta
+                .config
+                .get("cosine_to_budget")
+                .and_then(|v| v.as_bool())
+            {
+                Some(true) => Schedule::Cosine,
+                _ => Schedule::Pvnet,
+            }
+        }
+        None => Schedule::Cosine,
+    };
+    Ok(schedule == Schedule::Cosine)
 }
 
 /// `--jitter`'s four comma-separated numbers (their ranges are checked with the rest of the
@@ -202,6 +247,7 @@ pub fn run(a: Args) -> Result<()> {
         vector_loss: !a.no_vector_loss,
         warmup_steps: a.warmup_steps,
         cosine_steps: a.cosine_steps,
+        cosine_to_budget: cosine_to_budget(&a)?,
         lr_min: a.lr_min,
         photometric: Photometric {
             brightness: a.jitter[0],
