@@ -5,6 +5,7 @@
 pub mod background;
 pub mod compose;
 pub mod dataset;
+pub mod outline;
 pub mod poses;
 pub mod raster;
 

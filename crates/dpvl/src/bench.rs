@@ -12,7 +12,8 @@ use anyhow::{Context, Result};
 use dpvl_geometry::voting::{vote_keypoints, VectorField, VoteConfig};
 use dpvl_geometry::{epnp, solve_pnp, Camera, Pose};
 use dpvl_net::precision::Precision;
-use dpvl_render::raster::{closed_and_outward, silhouette_overlap};
+use dpvl_render::outline::ClosedMesh;
+use dpvl_render::raster::silhouette_overlap;
 use nalgebra::{Point2, Vector3};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -231,7 +232,12 @@ pub struct SilhouetteBench {
     pub ms_all_faces: f64,
     pub ms_front_faces: f64,
     pub speedup: f64,
-    /// Whether the two counted the same pixels in every view (they must, for a closed mesh).
+    /// The searches' render of a closed mesh: counted from its contour edges
+    /// (`dpvl_render::outline`); `None` for a mesh that is not closed.
+    pub ms_contour: Option<f64>,
+    /// Front faces' time over the contour's.
+    pub contour_speedup: Option<f64>,
+    /// Whether they all counted the same pixels in every view (they must, for a closed mesh).
     pub same_counts: bool,
 }
 
@@ -271,15 +277,37 @@ pub fn bench_silhouette(mesh: &dpvl_data::Mesh, side_px: f64, runs: usize) -> Si
         }) / views.len() as f64
     };
     let (all, front) = (time(false), time(true));
+    let closed = ClosedMesh::new(mesh.clone());
+    let labels: Vec<u8> = mask.iter().map(|&m| m as u8).collect();
+    let contour_counts = |c: &ClosedMesh| -> Vec<(u64, u64)> {
+        views
+            .iter()
+            .map(|p| {
+                let [outside, inside] = c.label_counts::<2>(&cam, p, &labels);
+                (inside, outside)
+            })
+            .collect()
+    };
+    let contour = closed.as_ref().map(|c| {
+        median_ms(runs, || {
+            std::hint::black_box(contour_counts(c));
+        }) / views.len() as f64
+    });
+    let reference = counts(true);
     SilhouetteBench {
         triangles: mesh.faces.len(),
-        closed: closed_and_outward(mesh),
+        closed: closed.is_some(),
         side_px,
         views: views.len(),
         ms_all_faces: all,
         ms_front_faces: front,
         speedup: all / front,
-        same_counts: counts(false) == counts(true),
+        ms_contour: contour,
+        contour_speedup: contour.map(|c| front / c),
+        same_counts: counts(false) == reference
+            && closed
+                .as_ref()
+                .is_none_or(|c| contour_counts(c) == reference),
     }
 }
 

@@ -15,26 +15,39 @@ use dpvl_data::Mesh;
 use dpvl_geometry::crop::mask_box;
 use dpvl_geometry::pnp::solve_pnp;
 use dpvl_geometry::{Camera, Pose};
-use dpvl_render::raster::{closed_and_outward, silhouette_label_counts};
+use dpvl_render::outline::ClosedMesh;
+use dpvl_render::raster::silhouette_label_counts;
 use nalgebra::{Point2, Rotation3, Vector3};
 use rayon::prelude::*;
 
-/// The object's mesh as the searches render it: with whether its back faces may be skipped,
-/// decided once, because each search renders it hundreds of times.
+/// The object's mesh as the searches render it, prepared once, because each search renders
+/// it hundreds of times: a closed, outward-wound mesh is counted from its contour edges alone
+/// ([`ClosedMesh`]: the same pixels as filling its front faces, 2.1-2.9x faster at the
+/// searches' 128 pixels), any other by filling every face.
 #[derive(Clone, Debug)]
 pub struct SilhouetteModel {
     pub mesh: Mesh,
-    /// The mesh is closed and wound outwards ([`closed_and_outward`]), so that its front faces
-    /// alone cover its outline: each render then does half the work.
+    /// The mesh is closed and wound outwards (`closed_and_outward`), so that its front faces
+    /// alone cover its outline, and where they change is its contour.
     pub cull_back_faces: bool,
+    closed: Option<ClosedMesh>,
 }
 
 impl SilhouetteModel {
     pub fn new(mesh: Mesh) -> SilhouetteModel {
-        let cull_back_faces = closed_and_outward(&mesh);
+        let closed = ClosedMesh::new(mesh.clone());
         SilhouetteModel {
+            cull_back_faces: closed.is_some(),
             mesh,
-            cull_back_faces,
+            closed,
+        }
+    }
+
+    /// How many of the silhouette's pixels at `pose` carry each of `labels`' 3 labels.
+    fn label_counts(&self, cam: &Camera, pose: &Pose, labels: &[u8]) -> [u64; 3] {
+        match &self.closed {
+            Some(c) => c.label_counts::<3>(cam, pose, labels),
+            None => silhouette_label_counts::<3>(cam, &self.mesh, pose, labels, false),
         }
     }
 }
@@ -170,8 +183,7 @@ pub fn silhouette_agreement(
     labels: &[u8],
     outside_cost: f64,
 ) -> f64 {
-    let [_far, near, inside] =
-        silhouette_label_counts::<3>(cam, &model.mesh, pose, labels, model.cull_back_faces);
+    let [_far, near, inside] = model.label_counts(cam, pose, labels);
     inside as f64 - outside_cost * near as f64
 }
 

@@ -256,14 +256,18 @@ pub fn run(which: Bench) -> Result<()> {
                 println!("{}", serde_json::to_string_pretty(&b)?);
             } else {
                 println!(
-                    "silhouette render, {} triangles ({}), {:.0} px across, mean of {} views, median of {runs}: all faces {:.3} ms, front faces {:.3} ms ({:.2}x){}",
+                    "silhouette render, {} triangles ({}), {:.0} px across, mean of {} views, median of {runs}: all faces {:.3} ms, front faces {:.3} ms ({:.2}x){}{}",
                     b.triangles,
-                    if b.closed { "closed: the searches cull" } else { "open: the searches render all faces" },
+                    if b.closed { "closed: the searches count its contour" } else { "open: the searches render all faces" },
                     b.side_px,
                     b.views,
                     b.ms_all_faces,
                     b.ms_front_faces,
                     b.speedup,
+                    match (b.ms_contour, b.contour_speedup) {
+                        (Some(ms), Some(x)) => format!(", contour {ms:.3} ms ({x:.2}x the front faces)"),
+                        _ => String::new(),
+                    },
                     if b.same_counts { ", the same pixels" } else { ", DIFFERENT pixels" }
                 );
             }
