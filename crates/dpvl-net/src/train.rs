@@ -84,7 +84,8 @@ impl TrainConfig {
     pub fn learning_rate(&self, step: usize, epoch: usize) -> f64 {
         let scheduled = match self.cosine_steps {
             Some(n) => cosine_learning_rate(self.lr, self.lr_min, n, step),
-            // Not sized yet (the first steps of a run with a deadline): the cosine's start.
+            // Not sized yet (the first steps of a run with a deadline): `train` follows the
+            // cosine over the run's steps until then, of which this is the start.
             None if self.cosine_to_budget => self.lr,
             None => learning_rate(
                 self.lr,
@@ -810,9 +811,14 @@ pub fn train(
         .epochs
         .saturating_mul(per_epoch)
         .min(max_steps.unwrap_or(usize::MAX));
-    if sched.cosine_to_budget && sched.cosine_steps.is_none() && deadline.is_none() {
+    // Sized now unless the deadline may end the run first and the probe has steps to run in:
+    // then until the probe, the rate follows the cosine over the steps (`provisional`).
+    let probe_fits = total_steps > start + ProbeTimer::SKIP + ProbeTimer::STEPS;
+    if sched.cosine_to_budget && sched.cosine_steps.is_none() && !(deadline.is_some() && probe_fits)
+    {
         sched.cosine_steps = Some(total_steps.max(1));
     }
+    let provisional = total_steps.max(1);
     // A resumed run given more steps than its cosine was sized to (with a deadline, how many
     // it gets is not known yet).
     let beyond = |n: usize| cfg.cosine_to_budget && deadline.is_none() && n < total_steps;
@@ -890,7 +896,14 @@ pub fn train(
                 .context("the batch producer stopped")??
                 .to_device(device);
             let epoch = step / per_epoch;
-            let lr = sched.learning_rate(step, epoch);
+            let lr = match sched.cosine_steps {
+                None if sched.cosine_to_budget => warmed_up(
+                    cosine_learning_rate(sched.lr, sched.lr_min, provisional, step),
+                    step,
+                    sched.warmup_steps,
+                ),
+                _ => sched.learning_rate(step, epoch),
+            };
             for p in &params {
                 let mut g = p.grad();
                 if g.defined() {

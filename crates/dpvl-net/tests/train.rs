@@ -243,6 +243,16 @@ fn a_cosine_sized_to_the_steps_is_kept_on_resume() {
     assert_eq!(stored_cosine(&run), Some(4));
     let cos = |s: f64| 1e-4 + 0.9e-3 * 0.5 * (1.0 + (std::f64::consts::PI * s / 4.0).cos());
     assert_logged_rates(&run, &[cos(0.0), cos(1.0), cos(2.0), cos(3.0), 1e-4, 1e-4]);
+    // A deadline too with fewer steps than the probe needs: sized to the steps at once, not
+    // left at --lr for want of a measured speed.
+    let far = RunOptions {
+        deadline: Some(std::time::Instant::now() + std::time::Duration::from_secs(3600)),
+        max_steps: Some(4),
+        ..Default::default()
+    };
+    train(&set, &object(), &cfg, &dir.join("both"), &far, |_, _| {}).unwrap();
+    assert_eq!(stored_cosine(&dir.join("both")), Some(4));
+    assert_logged_rates(&dir.join("both"), &[cos(0.0), cos(1.0), cos(2.0), cos(3.0)]);
     // Without a budget in steps, the epochs' end is the budget: 2 epochs of 3 batches.
     let epochs = TrainConfig { epochs: 2, ..cfg };
     train(
@@ -259,8 +269,8 @@ fn a_cosine_sized_to_the_steps_is_kept_on_resume() {
 }
 
 /// With a deadline, the cosine is sized from the speed of the run's first steps: until then
-/// the rate is --lr, from then on it follows a cosine of the stored length, whose steps fit
-/// before the deadline, and a resumed run keeps that length.
+/// the rate follows the cosine over the run's steps, from then on a cosine of the stored
+/// length, whose steps fit before the deadline, and a resumed run keeps that length.
 #[test]
 fn a_cosine_sized_to_a_deadline_is_measured_then_stored() {
     let dir = tmp("cosine-deadline");
@@ -276,8 +286,8 @@ fn a_cosine_sized_to_a_deadline_is_measured_then_stored() {
     };
     let run = dir.join("run");
     // Long enough for the 23 steps of the probe and as many again in a debug build on a busy
-    // 2-core machine (0.2-0.4 s a step).
-    let budget = std::time::Duration::from_secs(25);
+    // 2-core machine (0.2-0.4 s a step alone, more beside the other tests).
+    let budget = std::time::Duration::from_secs(45);
     let t0 = std::time::Instant::now();
     let opts = RunOptions {
         deadline: Some(t0 + budget),
@@ -298,7 +308,10 @@ fn a_cosine_sized_to_a_deadline_is_measured_then_stored() {
         |s: usize| 1e-4 + 0.9e-3 * 0.5 * (1.0 + (std::f64::consts::PI * s as f64 / n as f64).cos());
     for (step, got) in lrs.iter().enumerate() {
         let want = match step {
-            s if s < 23 => 1e-3,
+            // Until the probe, the cosine over the epochs' 300,000 steps.
+            s if s < 23 => {
+                1e-4 + 0.9e-3 * 0.5 * (1.0 + (std::f64::consts::PI * s as f64 / 3e5).cos())
+            }
             s if s < n => cos(s),
             _ => 1e-4,
         };
@@ -316,7 +329,8 @@ fn a_cosine_sized_to_a_deadline_is_measured_then_stored() {
     );
     let more = RunOptions {
         resume: true,
-        max_steps: Some(lrs.len() + 2),
+        // Past both the steps run and the cosine: one sized again would be this long.
+        max_steps: Some(n.max(lrs.len()) + 5),
         ..Default::default()
     };
     train(&set, &object(), &cfg, &run, &more, |_, _| {}).unwrap();

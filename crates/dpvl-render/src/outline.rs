@@ -148,10 +148,11 @@ impl ClosedMesh {
 }
 
 /// The mesh's vertices on the image plane (px), or `None` when one is nearer than
-/// [`NEAR_MM`] or does not project to a finite point.
+/// [`NEAR_MM`] or projects a billion pixels or more away (or to no point).
 fn project(cam: &Camera, mesh: &Mesh, pose: &Pose) -> Option<Vec<[f64; 2]>> {
     // One test for all of them after the loop, which then has no branch to keep it from
-    // vectorising.
+    // vectorising. Beyond a billion pixels the two counters' rounding could part (the
+    // rasteriser's edge functions overflow there): such poses go to the rasteriser.
     let mut ok = true;
     let screen = mesh
         .vertices
@@ -159,7 +160,7 @@ fn project(cam: &Camera, mesh: &Mesh, pose: &Pose) -> Option<Vec<[f64; 2]>> {
         .map(|v| {
             let p = pose.transform(&Vector3::new(v[0] as f64, v[1] as f64, v[2] as f64));
             let s = [cam.fx * p.x / p.z + cam.cx, cam.fy * p.y / p.z + cam.cy];
-            ok &= p.z >= NEAR_MM && s[0].is_finite() && s[1].is_finite();
+            ok &= p.z >= NEAR_MM && s[0].abs() < 1e9 && s[1].abs() < 1e9;
             s
         })
         .collect();

@@ -86,6 +86,10 @@ pub enum Bench {
         /// --silhouette-no-leave-one-out`.
         #[arg(long, requires = "model", conflicts_with_all = ["no_silhouette_pose", "silhouette_one_start"])]
         silhouette_no_leave_one_out: bool,
+        /// With --model: search from this many of the ranked starts, as `predict
+        /// --silhouette-starts`.
+        #[arg(long, requires = "model", value_parser = clap::value_parser!(u32).range(1..=11), conflicts_with_all = ["no_silhouette_pose", "silhouette_one_start"])]
+        silhouette_starts: Option<u32>,
         /// Zoom-in: how many of the locator's regions are zoomed in on (as `predict`).
         #[arg(long, default_value_t = 3, value_parser = clap::value_parser!(u16).range(1..=64))]
         locator_candidates: u16,
@@ -183,6 +187,7 @@ pub fn run(which: Bench) -> Result<()> {
             no_silhouette_pose,
             silhouette_one_start,
             silhouette_no_leave_one_out,
+            silhouette_starts,
             locator_candidates,
             zoom_refinements,
             zoom_input,
@@ -198,9 +203,11 @@ pub fn run(which: Bench) -> Result<()> {
                 zoom_input,
                 silhouette_depth: Some(crate::silhouette_depth::DepthSearch {
                     pose: (!no_silhouette_pose).then(|| {
+                        let d = crate::silhouette_depth::PoseSearch::default();
                         let ps = crate::silhouette_depth::PoseSearch {
                             leave_one_out: !silhouette_no_leave_one_out,
-                            ..Default::default()
+                            starts: silhouette_starts.map_or(d.starts, |n| n as usize),
+                            ..d
                         };
                         if silhouette_one_start {
                             ps.one_start()

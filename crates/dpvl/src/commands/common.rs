@@ -246,6 +246,12 @@ pub struct PredictFlags {
     /// ones with a keypoint left out (the search before those, for comparison).
     #[arg(long, conflicts_with_all = ["no_silhouette_pose", "no_silhouette_depth", "silhouette_one_start"])]
     pub silhouette_no_leave_one_out: bool,
+    /// The silhouette's pose search: search from this many of the ranked starts (default:
+    /// `PoseSearch`'s, 2; at most as many as there are candidates), each costing about as
+    /// much as the first. 1 still ranks the candidates and searches from the best, where
+    /// --silhouette-one-start searches from --pnp's pose alone.
+    #[arg(long, value_parser = clap::value_parser!(u32).range(1..=11), conflicts_with_all = ["no_silhouette_pose", "no_silhouette_depth", "silhouette_one_start"])]
+    pub silhouette_starts: Option<u32>,
     /// For a model with the amodal head (`train --amodal`): the silhouette searches judge by
     /// its whole mask when the visible mask has fewer than this share of its pixels, else by
     /// the visible mask (0: never the whole mask; inf, the default: whenever the whole mask is
@@ -276,6 +282,7 @@ impl PredictFlags {
                             .silhouette_keypoint_weight
                             .unwrap_or(d.keypoint_weight),
                         leave_one_out: !self.silhouette_no_leave_one_out,
+                        starts: self.silhouette_starts.map_or(d.starts, |n| n as usize),
                         ..d
                     };
                     if self.silhouette_one_start {
