@@ -236,6 +236,8 @@ fn benchmarks_refuse_zero_runs_and_find_their_cases_anywhere() {
     assert_eq!(v["closed"], true, "{v}");
     assert_eq!(v["same_counts"], true, "{v}");
     assert_eq!(v["triangles"], 11678, "{v}");
+    // The closed ape is timed with the contour counter too.
+    assert!(v["ms_contour"].as_f64().is_some_and(|ms| ms > 0.0), "{v}");
     let o = dpvl(&["bench", "silhouette", "--model", ape, "--side", "0"], "");
     assert_eq!(o.status.code(), Some(2));
 }
@@ -253,6 +255,8 @@ fn silhouette_settings_with_the_search_off_are_refused() {
         ),
         (&["--silhouette-no-leave-one-out"], "--no-silhouette-pose"),
         (&["--silhouette-no-leave-one-out"], "--silhouette-one-start"),
+        (&["--silhouette-starts", "4"], "--no-silhouette-pose"),
+        (&["--silhouette-starts", "4"], "--silhouette-one-start"),
         (&["--zoom-input", "128"], "--no-zoom"),
         (
             &["--silhouette-outside-band", "0.1"],
@@ -284,6 +288,8 @@ fn silhouette_settings_with_the_search_off_are_refused() {
         &["--silhouette-outside-band", "inf"],
         &["--silhouette-whole-below", "0"],
         &["--silhouette-whole-below", "inf"],
+        &["--silhouette-starts", "1"],
+        &["--silhouette-starts", "11"],
     ] {
         let o = predict_nothing(ok);
         assert_eq!(
@@ -299,6 +305,13 @@ fn silhouette_settings_with_the_search_off_are_refused() {
         let err = String::from_utf8_lossy(&o.stderr);
         assert_eq!(o.status.code(), Some(2), "{bad}: {err}");
         assert!(err.contains("--silhouette-outside-band"), "{bad}: {err}");
+    }
+    // No start, or more than the 11 candidates there are.
+    for bad in ["0", "12", "two"] {
+        let o = predict_nothing(&[&format!("--silhouette-starts={bad}")]);
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert_eq!(o.status.code(), Some(2), "{bad}: {err}");
+        assert!(err.contains("--silhouette-starts"), "{bad}: {err}");
     }
     for bad in ["-0.5", "NaN", "half"] {
         let o = predict_nothing(&[&format!("--silhouette-whole-below={bad}")]);
