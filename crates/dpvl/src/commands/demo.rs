@@ -401,9 +401,9 @@ fn write_report(
     }
     s += "\n## A short training run from scratch\n\n";
     s += &format!(
-        "{} synthetic training images (procedural backgrounds, upright views, seed {}), the shipped model's \
-         recipe (zoom-in crops 96x96, batch 16, DPVL lambda 1e-3) from random weights: {} steps \
-         in {:.1} min",
+        "{} synthetic training images (procedural backgrounds, upright views, seed {}), the zoom-in \
+         study's recipe (zoom-in crops 96x96, batch 16, DPVL lambda 1e-3, one cosine over the \
+         run's minutes) from random weights: {} steps in {:.1} min",
         a.train_images, a.seed, run.steps, run.minutes
     );
     if let Some((seg, vec)) = run.last {
