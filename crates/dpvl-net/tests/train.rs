@@ -189,7 +189,7 @@ fn the_cosine_schedule_is_logged_resumed_and_fixed_for_the_run() {
     let run = dir.join("run");
     run_steps(&set, &cfg, &run, false, 3).unwrap();
     run_steps(&set, &cfg, &run, true, 6).unwrap();
-    let cos = |s: f64| 1e-4 + 0.9e-3 * 0.5 * (1.0 + (std::f64::consts::PI * s / 4.0).cos());
+    let cos = |s: f64| cosine_1e3_to_1e4(4.0, s);
     assert_logged_rates(
         &run,
         &[cos(0.0) / 2.0, cos(1.0), cos(2.0), cos(3.0), 1e-4, 1e-4],
@@ -213,6 +213,12 @@ fn the_cosine_schedule_is_logged_resumed_and_fixed_for_the_run() {
         .to_string();
     assert!(e.contains("--cosine-steps"), "{e}");
     std::fs::remove_dir_all(&dir).unwrap();
+}
+
+/// The rate a cosine from 1e-3 to 1e-4 over `n` steps gives at `step`, written out here
+/// rather than taken from the library it checks.
+fn cosine_1e3_to_1e4(n: f64, step: f64) -> f64 {
+    1e-4 + 0.9e-3 * 0.5 * (1.0 + (std::f64::consts::PI * step / n).cos())
 }
 
 /// The cosine the checkpoint says the run follows.
@@ -241,7 +247,7 @@ fn a_cosine_sized_to_the_steps_is_kept_on_resume() {
     assert_eq!(stored_cosine(&run), Some(4));
     run_steps(&set, &cfg, &run, true, 6).unwrap();
     assert_eq!(stored_cosine(&run), Some(4));
-    let cos = |s: f64| 1e-4 + 0.9e-3 * 0.5 * (1.0 + (std::f64::consts::PI * s / 4.0).cos());
+    let cos = |s: f64| cosine_1e3_to_1e4(4.0, s);
     assert_logged_rates(&run, &[cos(0.0), cos(1.0), cos(2.0), cos(3.0), 1e-4, 1e-4]);
     // A deadline too with fewer steps than the probe needs: sized to the steps at once, not
     // left at --lr for want of a measured speed.
@@ -304,14 +310,11 @@ fn a_cosine_sized_to_a_deadline_is_measured_then_stored() {
         "{n} steps sized, {} run",
         lrs.len()
     );
-    let cos =
-        |s: usize| 1e-4 + 0.9e-3 * 0.5 * (1.0 + (std::f64::consts::PI * s as f64 / n as f64).cos());
+    let cos = |s: usize| cosine_1e3_to_1e4(n as f64, s as f64);
     for (step, got) in lrs.iter().enumerate() {
         let want = match step {
             // Until the probe, the cosine over the epochs' 300,000 steps.
-            s if s < 23 => {
-                1e-4 + 0.9e-3 * 0.5 * (1.0 + (std::f64::consts::PI * s as f64 / 3e5).cos())
-            }
+            s if s < 23 => cosine_1e3_to_1e4(3e5, s as f64),
             s if s < n => cos(s),
             _ => 1e-4,
         };

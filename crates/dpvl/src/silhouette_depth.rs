@@ -27,20 +27,23 @@ use rayon::prelude::*;
 #[derive(Clone, Debug)]
 pub struct SilhouetteModel {
     pub mesh: Mesh,
-    /// The mesh is closed and wound outwards (`closed_and_outward`), so that its front faces
-    /// alone cover its outline, and where they change is its contour.
-    pub cull_back_faces: bool,
+    /// The mesh when it is closed and wound outwards (`closed_and_outward`), so that its front
+    /// faces alone cover its outline, and where they change is its contour.
     closed: Option<ClosedMesh>,
 }
 
 impl SilhouetteModel {
     pub fn new(mesh: Mesh) -> SilhouetteModel {
-        let closed = ClosedMesh::new(mesh.clone());
         SilhouetteModel {
-            cull_back_faces: closed.is_some(),
+            closed: ClosedMesh::new(mesh.clone()),
             mesh,
-            closed,
         }
+    }
+
+    /// Whether the mesh is closed and wound outwards: counted from its contour, its back
+    /// faces never drawn.
+    pub fn is_closed(&self) -> bool {
+        self.closed.is_some()
     }
 
     /// How many of the silhouette's pixels at `pose` carry each of `labels`' 3 labels.
@@ -583,8 +586,8 @@ mod tests {
 
     fn ape_model() -> SilhouetteModel {
         let m = SilhouetteModel::new(ape());
-        // The embedded ape is closed: the searches below run with back faces culled.
-        assert!(m.cull_back_faces);
+        // The embedded ape is closed: the searches below count its contour.
+        assert!(m.is_closed());
         m
     }
 

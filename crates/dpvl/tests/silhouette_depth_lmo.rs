@@ -17,9 +17,9 @@ fn real_visible_masks_bring_a_wrong_distance_back() {
     let search = DepthSearch::default();
     let meshes = ds.read_meshes().unwrap();
     for obj in [1, 8] {
-        // Both meshes are closed, so the search renders front faces only (as in predict).
+        // Both meshes are closed, so the search counts their contours (as in predict).
         let model = SilhouetteModel::new(meshes[&obj].clone());
-        assert!(model.cull_back_faces, "object {obj}");
+        assert!(model.is_closed(), "object {obj}");
         let mut errors = vec![];
         let mut n = 0;
         for scene in &ds.scenes {
