@@ -154,7 +154,58 @@ pub fn load(path: &Path) -> Result<(Meta, HashMap<String, Tensor>)> {
     }
     let bytes = Vec::<u8>::try_from(&meta_t)
         .map_err(|e| anyhow::anyhow!("{}: corrupt checkpoint metadata ({e})", path.display()))?;
-    let meta: Meta = serde_json::from_slice(&bytes)
+    Ok((parse_meta(path, &bytes)?, map))
+}
+
+/// The safetensors format's own bound on its JSON header.
+const MAX_HEADER: u64 = 100_000_000;
+
+/// Reads a checkpoint's metadata alone: its header and the metadata's bytes, not the
+/// weights and optimiser moments (about 150 MB for PVNet), for callers that need only the
+/// step or the config. The tensors are not read, so a file torn after its metadata passes
+/// here and fails in [`load`].
+pub fn load_meta(path: &Path) -> Result<Meta> {
+    use std::io::{Read, Seek, SeekFrom};
+    if !path.is_file() {
+        bail!("{}: no such checkpoint", path.display());
+    }
+    let unreadable =
+        |why: &str| anyhow::anyhow!("{}: not a readable checkpoint ({why})", path.display());
+    let mut f =
+        std::fs::File::open(path).with_context(|| format!("cannot open {}", path.display()))?;
+    let len = f.metadata()?.len();
+    let mut n = [0u8; 8];
+    f.read_exact(&mut n)
+        .map_err(|_| unreadable("shorter than its header"))?;
+    let n = u64::from_le_bytes(n);
+    if n > MAX_HEADER || n > len.saturating_sub(8) {
+        return Err(unreadable("its header's length is past the file's end"));
+    }
+    let mut header = vec![0u8; n as usize];
+    f.read_exact(&mut header)
+        .map_err(|_| unreadable("torn header"))?;
+    let header: serde_json::Value =
+        serde_json::from_slice(&header).map_err(|_| unreadable("its header is not JSON"))?;
+    let entry = header
+        .get(META)
+        .with_context(|| format!("{}: not a dpvl checkpoint (no metadata)", path.display()))?;
+    let offsets = entry
+        .get("data_offsets")
+        .and_then(|o| serde_json::from_value::<[u64; 2]>(o.clone()).ok());
+    let (start, end) = match (entry.get("dtype").and_then(|d| d.as_str()), offsets) {
+        (Some("U8"), Some([a, b])) if a <= b && b <= len - 8 - n => (8 + n + a, 8 + n + b),
+        _ => bail!("{}: corrupt checkpoint metadata", path.display()),
+    };
+    let mut bytes = vec![0u8; (end - start) as usize];
+    f.seek(SeekFrom::Start(start))?;
+    f.read_exact(&mut bytes)
+        .map_err(|_| unreadable("torn metadata"))?;
+    parse_meta(path, &bytes)
+}
+
+/// The metadata from its stored bytes, checked as [`load`] checks it.
+fn parse_meta(path: &Path, bytes: &[u8]) -> Result<Meta> {
+    let meta: Meta = serde_json::from_slice(bytes)
         .with_context(|| format!("{}: corrupt checkpoint metadata", path.display()))?;
     if meta.format != FORMAT {
         bail!(
@@ -165,7 +216,7 @@ pub fn load(path: &Path) -> Result<(Meta, HashMap<String, Tensor>)> {
     }
     meta.check()
         .map_err(|e| anyhow::anyhow!("{}: corrupt checkpoint metadata: {e}", path.display()))?;
-    Ok((meta, map))
+    Ok(meta)
 }
 
 /// Beyond any object or camera (mm, px): a larger number is an edited or corrupt file, and
@@ -315,6 +366,63 @@ mod tests {
             assert!(e.contains("not finite"), "{kind:?}: {e}");
             assert!(!out.exists());
         }
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    /// The metadata read alone is the metadata `load` reads, and a file cut or foreign
+    /// anywhere before its end is an error, never a panic or a huge allocation.
+    #[test]
+    fn the_metadata_alone_is_what_load_reads_and_a_torn_file_is_refused() {
+        let dir = std::env::temp_dir().join(format!("dpvl-meta-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let ckpt = dir.join("checkpoint.safetensors");
+        let mut m = meta();
+        m.step = 1234;
+        m.config = serde_json::json!({"cosine_steps": 367});
+        let w = Tensor::randn([4000], (Kind::Float, tch::Device::Cpu));
+        save(&ckpt, &m, &[("model.w".to_string(), w)]).unwrap();
+        assert_eq!(load_meta(&ckpt).unwrap(), load(&ckpt).unwrap().0);
+        assert_eq!(load_meta(&ckpt).unwrap().step, 1234);
+
+        let bytes = std::fs::read(&ckpt).unwrap();
+        let torn = dir.join("torn.safetensors");
+        let n = u64::from_le_bytes(bytes[..8].try_into().unwrap()) as usize;
+        let header: serde_json::Value = serde_json::from_slice(&bytes[8..8 + n]).unwrap();
+        let [a, b]: [usize; 2] =
+            serde_json::from_value(header[META]["data_offsets"].clone()).unwrap();
+        // Cut inside the length, inside the header, and inside the metadata's bytes.
+        for cut in [0, 5, 8 + n / 2, 8 + n + a + 1, 8 + n + b - 1] {
+            std::fs::write(&torn, &bytes[..cut]).unwrap();
+            let got = load_meta(&torn);
+            assert!(got.is_err(), "cut at {cut} of {}", bytes.len());
+            assert!(got.unwrap_err().to_string().contains("torn.safetensors"));
+        }
+        // Offsets past the end, with the file whole.
+        let mut past = header.clone();
+        past[META]["data_offsets"] = serde_json::json!([a, bytes.len()]);
+        let past = serde_json::to_vec(&past).unwrap();
+        let mut edited = (past.len() as u64).to_le_bytes().to_vec();
+        edited.extend_from_slice(&past);
+        edited.extend_from_slice(&bytes[8 + n..]);
+        std::fs::write(&torn, &edited).unwrap();
+        let e = load_meta(&torn).unwrap_err().to_string();
+        assert!(e.contains("corrupt checkpoint metadata"), "{e}");
+        // A header length far past the file's end is refused before anything is allocated.
+        let mut absurd = bytes.clone();
+        absurd[..8].copy_from_slice(&u64::MAX.to_le_bytes());
+        std::fs::write(&torn, &absurd).unwrap();
+        let e = load_meta(&torn).unwrap_err().to_string();
+        assert!(e.contains("past the file's end"), "{e}");
+        // A safetensors file of another program's.
+        let other = dir.join("other.safetensors");
+        Tensor::write_safetensors(
+            &[("w", Tensor::ones([3], (Kind::Float, tch::Device::Cpu)))],
+            &other,
+        )
+        .unwrap();
+        let e = load_meta(&other).unwrap_err().to_string();
+        assert!(e.contains("no metadata"), "{e}");
+        assert!(load_meta(&dir.join("absent.safetensors")).is_err());
         std::fs::remove_dir_all(&dir).unwrap();
     }
 

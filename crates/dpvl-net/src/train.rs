@@ -409,6 +409,26 @@ pub fn changed_settings(saved: &TrainConfig, now: &TrainConfig) -> Result<Vec<St
         .collect())
 }
 
+/// What a resume that changes the schedule's kind should do instead, since
+/// `cosine_to_budget: true -> false` alone does not say which flag it came from.
+fn schedule_hint(saved: &TrainConfig, now: &TrainConfig) -> String {
+    let steps = |c: &TrainConfig| c.cosine_steps;
+    match (saved.cosine_to_budget, now.cosine_to_budget, steps(saved)) {
+        (true, false, n) => format!(
+            ". This run's cosine was sized to its budget when it started ({}); resume without --cosine-steps and --schedule to stay on it",
+            n.map_or("its length not yet measured".to_string(), |n| format!("{n} steps"))
+        ),
+        (false, b, Some(n)) if b || steps(now) != Some(n) => format!(
+            ". This run follows the cosine of --cosine-steps {n}; resume with --cosine-steps {n} and without --schedule"
+        ),
+        (false, true, None) => {
+            ". This run follows PVNet's decay; resume without --schedule, or with --schedule pvnet"
+                .to_string()
+        }
+        _ => String::new(),
+    }
+}
+
 /// Where a run keeps its files.
 pub fn checkpoint_path(run: &Path) -> PathBuf {
     run.join("checkpoint.safetensors")
@@ -741,9 +761,10 @@ pub fn train(
         let changed = changed_settings(&saved, &sched)?;
         if !changed.is_empty() {
             bail!(
-                "{} was trained with other settings: {}. Resume with the same ones (only --epochs, --max-steps, --minutes and --checkpoint-every may change)",
+                "{} was trained with other settings: {}. Resume with the same ones (only --epochs, --max-steps, --minutes and --checkpoint-every may change){}",
                 ckpt.display(),
-                changed.join(", ")
+                changed.join(", "),
+                schedule_hint(&saved, &sched)
             );
         }
         model.load_weights(&tensors, &ckpt)?;

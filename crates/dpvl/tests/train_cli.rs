@@ -458,5 +458,37 @@ fn the_default_schedule_is_a_cosine_over_the_run_and_a_resume_keeps_its_own() {
         ],
     );
     fails_cleanly(&o, "--schedule pvnet");
+
+    // A resume that changes the schedule's kind is refused, and told which flags keep it.
+    let resume = |run: &std::path::Path, more: &[&str]| {
+        let mut flags = vec!["--batch", "2", "--max-steps", "4", "--resume"];
+        flags.extend_from_slice(more);
+        train(&data, run, &flags)
+    };
+    let before = std::fs::read(cosine.join("checkpoint.safetensors")).unwrap();
+    let o = resume(&cosine, &["--cosine-steps", "5"]);
+    fails_cleanly(&o, "sized to its budget when it started (2 steps)");
+    fails_cleanly(&o, "resume without --cosine-steps and --schedule");
+    let o = resume(&cosine, &["--schedule", "pvnet"]);
+    fails_cleanly(&o, "resume without --cosine-steps and --schedule");
+    assert_eq!(
+        std::fs::read(cosine.join("checkpoint.safetensors")).unwrap(),
+        before,
+        "a refused resume leaves the checkpoint as it was"
+    );
+    fails_cleanly(
+        &resume(&pvnet, &["--schedule", "cosine"]),
+        "follows PVNet's decay; resume without --schedule",
+    );
+    let fixed = dir.join("fixed");
+    let flags = ["--batch", "2", "--max-steps", "1", "--cosine-steps", "3"];
+    ok(&train(&data, &fixed, &flags));
+    for more in [&[][..], &["--schedule", "cosine"], &["--cosine-steps", "4"]] {
+        fails_cleanly(
+            &resume(&fixed, more),
+            "follows the cosine of --cosine-steps 3; resume with --cosine-steps 3",
+        );
+    }
+    ok(&resume(&fixed, &["--cosine-steps", "3"]));
     std::fs::remove_dir_all(&dir).unwrap();
 }

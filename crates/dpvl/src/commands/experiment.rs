@@ -468,7 +468,7 @@ fn run_variant(
         ..Default::default()
     };
     let ckpt = checkpoint_path(&dir);
-    let done_steps = || -> Result<usize> { Ok(dpvl_net::checkpoint::load(&ckpt)?.0.step) };
+    let done_steps = || -> Result<usize> { Ok(dpvl_net::checkpoint::load_meta(&ckpt)?.step) };
     if ckpt.is_file() && done_steps()? >= a.steps {
         let saved = std::fs::read_to_string(&summary_path)
             .ok()
@@ -512,7 +512,7 @@ fn run_variant(
         pb.finish_and_clear();
         let _ = crate::plot::plot_training_log(&log_path(&dir), &dir.join("curves.png"));
     }
-    let (meta, _) = dpvl_net::checkpoint::load(&ckpt)?;
+    let meta = dpvl_net::checkpoint::load_meta(&ckpt)?;
     let options = PredictOptions::default();
     let eval_on = |dataset: &Path, out: &str, max_images| {
         evaluate_checkpoints(&EvalArgs {

@@ -194,8 +194,7 @@ fn cosine_to_budget(a: &Args) -> Result<bool> {
         // A run saved before the choice existed has none in its config: PVNet's decay, or its
         // --cosine-steps, which the resume must repeat.
         None if a.resume && ckpt.is_file() => {
-            let (meta, _) = dpvl_net::checkpoint::load(&ckpt)?;
-            match meta
+            match dpvl_net::checkpoint::load_meta(&ckpt)?
                 .config
                 .get("cosine_to_budget")
                 .and_then(|v| v.as_bool())
