@@ -370,8 +370,28 @@ impl Tally {
 /// The file in `out` that records each image as it is scored.
 const JOURNAL: &str = "progress.jsonl";
 
-/// What a journal must have been written with to be resumed: the same checkpoint files
-/// (path, size and time: one re-exported in between is another model), dataset, objects,
+/// A file as a journal's settings name it: its path, size and time, so that one written
+/// again in between (a re-exported model, a rebuilt binary) is another file.
+fn file_identity(p: &Path) -> Result<serde_json::Value> {
+    let m = std::fs::metadata(p).with_context(|| format!("cannot read {}", p.display()))?;
+    let modified = m
+        .modified()
+        .ok()
+        .and_then(|t| t.duration_since(std::time::UNIX_EPOCH).ok())
+        .map(|d| d.as_nanos().to_string());
+    Ok(serde_json::json!({
+        "path": std::fs::canonicalize(p)
+            .unwrap_or_else(|_| p.to_owned())
+            .display()
+            .to_string(),
+        "bytes": m.len(),
+        "modified": modified,
+    }))
+}
+
+/// What a journal must have been written with to be resumed: the same binary and checkpoint
+/// files (path, size and time: a rebuilt binary or a model re-exported in between scores
+/// otherwise, and one run's numbers must come from one of each), dataset, set of objects,
 /// image cap, device, precision, options, PnP modes and overlay count.
 fn journal_settings(
     a: &EvalArgs,
@@ -383,25 +403,28 @@ fn journal_settings(
             .display()
             .to_string()
     };
-    let mut checkpoints = vec![];
-    for c in a.checkpoints {
-        let m = std::fs::metadata(c).with_context(|| format!("cannot read {}", c.display()))?;
-        let modified = m
-            .modified()
-            .ok()
-            .and_then(|t| t.duration_since(std::time::UNIX_EPOCH).ok())
-            .map(|d| d.as_nanos().to_string());
-        checkpoints.push(serde_json::json!({
-            "path": canonical(c),
-            "bytes": m.len(),
-            "modified": modified,
-        }));
-    }
+    let checkpoints = a
+        .checkpoints
+        .iter()
+        .map(|c| file_identity(c))
+        .collect::<Result<Vec<_>>>()?;
+    // Where the running binary cannot be found, its version alone.
+    let binary = std::env::current_exe()
+        .ok()
+        .and_then(|exe| file_identity(&exe).ok());
+    // Only which objects count: the same ones in another order score the same images.
+    let objects = a.objects.map(|o| {
+        let mut o = o.to_vec();
+        o.sort_unstable();
+        o.dedup();
+        o
+    });
     Ok(serde_json::json!({
         "dpvl": env!("CARGO_PKG_VERSION"),
+        "binary": binary,
         "checkpoints": checkpoints,
         "dataset": canonical(a.dataset),
-        "objects": a.objects,
+        "objects": objects,
         "max_images": a.max_images,
         "device": format!("{:?}", a.device),
         "precision": format!("{:?}", a.precision),
@@ -838,6 +861,43 @@ pub fn oracle_results(
 mod tests {
     use super::*;
     use crate::predict::{Estimate, Prediction};
+
+    /// A journal's settings count the set of objects, not their order or repeats, and any
+    /// other set is other settings.
+    #[test]
+    fn a_journal_counts_the_set_of_objects() {
+        let dir = std::env::temp_dir().join(format!("dpvl-journal-objects-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let ckpt = dir.join("model.safetensors");
+        std::fs::write(&ckpt, b"weights").unwrap();
+        let checkpoints = [ckpt];
+        let settings = |objects: Option<&[u32]>| {
+            let a = EvalArgs {
+                checkpoints: &checkpoints,
+                dataset: &dir,
+                objects,
+                out: &dir,
+                device: tch::Device::Cpu,
+                precision: Default::default(),
+                options: PredictOptions::default(),
+                overlays: 0,
+                max_images: None,
+                progress: false,
+                resume: true,
+            };
+            journal_settings(&a, &[]).unwrap()
+        };
+        let one_two = settings(Some(&[1, 2]));
+        assert_eq!(settings(Some(&[2, 1])), one_two);
+        assert_eq!(settings(Some(&[2, 1, 2])), one_two);
+        assert_ne!(settings(Some(&[1])), one_two);
+        assert_ne!(settings(None), one_two);
+        assert!(
+            one_two["binary"]["bytes"].as_u64().unwrap() > 0,
+            "{one_two}"
+        );
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
     use dpvl_geometry::voting::VotedKeypoint;
     use dpvl_geometry::Pose;
     use nalgebra::{Matrix2, Point2, Vector3};

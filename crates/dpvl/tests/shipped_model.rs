@@ -230,6 +230,16 @@ fn a_killed_eval_resumes_where_it_stopped() {
         "other settings (options, pnp)",
     );
     assert_eq!(std::fs::read(&journal).unwrap(), before);
+    // Another build of the binary (here a copy: another file, written later) is another run.
+    let other = dir.join("dpvl-rebuilt");
+    std::fs::copy(env!("CARGO_BIN_EXE_dpvl"), &other).unwrap();
+    let o = Command::new(&other)
+        .args(args("killed", &["--resume"]))
+        .output()
+        .unwrap();
+    common::fails_cleanly(&o, "other settings (binary)");
+    assert_eq!(std::fs::read(&journal).unwrap(), before);
+    std::fs::remove_file(&other).unwrap();
 
     let resumed: serde_json::Value =
         serde_json::from_str(&common::ok(&run("killed", &["--resume"]))).unwrap();
