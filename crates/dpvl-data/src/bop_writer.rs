@@ -205,10 +205,13 @@ impl BopWriter {
     }
 
     /// Closes the JSON files; until then the scene has only `*.json.tmp` files.
+    /// `scene_gt.json` comes last: a reader takes a scene with it as whole, and
+    /// `scene_gt_info.json` is optional to readers, so a kill between the renames must not
+    /// leave the one without the other.
     pub fn finish(self) -> Result<()> {
-        self.gt.finish()?;
+        self.info.finish()?;
         self.camera.finish()?;
-        self.info.finish()
+        self.gt.finish()
     }
 }
 

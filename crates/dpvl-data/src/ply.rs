@@ -263,6 +263,20 @@ fn read_ply_from(reader: &mut std::io::Cursor<Vec<u8>>) -> std::result::Result<M
     let header = parser
         .read_header(reader)
         .map_err(|e| format!("not a valid PLY header: {}", one_line(&e)))?;
+    // Each element takes at least a byte per property (and an ASCII line at least its
+    // newline), so counts the rest of the file cannot hold are refused here: ply-rs would
+    // otherwise read a property-less element billions of times from nothing, into memory.
+    let left = reader.get_ref().len() as u64 - reader.position();
+    let least: u64 = header
+        .elements
+        .values()
+        .map(|d| (d.count as u64).saturating_mul(d.properties.len().max(1) as u64))
+        .fold(0, u64::saturating_add);
+    if least > left {
+        return Err(format!(
+            "not a valid PLY file: its header's elements need at least {least} bytes, and {left} follow it"
+        ));
+    }
     let mut mesh = Mesh::default();
     let mut saw_vertex = false;
     for (name, def) in &header.elements {
@@ -465,6 +479,17 @@ mod tests {
         assert!(parse(huge.as_bytes())
             .unwrap_err()
             .contains("element count"));
+        // A count the file cannot hold, for an element with no properties (read from
+        // nothing, billions of times) and for the vertices.
+        for ply in [
+            "ply\nformat ascii 1.0\nelement vertex 4000000000\nend_header\n",
+            "ply\nformat binary_little_endian 1.0\nelement vertex 4000000000\nend_header\n",
+        ] {
+            let e = parse(ply.as_bytes()).unwrap_err();
+            assert!(e.contains("need at least 4000000000 bytes"), "{e}");
+        }
+        let many = ASCII.replace("element vertex 4", "element vertex 4000000000");
+        assert!(parse(many.as_bytes()).unwrap_err().contains("bytes"));
         let two_gons = ASCII.replace("4 0 1 2 3", "2 0 1");
         assert!(parse(two_gons.as_bytes()).is_err());
         // Bytes flipped in a binary payload: either an error or a valid mesh, never a panic.

@@ -48,8 +48,15 @@ pub struct Meta {
     pub zoom_input: Option<u32>,
 }
 
-/// Writes `path` atomically: `named` tensors plus the meta.
+/// Writes `path` atomically: `named` tensors plus the meta. Refuses a meta that [`load`]
+/// would refuse, so that no file is written that cannot be read back.
 pub fn save(path: &Path, meta: &Meta, named: &[(String, Tensor)]) -> Result<()> {
+    meta.check().map_err(|e| {
+        anyhow::anyhow!(
+            "{}: not written, its metadata would not load ({e})",
+            path.display()
+        )
+    })?;
     let json = serde_json::to_vec(meta)?;
     let meta_t = Tensor::from_slice(&json);
     let mut all: Vec<(String, Tensor)> = named
@@ -423,6 +430,13 @@ mod tests {
         let e = load_meta(&other).unwrap_err().to_string();
         assert!(e.contains("no metadata"), "{e}");
         assert!(load_meta(&dir.join("absent.safetensors")).is_err());
+        // What would not load is not written.
+        let mut absurd = meta();
+        absurd.keypoints_3d[2] = [0.0, 0.0, 1e9];
+        let refused = dir.join("refused.safetensors");
+        let e = save(&refused, &absurd, &[]).unwrap_err().to_string();
+        assert!(e.contains("not written") && e.contains("within 10000000 mm"), "{e}");
+        assert!(!refused.exists());
         std::fs::remove_dir_all(&dir).unwrap();
     }
 

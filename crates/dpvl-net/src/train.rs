@@ -558,7 +558,7 @@ pub struct RunOptions {
 
 /// Held-out crops scored after every epoch and when a run stops (the paper's Fig. 4 plots the
 /// proxy-voting distance per epoch on training and held-out data): `crops` unaugmented crops
-/// around the object, the same ones each time, in evaluation mode.
+/// around the object (at most one per sample), the same ones each time, in evaluation mode.
 #[derive(Clone)]
 pub struct Validation {
     pub set: std::sync::Arc<TrainingSet>,
@@ -590,7 +590,9 @@ pub fn validation_losses(model: &Model, v: &Validation, size: BatchSize) -> Resu
     };
     let device = model.vs.device();
     let mut sum = [0f64; 4];
-    let n = v.crops.max(1);
+    // More crops than the set has would score its images again and again: an absurd count
+    // would make every epoch's end a hang that no budget stops.
+    let n = v.crops.min(v.set.samples.len()).max(1);
     for i in 0..n {
         let b = make_batch(&v.set, 0, i, 1, size, None)?.to_device(device);
         let l = tch::no_grad(|| Losses::of(&model.net, &b, false))?;
@@ -603,6 +605,41 @@ pub fn validation_losses(model: &Model, v: &Validation, size: BatchSize) -> Resu
 
 /// Keeps the header and the rows of `path` whose first column (a step, or with `step_col` 1 an
 /// epoch's last step) is below `start`: the rest belong to steps that will be run again.
+/// Why `--resume` in a run folder without a checkpoint must not start the logs anew: a log
+/// that is not dpvl's, or one that reaches a step at which a checkpoint was saved (so the
+/// checkpoint was moved or deleted, and the logs are all that is left of those steps). A run
+/// killed before its first checkpoint has nothing to lose and starts again.
+fn logs_without_their_checkpoint(run: &Path, checkpoint_every: usize) -> Option<String> {
+    let first_save = checkpoint_every.max(1);
+    [
+        (log_path(run), LOG_HEADER, 0, first_save),
+        // Its step column is the step after the epoch's last.
+        (val_log_path(run), VAL_HEADER, 1, first_save + 1),
+    ]
+    .into_iter()
+    .find_map(|(path, header, col, saved_at)| {
+        let text = std::fs::read(&path).ok()?;
+        let text = String::from_utf8_lossy(&text);
+        let mut lines = text.lines();
+        if lines.next() != Some(header) {
+            return Some(format!(
+                "{} is not a dpvl training log and no checkpoint goes with it; remove it or choose another --out",
+                path.display()
+            ));
+        }
+        let last = lines
+            .filter_map(|l| l.split(',').nth(col)?.parse::<usize>().ok())
+            .max()?;
+        (last >= saved_at).then(|| {
+            format!(
+                "{} logs steps up to {last}, but {} is gone (moved away?): resuming would start the run and its logs anew. Put the checkpoint back, or remove the logs to start over",
+                path.display(),
+                checkpoint_path(run).display()
+            )
+        })
+    })
+}
+
 fn truncate_log(path: &Path, header: &str, step_col: usize, start: usize) -> Result<()> {
     let mut kept = String::from(header);
     kept.push('\n');
@@ -820,6 +857,11 @@ pub fn train(
             "{} exists but no checkpoint goes with it (someone else's file, or a run stopped before its first checkpoint); remove it or choose another --out",
             theirs.display()
         );
+    } else if let Some(why) = resume
+        .then(|| logs_without_their_checkpoint(run, cfg.checkpoint_every))
+        .flatten()
+    {
+        bail!("{why}");
     } else if let Some(w) = &opts.init_weights {
         let (_, tensors) = checkpoint::load(w)?;
         model.load_warm_start(&tensors, w)?;
@@ -863,6 +905,39 @@ pub fn train(
         photometric: cfg.photometric,
         ..Default::default()
     });
+    let meta_at = |cfg: &TrainConfig,
+                   next_step: usize,
+                   adam_t: i64,
+                   gradnorm: &Option<GradNorm>|
+     -> Result<Meta> {
+        let c = set.samples[0].camera;
+        Ok(Meta {
+            format: checkpoint::FORMAT.into(),
+            obj_id: object.obj_id,
+            keypoints_3d: set.keypoints_3d.iter().map(|k| [k.x, k.y, k.z]).collect(),
+            diameter: object.diameter,
+            symmetric: object.symmetric,
+            model_box: Some(object.model_box),
+            camera_k: c.k_row_major(),
+            image_size: set.image_size,
+            config: serde_json::to_value(cfg)?,
+            step: next_step,
+            adam_t,
+            gradnorm: gradnorm.clone(),
+            precision: opts.precision,
+            zoom_input: None,
+        })
+    };
+    // What loading checks, checked before the first step: a checkpoint the run could not read
+    // back would leave hours of training unusable.
+    meta_at(&sched, start, adam.t, &gradnorm)?
+        .check()
+        .map_err(|e| {
+            anyhow::anyhow!(
+                "cannot train object {}: its checkpoints could not be read back ({e})",
+                object.obj_id
+            )
+        })?;
     let save = |model: &Model,
                 adam: &Adam,
                 gradnorm: &Option<GradNorm>,
@@ -878,23 +953,7 @@ pub fn train(
             named.push((format!("adam.m.{n}"), adam.m[i].shallow_clone()));
             named.push((format!("adam.v.{n}"), adam.v[i].shallow_clone()));
         }
-        let c = set.samples[0].camera;
-        let meta = Meta {
-            format: checkpoint::FORMAT.into(),
-            obj_id: object.obj_id,
-            keypoints_3d: set.keypoints_3d.iter().map(|k| [k.x, k.y, k.z]).collect(),
-            diameter: object.diameter,
-            symmetric: object.symmetric,
-            model_box: Some(object.model_box),
-            camera_k: c.k_row_major(),
-            image_size: set.image_size,
-            config: serde_json::to_value(cfg)?,
-            step: next_step,
-            adam_t: adam.t,
-            gradnorm: gradnorm.clone(),
-            precision: opts.precision,
-            zoom_input: None,
-        };
+        let meta = meta_at(cfg, next_step, adam.t, gradnorm)?;
         checkpoint::save(&ckpt, &meta, &named)
     };
 

@@ -439,16 +439,24 @@ fn the_ablation_runs_resumes_and_compares_fairly() {
         "0",
         "--extras",
         "1",
+        // Far more than the held-out set's 2 images: each is scored once, not a million an
+        // epoch.
         "--val-crops",
-        "2",
+        "1000000",
     ];
     // The extra runs can only be asked for an object the experiment trains.
     fails_cleanly(
         &dpvl(&["experiment", "ablation", "--out", s(&out), "--extras", "8"]),
         "object 8 is not among --objects",
     );
-    let stdout = ok(&dpvl(&args));
+    let o = dpvl(&args);
+    let stdout = ok(&o);
     assert!(stdout.contains("4 runs"), "{stdout}");
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        err.contains("--val-crops 1000000: object 1's held-out set has 2 instances"),
+        "{err}"
+    );
     let runs: Vec<Value> =
         serde_json::from_str(&std::fs::read_to_string(out.join("ablation.json")).unwrap()).unwrap();
     let names: Vec<&str> = runs

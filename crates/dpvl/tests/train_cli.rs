@@ -87,6 +87,28 @@ fn a_short_run_checkpoints_logs_plots_and_resumes() {
     assert_eq!(log.lines().count(), 1 + 3, "{log}");
     // Without --resume the run is not overwritten.
     fails_cleanly(&dpvl(&common), "--resume");
+
+    // With --resume but the checkpoint moved away, the logs of its steps are kept.
+    let ckpt = run.join("checkpoint.safetensors");
+    std::fs::rename(&ckpt, dir.join("shipped.safetensors")).unwrap();
+    let (log_before, val_before) = (
+        std::fs::read(run.join("log.csv")).unwrap(),
+        std::fs::read(run.join("val_log.csv")).unwrap(),
+    );
+    fails_cleanly(&dpvl(&again), "logs steps up to 2, but");
+    assert_eq!(std::fs::read(run.join("log.csv")).unwrap(), log_before);
+    assert_eq!(std::fs::read(run.join("val_log.csv")).unwrap(), val_before);
+    assert!(!ckpt.exists());
+    // Nor is a log that is not dpvl's.
+    std::fs::write(run.join("log.csv"), "time,reading\n0,1\n").unwrap();
+    fails_cleanly(&dpvl(&again), "is not a dpvl training log");
+    // A run killed before its first checkpoint (a step logged, none saved) starts again.
+    let header = String::from_utf8(log_before).unwrap();
+    let header = header.lines().take(2).collect::<Vec<_>>().join("\n") + "\n";
+    std::fs::write(run.join("log.csv"), header).unwrap();
+    std::fs::remove_file(run.join("val_log.csv")).unwrap();
+    assert!(ok(&dpvl(&again)).contains("trained to step 3"));
+    assert!(ckpt.is_file());
     std::fs::remove_dir_all(&dir).unwrap();
 }
 

@@ -434,6 +434,14 @@ pub fn ablation(a: &AblationArgs) -> Result<Vec<RunSummary>> {
         let kps = object_keypoints(&obj.mesh.vertices_f64()).map_err(anyhow::Error::msg)?;
         let set = TrainingSet::open(std::slice::from_ref(&train_dir), id, kps.clone())?;
         let held = Arc::new(TrainingSet::open(std::slice::from_ref(&held_dir), id, kps)?);
+        if a.val_crops > held.samples.len() {
+            eprintln!(
+                "--val-crops {}: object {id}'s held-out set has {} instances, so {} are scored",
+                a.val_crops,
+                held.samples.len(),
+                held.samples.len()
+            );
+        }
         for v in &variants(&a.lambdas, &a.seeds, a.extras.contains(&id)) {
             summaries.push(run_variant(a, &obj, v, &set, &held, &held_dir, precision)?);
         }
