@@ -8,12 +8,13 @@
 #
 # DATA_ROOT holds the sets scripts/make_data.sh makes (it makes the held-out ones that are
 # missing: they take seconds). Extra flags go to every `dpvl eval` (for example
-# --silhouette-no-leave-one-out, to compare with the search before it). Environment: DPVL (the
+# --silhouette-no-leave-one-out, to compare with the search before it; --resume, to go on
+# after a kill into the same OUT). Environment: DPVL (the
 # binary, default target/release/dpvl), SHARED (default ../shared next to the repo), SETS (a
 # subset of: ape_held ape_proc ape_val ape_val_proc ape_lmo, the same with drill_), APE and
 # DRILLER (the weights to score, default the shipped files: for a candidate before it ships).
 set -euo pipefail
-[ $# -ge 2 ] || { sed -n 2,14p "$0"; exit 2; }
+[ $# -ge 2 ] || { sed -n 2,15p "$0"; exit 2; }
 ROOT=$1 OUT=$2
 shift 2
 REPO=$(cd "$(dirname "$0")/.." && pwd)

@@ -75,7 +75,8 @@ wanted() {
 
 score() { # checkpoint, eval folder
     [ -f "$2/report.json" ] && return 0
-    nice -n "$NICE" "$DPVL" eval --checkpoint "$1" --dataset "$HELD" --out "$2" > "$2.log" 2>&1
+    # --resume: a score killed part-way goes on from its journal.
+    nice -n "$NICE" "$DPVL" eval --checkpoint "$1" --dataset "$HELD" --out "$2" --resume > "$2.log" 2>&1
 }
 
 steps_done() { # run folder: the steps its log has

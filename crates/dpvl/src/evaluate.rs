@@ -368,7 +368,7 @@ impl Tally {
 }
 
 /// The file in `out` that records each image as it is scored.
-const JOURNAL: &str = "progress.jsonl";
+pub const JOURNAL: &str = "progress.jsonl";
 
 /// A file as a journal's settings name it: its path, size and time, so that one written
 /// again in between (a re-exported model, a rebuilt binary) is another file.
@@ -435,6 +435,26 @@ fn journal_settings(
             .collect::<Vec<_>>(),
         "overlays": a.overlays,
     }))
+}
+
+/// How many images the journal in `out` holds when the eval that wrote it stopped before its
+/// report (it was killed): a rerun that starts afresh would throw them away. None for no
+/// journal, an empty one, or a run that finished (its report is written after its journal's
+/// last record).
+pub fn stopped_run(out: &Path) -> Option<usize> {
+    let journal = out.join(JOURNAL);
+    let bytes = std::fs::read(&journal).ok()?;
+    let records = bytes
+        .split(|b| *b == b'\n')
+        .skip(1)
+        .filter(|l| !l.is_empty())
+        .count();
+    let modified = |p: &Path| std::fs::metadata(p).and_then(|m| m.modified()).ok();
+    let finished = match (modified(&out.join("report.json")), modified(&journal)) {
+        (Some(report), Some(journal)) => report >= journal,
+        _ => false,
+    };
+    (records > 0 && !finished).then_some(records)
 }
 
 /// The journaled records of an earlier run, by checkpoint, scene, image and object.

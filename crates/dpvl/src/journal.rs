@@ -53,7 +53,7 @@ impl Journal {
             let complete = line.ends_with(b"\n");
             let corrupt = |why: String| {
                 anyhow::anyhow!(
-                    "{} line {}: {why}; it is not a journal dpvl can resume (rerun without --resume to start over)",
+                    "{} line {}: {why}; it is not a journal dpvl can resume (remove it to start over)",
                     path.display(),
                     n + 1
                 )
@@ -74,7 +74,7 @@ impl Journal {
                 let differ = differing_keys(&header["settings"], settings);
                 if !differ.is_empty() {
                     bail!(
-                        "{} was written by a run with other settings ({}); rerun without --resume to start over, or choose another --out",
+                        "{} was written by a run with other settings ({}); remove it to start over, or choose another --out",
                         path.display(),
                         differ.join(", ")
                     );

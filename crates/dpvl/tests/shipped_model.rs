@@ -223,8 +223,11 @@ fn a_killed_eval_resumes_where_it_stopped() {
         std::fs::write(ds.scenes[0].rgb_path(im).unwrap(), b"not a png").unwrap();
     }
 
-    // Other settings: refused, the journal as it was.
+    // Other settings: refused, the journal as it was; and so is a rerun that would start
+    // afresh over the stopped run's journal.
     let before = std::fs::read(&journal).unwrap();
+    common::fails_cleanly(&run("killed", &[]), "pass --resume to go on from it");
+    assert_eq!(std::fs::read(&journal).unwrap(), before);
     common::fails_cleanly(
         &run("killed", &["--resume", "--pnp", "uncertainty"]),
         "other settings (options, pnp)",
@@ -267,6 +270,8 @@ fn a_killed_eval_resumes_where_it_stopped() {
         .filter(|r| r["unreadable"].is_null())
         .count();
     assert_eq!(scored, 6, "the journal holds every image once");
+    // Finished, its folder may be scored afresh without --resume.
+    common::ok(&run("killed", &[]));
 
     // Killed before its header was whole: nothing scored, so it starts fresh.
     std::fs::write(&journal, b"{\"dpvl_jou").unwrap();

@@ -83,6 +83,13 @@ fn eval_oracle(a: &Args, sigma: f64) -> Result<()> {
 
 /// The checkpoints run over the dataset: results CSV, report, table, overlays.
 fn eval_checkpoints(a: &Args) -> Result<()> {
+    if let Some(n) = (!a.resume).then(|| crate::evaluate::stopped_run(&a.out)).flatten() {
+        bail!(
+            "{} holds a stopped eval's journal ({n} image(s) scored); pass --resume to go on from it, or remove {} to start over",
+            a.out.display(),
+            a.out.join(crate::evaluate::JOURNAL).display()
+        );
+    }
     let (device, precision) = a.flags.run.resolve()?;
     let options = a.flags.options();
     let other = options.pnp.other();
