@@ -44,7 +44,7 @@ pub fn run(a: Args) -> Result<()> {
             );
         }
         // Only a file that is itself weights may go: a typo must not cost a photo or a log.
-        dpvl_net::checkpoint::load(&a.out).with_context(|| {
+        dpvl_net::checkpoint::load_meta(&a.out).with_context(|| {
             format!(
                 "--overwrite replaces only an earlier export or checkpoint; {} is not one, so it was kept",
                 a.out.display()
