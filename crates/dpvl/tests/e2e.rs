@@ -413,7 +413,7 @@ fn the_demo_runs_end_to_end_and_writes_its_report() {
 
 /// The ablation on a tiny budget: every run trains and is scored, the fairness check passes
 /// on the saved configs, the figure and tables are written, and a rerun does no work again
-/// except for a run whose results were lost.
+/// except for a run whose results were lost, whose scores come back from their journal.
 #[test]
 fn the_ablation_runs_resumes_and_compares_fairly() {
     let dir = tmp("ablation");
@@ -494,6 +494,9 @@ fn the_ablation_runs_resumes_and_compares_fairly() {
     let err = String::from_utf8_lossy(&o.stderr);
     assert_eq!(err.matches(": done").count(), 3, "{err}");
     assert!(lost.is_file());
+    // Its checkpoint is the one already scored: the scores come from the journal, as after a
+    // kill while scoring, and no image is run again.
+    assert!(err.contains("2 image(s) already scored"), "{err}");
     std::fs::remove_dir_all(&dir).unwrap();
 }
 

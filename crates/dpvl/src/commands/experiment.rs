@@ -477,7 +477,10 @@ fn run_variant(
     };
     let ckpt = checkpoint_path(&dir);
     let done_steps = || -> Result<usize> { Ok(dpvl_net::checkpoint::load_meta(&ckpt)?.step) };
-    if ckpt.is_file() && done_steps()? >= a.steps {
+    // A run trained before this call may have been killed while it was scored: its scores go
+    // on from their journals. One trained now is another checkpoint, scored afresh.
+    let trained_before = ckpt.is_file() && done_steps()? >= a.steps;
+    if trained_before {
         let saved = std::fs::read_to_string(&summary_path)
             .ok()
             .and_then(|t| serde_json::from_str::<RunSummary>(&t).ok());
@@ -534,7 +537,7 @@ fn run_variant(
             overlays: 4,
             max_images,
             progress: true,
-            resume: false,
+            resume: trained_before,
         })
     };
     let heldout = scores(&eval_on(held_dir, "eval_heldout", None)?);
