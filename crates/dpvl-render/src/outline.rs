@@ -31,11 +31,11 @@ pub struct ClosedMesh {
 }
 
 impl ClosedMesh {
-    /// `None` unless the mesh is closed and wound outwards ([`closed_and_outward`]): on an open
-    /// mesh the count of front faces also changes along its borders.
-    pub fn new(mesh: Mesh) -> Option<ClosedMesh> {
+    /// The mesh back (`Err`) unless it is closed and wound outwards ([`closed_and_outward`]):
+    /// on an open mesh the count of front faces also changes along its borders.
+    pub fn new(mesh: Mesh) -> Result<ClosedMesh, Mesh> {
         if !closed_and_outward(&mesh) {
-            return None;
+            return Err(mesh);
         }
         let mut first = std::collections::HashMap::with_capacity(mesh.faces.len() * 3 / 2);
         let mut edges = Vec::with_capacity(mesh.faces.len() * 3 / 2);
@@ -55,7 +55,7 @@ impl ClosedMesh {
                 }
             }
         }
-        Some(ClosedMesh { mesh, edges })
+        Ok(ClosedMesh { mesh, edges })
     }
 
     pub fn mesh(&self) -> &Mesh {
@@ -229,6 +229,6 @@ mod tests {
     fn an_open_mesh_is_refused() {
         let mut open = ape();
         open.faces.pop();
-        assert!(ClosedMesh::new(open).is_none());
+        assert!(ClosedMesh::new(open).is_err());
     }
 }

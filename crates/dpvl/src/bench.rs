@@ -277,7 +277,7 @@ pub fn bench_silhouette(mesh: &dpvl_data::Mesh, side_px: f64, runs: usize) -> Si
         }) / views.len() as f64
     };
     let (all, front) = (time(false), time(true));
-    let closed = ClosedMesh::new(mesh.clone());
+    let closed = ClosedMesh::new(mesh.clone()).ok();
     let labels: Vec<u8> = mask.iter().map(|&m| m as u8).collect();
     let contour_counts = |c: &ClosedMesh| -> Vec<(u64, u64)> {
         views

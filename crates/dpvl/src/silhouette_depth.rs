@@ -26,31 +26,46 @@ use rayon::prelude::*;
 /// searches' 128 pixels), any other by filling every face.
 #[derive(Clone, Debug)]
 pub struct SilhouetteModel {
-    pub mesh: Mesh,
-    /// The mesh when it is closed and wound outwards (`closed_and_outward`), so that its front
-    /// faces alone cover its outline, and where they change is its contour.
-    closed: Option<ClosedMesh>,
+    shape: Shape,
+}
+
+/// The mesh once, as the silhouette is counted from it.
+#[derive(Clone, Debug)]
+enum Shape {
+    /// Closed and wound outwards (`closed_and_outward`): its front faces alone cover its
+    /// outline, and where they change is its contour.
+    Closed(ClosedMesh),
+    /// Any other mesh: every face filled.
+    Open(Mesh),
 }
 
 impl SilhouetteModel {
     pub fn new(mesh: Mesh) -> SilhouetteModel {
-        SilhouetteModel {
-            closed: ClosedMesh::new(mesh.clone()),
-            mesh,
+        let shape = match ClosedMesh::new(mesh) {
+            Ok(closed) => Shape::Closed(closed),
+            Err(open) => Shape::Open(open),
+        };
+        SilhouetteModel { shape }
+    }
+
+    pub fn mesh(&self) -> &Mesh {
+        match &self.shape {
+            Shape::Closed(c) => c.mesh(),
+            Shape::Open(m) => m,
         }
     }
 
     /// Whether the mesh is closed and wound outwards: counted from its contour, its back
     /// faces never drawn.
     pub fn is_closed(&self) -> bool {
-        self.closed.is_some()
+        matches!(self.shape, Shape::Closed(_))
     }
 
     /// How many of the silhouette's pixels at `pose` carry each of `labels`' 3 labels.
     fn label_counts(&self, cam: &Camera, pose: &Pose, labels: &[u8]) -> [u64; 3] {
-        match &self.closed {
-            Some(c) => c.label_counts::<3>(cam, pose, labels),
-            None => silhouette_label_counts::<3>(cam, &self.mesh, pose, labels, false),
+        match &self.shape {
+            Shape::Closed(c) => c.label_counts::<3>(cam, pose, labels),
+            Shape::Open(m) => silhouette_label_counts::<3>(cam, m, pose, labels, false),
         }
     }
 }
