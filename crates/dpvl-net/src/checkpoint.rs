@@ -435,7 +435,10 @@ mod tests {
         absurd.keypoints_3d[2] = [0.0, 0.0, 1e9];
         let refused = dir.join("refused.safetensors");
         let e = save(&refused, &absurd, &[]).unwrap_err().to_string();
-        assert!(e.contains("not written") && e.contains("within 10000000 mm"), "{e}");
+        assert!(
+            e.contains("not written") && e.contains("within 10000000 mm"),
+            "{e}"
+        );
         assert!(!refused.exists());
         std::fs::remove_dir_all(&dir).unwrap();
     }

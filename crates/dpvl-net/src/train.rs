@@ -421,6 +421,9 @@ fn schedule_hint(saved: &TrainConfig, now: &TrainConfig) -> String {
         (false, b, Some(n)) if b || steps(now) != Some(n) => format!(
             ". This run follows the cosine of --cosine-steps {n}; resume with --cosine-steps {n} and without --schedule"
         ),
+        (false, false, None) if steps(now).is_some() => {
+            ". This run follows PVNet's decay; resume without --cosine-steps".to_string()
+        }
         (false, true, None) => {
             ". This run follows PVNet's decay; resume without --schedule, or with --schedule pvnet"
                 .to_string()
@@ -603,43 +606,33 @@ pub fn validation_losses(model: &Model, v: &Validation, size: BatchSize) -> Resu
     Ok(sum.map(|s| s / n as f64))
 }
 
-/// Keeps the header and the rows of `path` whose first column (a step, or with `step_col` 1 an
-/// epoch's last step) is below `start`: the rest belong to steps that will be run again.
-/// Why `--resume` in a run folder without a checkpoint must not start the logs anew: a log
-/// that is not dpvl's, or one that reaches a step at which a checkpoint was saved (so the
-/// checkpoint was moved or deleted, and the logs are all that is left of those steps). A run
-/// killed before its first checkpoint has nothing to lose and starts again.
-fn logs_without_their_checkpoint(run: &Path, checkpoint_every: usize) -> Option<String> {
-    let first_save = checkpoint_every.max(1);
-    [
-        (log_path(run), LOG_HEADER, 0, first_save),
-        // Its step column is the step after the epoch's last.
-        (val_log_path(run), VAL_HEADER, 1, first_save + 1),
-    ]
-    .into_iter()
-    .find_map(|(path, header, col, saved_at)| {
-        let text = std::fs::read(&path).ok()?;
-        let text = String::from_utf8_lossy(&text);
-        let mut lines = text.lines();
-        if lines.next() != Some(header) {
-            return Some(format!(
-                "{} is not a dpvl training log and no checkpoint goes with it; remove it or choose another --out",
-                path.display()
-            ));
-        }
-        let last = lines
-            .filter_map(|l| l.split(',').nth(col)?.parse::<usize>().ok())
-            .max()?;
-        (last >= saved_at).then(|| {
-            format!(
-                "{} logs steps up to {last}, but {} is gone (moved away?): resuming would start the run and its logs anew. Put the checkpoint back, or remove the logs to start over",
-                path.display(),
-                checkpoint_path(run).display()
-            )
+/// Moves a log that a fresh start under `--resume` would write over (no checkpoint goes with
+/// it: it was moved away, or the run was killed before its first) to a name of its own, so
+/// that no step's record is lost, and says where.
+fn set_aside(path: &Path) -> Result<()> {
+    if !path.exists() {
+        return Ok(());
+    }
+    let name = path.file_name().unwrap_or_default().to_string_lossy();
+    let aside = (0..)
+        .map(|n| match n {
+            0 => path.with_file_name(format!("{name}.orphaned")),
+            n => path.with_file_name(format!("{name}.orphaned.{n}")),
         })
-    })
+        .find(|p| !p.exists())
+        .expect("a free name");
+    std::fs::rename(path, &aside)
+        .with_context(|| format!("cannot move {} aside", path.display()))?;
+    eprintln!(
+        "{} had no checkpoint to go with it: kept as {}",
+        path.display(),
+        aside.display()
+    );
+    Ok(())
 }
 
+/// Keeps the header and the rows of `path` whose first column (a step, or with `step_col` 1 an
+/// epoch's last step) is below `start`: the rest belong to steps that will be run again.
 fn truncate_log(path: &Path, header: &str, step_col: usize, start: usize) -> Result<()> {
     let mut kept = String::from(header);
     kept.push('\n');
@@ -788,6 +781,11 @@ pub fn train(
     // The run's settings with its cosine's length once sized (`cosine_to_budget`): what the
     // learning rate follows and what the checkpoints store.
     let mut sched = cfg.clone();
+    if resume && !ckpt.is_file() {
+        // Starting afresh: logs without a checkpoint are kept, not written over.
+        set_aside(&log_path(run))?;
+        set_aside(&val_log_path(run))?;
+    }
     if resume && ckpt.is_file() {
         let (meta, tensors) = checkpoint::load(&ckpt)?;
         let saved: TrainConfig = serde_json::from_value(meta.config.clone())
@@ -857,11 +855,6 @@ pub fn train(
             "{} exists but no checkpoint goes with it (someone else's file, or a run stopped before its first checkpoint); remove it or choose another --out",
             theirs.display()
         );
-    } else if let Some(why) = resume
-        .then(|| logs_without_their_checkpoint(run, cfg.checkpoint_every))
-        .flatten()
-    {
-        bail!("{why}");
     } else if let Some(w) = &opts.init_weights {
         let (_, tensors) = checkpoint::load(w)?;
         model.load_warm_start(&tensors, w)?;

@@ -234,9 +234,21 @@ pub struct EvalArgs<'a> {
     /// Score only the first this many images (per object) that show the object.
     pub max_images: Option<usize>,
     pub progress: bool,
-    /// Go on from the images that an earlier run into `out`, stopped before its end, scored
-    /// (its `progress.jsonl`), when its settings were the same.
-    pub resume: bool,
+    /// Whether to go on from the images that an earlier run into `out`, stopped before its
+    /// end, scored (its `progress.jsonl`).
+    pub resume: Resume,
+}
+
+/// Whether an evaluation goes on from the journal an earlier one left in its folder.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Resume {
+    /// Start afresh.
+    No,
+    /// Go on from it, and refuse one written with other settings (`dpvl eval --resume`).
+    Yes,
+    /// Go on from it where it has the same settings, else start afresh: for a folder that a
+    /// runner owns (the ablation's), where another build or checkpoint means scoring again.
+    IfSameSettings,
 }
 
 pub fn evaluate_checkpoints(a: &EvalArgs) -> Result<CheckpointEval> {
@@ -442,12 +454,18 @@ fn journal_settings(
 /// journal, an empty one, or a run that finished (its report is written after its journal's
 /// last record).
 pub fn stopped_run(out: &Path) -> Option<usize> {
+    // Only eval's own folder: a `progress.jsonl` elsewhere is somebody's file (which
+    // `claim_output` refuses to write over).
+    if !out.join(EVAL_MARKER).is_file() {
+        return None;
+    }
     let journal = out.join(JOURNAL);
     let bytes = std::fs::read(&journal).ok()?;
+    // Whole lines after the header: a line cut by the kill is not a record.
     let records = bytes
-        .split(|b| *b == b'\n')
+        .split_inclusive(|b| *b == b'\n')
         .skip(1)
-        .filter(|l| !l.is_empty())
+        .filter(|l| l.len() > 1 && l.ends_with(b"\n"))
         .count();
     let modified = |p: &Path| std::fs::metadata(p).and_then(|m| m.modified()).ok();
     let finished = match (modified(&out.join("report.json")), modified(&journal)) {
@@ -468,7 +486,12 @@ fn open_journal(
 ) -> Result<(Journal, DoneRecords)> {
     let path = a.out.join(JOURNAL);
     let settings = journal_settings(a, other_modes)?;
-    if a.resume {
+    let resume = match a.resume {
+        Resume::No => false,
+        Resume::Yes => true,
+        Resume::IfSameSettings => Journal::written_with(&path, &settings),
+    };
+    if resume {
         // A kill before the header's newline left nothing to resume: no image was scored.
         let has_header = std::fs::read(&path).is_ok_and(|b| b.contains(&b'\n'));
         if !path.is_file() {
@@ -669,15 +692,13 @@ pub fn evaluate_checkpoints_in_modes(
         Ok(e)
     };
     let mut modes = std::mem::take(&mut tally.modes).into_iter();
-    let main = finish(
-        modes.next().expect("the asked-for mode"),
-        a.options.pnp,
-        a.out,
-    )?;
+    let first = modes.next().expect("the asked-for mode");
     let others = modes
         .zip(other_modes)
         .map(|(s, (mode, out))| finish(s, *mode, out))
         .collect::<Result<Vec<_>>>()?;
+    // Last: its report is what says the run finished (`stopped_run`).
+    let main = finish(first, a.options.pnp, a.out)?;
     Ok((main, others))
 }
 
@@ -882,6 +903,41 @@ mod tests {
     use super::*;
     use crate::predict::{Estimate, Prediction};
 
+    /// A journal with records is a stopped run's until a report is written after it: with no
+    /// report, or an older one (an earlier run's, before a rerun was killed); and only in a
+    /// folder eval wrote.
+    #[test]
+    fn a_stopped_run_is_a_journal_newer_than_its_report() {
+        let dir = std::env::temp_dir().join(format!("dpvl-stopped-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).unwrap();
+        let (journal, report) = (dir.join(JOURNAL), dir.join("report.json"));
+        let write = |p: &Path, text: &str| {
+            std::fs::write(p, text).unwrap();
+            // Apart in time whatever the file system's clock resolution.
+            std::thread::sleep(std::time::Duration::from_millis(20));
+        };
+        write(&journal, "{\"header\":1}\n{\"a\":1}\n{\"a\":2}\n{\"a\"");
+        assert_eq!(stopped_run(&dir), None, "not eval's folder");
+        write(&dir.join(EVAL_MARKER), "eval's\n");
+        assert_eq!(
+            stopped_run(&dir),
+            Some(2),
+            "no report; the cut line is no record"
+        );
+        write(&report, "{}");
+        assert_eq!(stopped_run(&dir), None, "finished");
+        write(&journal, "{\"header\":1}\n{\"a\":1}\n");
+        assert_eq!(
+            stopped_run(&dir),
+            Some(1),
+            "a rerun killed after an earlier report"
+        );
+        write(&journal, "{\"header\":1}\n");
+        assert_eq!(stopped_run(&dir), None, "nothing scored");
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
     /// A journal's settings count the set of objects, not their order or repeats, and any
     /// other set is other settings.
     #[test]
@@ -903,7 +959,7 @@ mod tests {
                 overlays: 0,
                 max_images: None,
                 progress: false,
-                resume: true,
+                resume: Resume::Yes,
             };
             journal_settings(&a, &[]).unwrap()
         };

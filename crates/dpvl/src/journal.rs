@@ -40,6 +40,22 @@ impl Journal {
         Ok(journal)
     }
 
+    /// Whether the journal at `path` has a whole header written with `settings`: one that
+    /// [`Journal::resume`] would not refuse for its settings.
+    pub fn written_with(path: &Path, settings: &Value) -> bool {
+        let Ok(bytes) = std::fs::read(path) else {
+            return false;
+        };
+        let Some(line) = bytes.split_inclusive(|b| *b == b'\n').next() else {
+            return false;
+        };
+        serde_json::from_slice::<Value>(line).is_ok_and(|h| {
+            line.ends_with(b"\n")
+                && h[FORMAT_KEY] == FORMAT_VERSION
+                && differing_keys(&h["settings"], settings).is_empty()
+        })
+    }
+
     /// The records of the journal at `path`, and the journal open to append more. Fails when
     /// the file is not a journal, is corrupt before its last line, or was written with other
     /// settings (naming the ones that differ); the file is then left as it was.
@@ -218,6 +234,16 @@ mod tests {
             "{e}"
         );
         assert_eq!(std::fs::read_to_string(&path).unwrap(), before);
+        // What a runner that owns the folder asks before resuming.
+        assert!(Journal::written_with(&path, &settings));
+        assert!(!Journal::written_with(&path, &other));
+        std::fs::write(&path, &before[..before.find('\n').unwrap()]).unwrap();
+        assert!(!Journal::written_with(&path, &settings), "a torn header");
+        assert!(!Journal::written_with(
+            &path.with_extension("absent"),
+            &settings
+        ));
+        std::fs::write(&path, &before).unwrap();
         // A bad line that is not the last is not a kill's doing.
         std::fs::write(&path, format!("{before}garbage\n{{\"image\": 1}}\n")).unwrap();
         let e = Journal::resume::<Value>(&path, &settings)

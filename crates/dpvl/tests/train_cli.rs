@@ -88,26 +88,38 @@ fn a_short_run_checkpoints_logs_plots_and_resumes() {
     // Without --resume the run is not overwritten.
     fails_cleanly(&dpvl(&common), "--resume");
 
-    // With --resume but the checkpoint moved away, the logs of its steps are kept.
+    // With --resume but the checkpoint moved away, the run starts afresh and the logs of the
+    // steps it lost are kept beside the new ones.
     let ckpt = run.join("checkpoint.safetensors");
     std::fs::rename(&ckpt, dir.join("shipped.safetensors")).unwrap();
     let (log_before, val_before) = (
         std::fs::read(run.join("log.csv")).unwrap(),
         std::fs::read(run.join("val_log.csv")).unwrap(),
     );
-    fails_cleanly(&dpvl(&again), "logs steps up to 2, but");
-    assert_eq!(std::fs::read(run.join("log.csv")).unwrap(), log_before);
-    assert_eq!(std::fs::read(run.join("val_log.csv")).unwrap(), val_before);
-    assert!(!ckpt.exists());
-    // Nor is a log that is not dpvl's.
+    let o = dpvl(&again);
+    assert!(ok(&o).contains("trained to step 3"));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("kept as"));
+    assert_eq!(
+        std::fs::read(run.join("log.csv.orphaned")).unwrap(),
+        log_before
+    );
+    assert_eq!(
+        std::fs::read(run.join("val_log.csv.orphaned")).unwrap(),
+        val_before
+    );
+    assert_eq!(log_rows(&run).len(), 3, "the new log is the new run's");
+    // A second time, and a log that is not dpvl's: each kept under a name of its own.
+    std::fs::remove_file(&ckpt).unwrap();
     std::fs::write(run.join("log.csv"), "time,reading\n0,1\n").unwrap();
-    fails_cleanly(&dpvl(&again), "is not a dpvl training log");
-    // A run killed before its first checkpoint (a step logged, none saved) starts again.
-    let header = String::from_utf8(log_before).unwrap();
-    let header = header.lines().take(2).collect::<Vec<_>>().join("\n") + "\n";
-    std::fs::write(run.join("log.csv"), header).unwrap();
-    std::fs::remove_file(run.join("val_log.csv")).unwrap();
-    assert!(ok(&dpvl(&again)).contains("trained to step 3"));
+    ok(&dpvl(&again));
+    assert_eq!(
+        std::fs::read_to_string(run.join("log.csv.orphaned.1")).unwrap(),
+        "time,reading\n0,1\n"
+    );
+    assert_eq!(
+        std::fs::read(run.join("log.csv.orphaned")).unwrap(),
+        log_before
+    );
     assert!(ckpt.is_file());
     std::fs::remove_dir_all(&dir).unwrap();
 }
@@ -501,6 +513,10 @@ fn the_default_schedule_is_a_cosine_over_the_run_and_a_resume_keeps_its_own() {
     fails_cleanly(
         &resume(&pvnet, &["--schedule", "cosine"]),
         "follows PVNet's decay; resume without --schedule",
+    );
+    fails_cleanly(
+        &resume(&pvnet, &["--cosine-steps", "5"]),
+        "follows PVNet's decay; resume without --cosine-steps",
     );
     let fixed = dir.join("fixed");
     let flags = ["--batch", "2", "--max-steps", "1", "--cosine-steps", "3"];

@@ -184,7 +184,7 @@ fn demo(
             overlays: 6,
             max_images: None,
             progress: true,
-            resume: false,
+            resume: crate::evaluate::Resume::No,
         },
         &[(modes[1], other_out.as_path())],
     )?;

@@ -4,7 +4,9 @@
 
 use super::common::PredictFlags;
 use crate::eval;
-use crate::evaluate::{evaluate_checkpoints_in_modes, oracle_results, CheckpointEval, EvalArgs};
+use crate::evaluate::{
+    evaluate_checkpoints_in_modes, oracle_results, CheckpointEval, EvalArgs, Resume,
+};
 use anyhow::{bail, Result};
 use dpvl_data::BopDataset;
 use dpvl_geometry::metrics::Thresholds;
@@ -83,7 +85,10 @@ fn eval_oracle(a: &Args, sigma: f64) -> Result<()> {
 
 /// The checkpoints run over the dataset: results CSV, report, table, overlays.
 fn eval_checkpoints(a: &Args) -> Result<()> {
-    if let Some(n) = (!a.resume).then(|| crate::evaluate::stopped_run(&a.out)).flatten() {
+    if let Some(n) = (!a.resume)
+        .then(|| crate::evaluate::stopped_run(&a.out))
+        .flatten()
+    {
         bail!(
             "{} holds a stopped eval's journal ({n} image(s) scored); pass --resume to go on from it, or remove {} to start over",
             a.out.display(),
@@ -110,7 +115,10 @@ fn eval_checkpoints(a: &Args) -> Result<()> {
             overlays: a.overlays,
             max_images: a.max_images,
             progress: !a.json,
-            resume: a.resume,
+            resume: match a.resume {
+                true => Resume::Yes,
+                false => Resume::No,
+            },
         },
         &other_modes,
     )?;

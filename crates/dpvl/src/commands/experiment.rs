@@ -477,10 +477,7 @@ fn run_variant(
     };
     let ckpt = checkpoint_path(&dir);
     let done_steps = || -> Result<usize> { Ok(dpvl_net::checkpoint::load_meta(&ckpt)?.step) };
-    // A run trained before this call may have been killed while it was scored: its scores go
-    // on from their journals. One trained now is another checkpoint, scored afresh.
-    let trained_before = ckpt.is_file() && done_steps()? >= a.steps;
-    if trained_before {
+    if ckpt.is_file() && done_steps()? >= a.steps {
         let saved = std::fs::read_to_string(&summary_path)
             .ok()
             .and_then(|t| serde_json::from_str::<RunSummary>(&t).ok());
@@ -502,7 +499,8 @@ fn run_variant(
             &cfg,
             &dir,
             &RunOptions {
-                resume: ckpt.is_file(),
+                // A variant killed before its first checkpoint starts again.
+                resume: true,
                 device: a.device,
                 precision,
                 max_steps: Some(a.steps),
@@ -537,7 +535,9 @@ fn run_variant(
             overlays: 4,
             max_images,
             progress: true,
-            resume: trained_before,
+            // A kill while scoring loses nothing; a checkpoint trained since (or another
+            // build) is scored afresh.
+            resume: crate::evaluate::Resume::IfSameSettings,
         })
     };
     let heldout = scores(&eval_on(held_dir, "eval_heldout", None)?);
