@@ -1,14 +1,19 @@
 //! What every command may use: progress bars, time budgets, device, precision and size
-//! parsing, and the inference flags that `predict`, `eval` and `demo` share. No command module
-//! imports another; they meet here.
+//! parsing, the inference flags that `predict`, `eval` and `demo` share, and the object and
+//! synthetic sets that the training commands share. No command module imports another; they
+//! meet here.
 
 use crate::silhouette_depth::{DepthSearch, PoseSearch};
 use anyhow::{bail, Context, Result};
-use dpvl_data::Mesh;
+use dpvl_data::bop::read_models_info;
+use dpvl_data::{BopDataset, Mesh};
 use dpvl_net::precision::{self, Precision, PrecisionChoice};
 use dpvl_net::samples::BatchSize;
+use dpvl_net::train::ObjectSpec;
+use dpvl_render::background::Backgrounds;
+use dpvl_render::dataset::{write_synthetic_dataset, SynthJob};
 use indicatif::{ProgressBar, ProgressStyle};
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::time::Duration;
 use tch::Device;
 
@@ -322,6 +327,86 @@ impl RunFlags {
         let device = parse_device(&self.device)?;
         Ok((device, resolve_precision(self.precision, device)))
     }
+}
+
+/// The mesh, id, diameter and symmetry of `--object`: a model file, or an id looked up in the
+/// first dataset's `models/`.
+pub fn resolve_object(object: &str, data: &[PathBuf]) -> Result<(Mesh, ObjectSpec)> {
+    let (path, id) = match object.parse::<u32>() {
+        Ok(id) => {
+            let first = data.first().context("--data is empty")?;
+            (BopDataset::open(first)?.model_path(id, false)?, id)
+        }
+        Err(_) => {
+            let p = PathBuf::from(object);
+            let id = crate::synth::object_id_from_path(&p).unwrap_or(1);
+            (p, id)
+        }
+    };
+    let mesh = Mesh::read_ply(&path)?;
+    let info = path
+        .parent()
+        .map(|d| d.join("models_info.json"))
+        .filter(|p| p.is_file());
+    let (diameter, symmetric) = match info
+        .map(|p| read_models_info(&p))
+        .transpose()?
+        .and_then(|m| m.get(&id).cloned())
+    {
+        Some(i) => (i.diameter, i.is_symmetric()),
+        None => (mesh.diameter(), false),
+    };
+    let model_box = mesh_box(&mesh);
+    Ok((
+        mesh,
+        ObjectSpec {
+            obj_id: id,
+            diameter,
+            symmetric,
+            model_box,
+        },
+    ))
+}
+
+/// Writes a synthetic set unless `dir` already holds a finished one made with the same
+/// settings (a marker written last records them).
+pub fn synth_once(dir: &Path, job: &SynthJob, what: &str, settings: &str) -> Result<()> {
+    let marker = dir.join(".dpvl-experiment-data");
+    let stamp = format!("count {} seed {}{settings}\n", job.count, job.seed);
+    if std::fs::read_to_string(&marker).is_ok_and(|s| s == stamp) {
+        return Ok(());
+    }
+    if dir.exists() {
+        std::fs::remove_dir_all(dir).with_context(|| format!("cannot clear {}", dir.display()))?;
+    }
+    let pb = bar(job.count, what);
+    write_synthetic_dataset(dir, job, |d| pb.set_position(d as u64))
+        .with_context(|| format!("writing {}", dir.display()))?;
+    pb.finish_and_clear();
+    std::fs::write(&marker, stamp)?;
+    Ok(())
+}
+
+/// The background photos split 5:1 into training and held-out ones.
+pub fn split_backgrounds(dir: Option<&Path>) -> Result<(Backgrounds, Backgrounds)> {
+    let Some(dir) = dir else {
+        return Ok((Backgrounds::Procedural, Backgrounds::Procedural));
+    };
+    let Backgrounds::Photos(files) = Backgrounds::from_folder(dir).map_err(anyhow::Error::msg)?
+    else {
+        unreachable!("a folder gives photos");
+    };
+    if files.len() < 6 {
+        bail!(
+            "{}: at least 6 photos are needed to hold some out",
+            dir.display()
+        );
+    }
+    let (mut train, mut held) = (vec![], vec![]);
+    for (i, f) in files.into_iter().enumerate() {
+        if i % 6 == 5 { &mut held } else { &mut train }.push(f);
+    }
+    Ok((Backgrounds::Photos(train), Backgrounds::Photos(held)))
 }
 
 #[cfg(test)]

@@ -7,7 +7,9 @@
 //! writes a table, a figure and a JSON summary. Everything is resumable: finished data sets,
 //! runs and evaluations are kept, an interrupted run continues from its checkpoint.
 
-use super::common::{bar, mesh_box, parse_device, parse_size, resolve_precision};
+use super::common::{
+    bar, mesh_box, parse_device, parse_size, resolve_precision, split_backgrounds, synth_once,
+};
 use crate::evaluate::{evaluate_checkpoints, CheckpointEval, EvalArgs, KeypointDiagnostics};
 use crate::plot::{plot_panels, Series};
 use crate::predict::PredictOptions;
@@ -20,9 +22,8 @@ use dpvl_net::train::{
     checkpoint_path, log_path, train, val_log_path, Balance, ObjectSpec, RunOptions, TrainConfig,
     Validation,
 };
-use dpvl_render::background::Backgrounds;
 use dpvl_render::compose::{SceneObject, SynthConfig};
-use dpvl_render::dataset::{write_synthetic_dataset, SynthJob};
+use dpvl_render::dataset::SynthJob;
 use serde::{Deserialize, Serialize};
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
@@ -241,47 +242,6 @@ fn load_object(models: Option<&Path>, id: u32) -> Result<Object> {
     Ok(Object { id, mesh, spec })
 }
 
-/// Writes a synthetic set unless `dir` already holds a finished one made with the same
-/// settings (a marker written last records them).
-fn synth_once(dir: &Path, job: &SynthJob, what: &str) -> Result<()> {
-    let marker = dir.join(".dpvl-experiment-data");
-    let stamp = format!("count {} seed {}\n", job.count, job.seed);
-    if std::fs::read_to_string(&marker).is_ok_and(|s| s == stamp) {
-        return Ok(());
-    }
-    if dir.exists() {
-        std::fs::remove_dir_all(dir).with_context(|| format!("cannot clear {}", dir.display()))?;
-    }
-    let pb = bar(job.count, what);
-    write_synthetic_dataset(dir, job, |d| pb.set_position(d as u64))
-        .with_context(|| format!("writing {}", dir.display()))?;
-    pb.finish_and_clear();
-    std::fs::write(&marker, stamp)?;
-    Ok(())
-}
-
-/// The background photos split 5:1 into training and held-out ones.
-fn split_backgrounds(dir: Option<&Path>) -> Result<(Backgrounds, Backgrounds)> {
-    let Some(dir) = dir else {
-        return Ok((Backgrounds::Procedural, Backgrounds::Procedural));
-    };
-    let Backgrounds::Photos(files) = Backgrounds::from_folder(dir).map_err(anyhow::Error::msg)?
-    else {
-        unreachable!("a folder gives photos");
-    };
-    if files.len() < 6 {
-        bail!(
-            "{}: at least 6 photos are needed to hold some out",
-            dir.display()
-        );
-    }
-    let (mut train, mut held) = (vec![], vec![]);
-    for (i, f) in files.into_iter().enumerate() {
-        if i % 6 == 5 { &mut held } else { &mut train }.push(f);
-    }
-    Ok((Backgrounds::Photos(train), Backgrounds::Photos(held)))
-}
-
 /// Per-epoch means of the `proxy_distance_px` column of a training log.
 fn per_epoch_train_distance(log: &Path) -> Result<Vec<(usize, f64)>> {
     let text =
@@ -425,11 +385,13 @@ pub fn ablation(a: &AblationArgs) -> Result<Vec<RunSummary>> {
             &train_dir,
             &job(a.train_images, 11, &train_bg),
             "synth train  ",
+            "",
         )?;
         synth_once(
             &held_dir,
             &job(a.test_images, 7777, &held_bg),
             "synth held-out",
+            "",
         )?;
         let kps = object_keypoints(&obj.mesh.vertices_f64()).map_err(anyhow::Error::msg)?;
         let set = TrainingSet::open(std::slice::from_ref(&train_dir), id, kps.clone())?;

@@ -1,55 +1,13 @@
 //! `dpvl train`: trains the network on BOP datasets, with a progress bar (losses, learning
 //! rate, images per second, ETA), a CSV log and checkpoints in the run folder.
 
-use super::common::{bar, mesh_box, minutes_budget, parse_size, RunFlags};
-use crate::synth::object_id_from_path;
-use anyhow::{bail, Context, Result};
-use dpvl_data::bop::read_models_info;
-use dpvl_data::{BopDataset, Mesh};
+use super::common::{bar, minutes_budget, parse_size, resolve_object, RunFlags};
+use anyhow::{bail, Result};
 use dpvl_geometry::object_keypoints;
 use dpvl_net::samples::{BatchSize, TrainingSet};
-use dpvl_net::train::{train, ObjectSpec, Photometric, RunOptions, TrainConfig};
+use dpvl_net::train::{train, Photometric, RunOptions, TrainConfig};
 use std::path::PathBuf;
 use std::time::Instant;
-
-/// The mesh, id, diameter and symmetry of `--object`: a model file, or an id looked up in the
-/// first dataset's `models/`.
-pub fn resolve_object(object: &str, data: &[PathBuf]) -> Result<(Mesh, ObjectSpec)> {
-    let (path, id) = match object.parse::<u32>() {
-        Ok(id) => {
-            let first = data.first().context("--data is empty")?;
-            (BopDataset::open(first)?.model_path(id, false)?, id)
-        }
-        Err(_) => {
-            let p = PathBuf::from(object);
-            let id = object_id_from_path(&p).unwrap_or(1);
-            (p, id)
-        }
-    };
-    let mesh = Mesh::read_ply(&path)?;
-    let info = path
-        .parent()
-        .map(|d| d.join("models_info.json"))
-        .filter(|p| p.is_file());
-    let (diameter, symmetric) = match info
-        .map(|p| read_models_info(&p))
-        .transpose()?
-        .and_then(|m| m.get(&id).cloned())
-    {
-        Some(i) => (i.diameter, i.is_symmetric()),
-        None => (mesh.diameter(), false),
-    };
-    let model_box = mesh_box(&mesh);
-    Ok((
-        mesh,
-        ObjectSpec {
-            obj_id: id,
-            diameter,
-            symmetric,
-            model_box,
-        },
-    ))
-}
 
 /// `dpvl train`'s arguments.
 #[derive(clap::Args)]
