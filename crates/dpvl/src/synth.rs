@@ -120,6 +120,29 @@ fn progress_bar(len: usize, what: &str) -> ProgressBar {
     pb
 }
 
+/// The target (id from its name, else 1) and the distractors (from their names, else 1000 on),
+/// each id once; a word on stderr when the target's size is implausible for millimetres.
+pub fn load_objects(
+    model: &Path,
+    distractors: &[std::path::PathBuf],
+) -> Result<(SceneObject, Vec<SceneObject>)> {
+    let target = load_object(model, 1)?;
+    warn_if_not_millimetres(model, target.mesh.diameter());
+    let mut others = Vec::new();
+    for (i, p) in distractors.iter().enumerate() {
+        let d = load_object(p, 1000 + i as u32)?;
+        if d.obj_id == target.obj_id || others.iter().any(|o: &SceneObject| o.obj_id == d.obj_id) {
+            bail!(
+                "{}: object id {} is used twice; name distractors obj_NNNNNN.ply with distinct ids",
+                p.display(),
+                d.obj_id
+            );
+        }
+        others.push(d);
+    }
+    Ok((target, others))
+}
+
 fn load_object(path: &Path, fallback_id: u32) -> Result<SceneObject> {
     let mesh = Mesh::read_ply(path)?;
     let id = object_id_from_path(path).unwrap_or(fallback_id);
@@ -182,20 +205,7 @@ pub fn synth(
             }
         }
     }
-    let target = load_object(model, 1)?;
-    warn_if_not_millimetres(model, target.mesh.diameter());
-    let mut others = Vec::new();
-    for (i, p) in distractors.iter().enumerate() {
-        let d = load_object(p, 1000 + i as u32)?;
-        if d.obj_id == target.obj_id || others.iter().any(|o: &SceneObject| o.obj_id == d.obj_id) {
-            bail!(
-                "{}: object id {} is used twice; name distractors obj_NNNNNN.ply with distinct ids",
-                p.display(),
-                d.obj_id
-            );
-        }
-        others.push(d);
-    }
+    let (target, others) = load_objects(model, distractors)?;
     let backgrounds = match backgrounds {
         Some(dir) => Backgrounds::from_folder(dir).map_err(anyhow::Error::msg)?,
         None => Backgrounds::Procedural,

@@ -368,14 +368,28 @@ pub fn resolve_object(object: &str, data: &[PathBuf]) -> Result<(Mesh, ObjectSpe
     ))
 }
 
+/// The marker [`synth_once`] writes last into a finished set, holding its settings.
+const SYNTH_STAMP: &str = ".dpvl-experiment-data";
+
+fn synth_stamp(job: &SynthJob, settings: &str) -> String {
+    format!("count {} seed {}{settings}\n", job.count, job.seed)
+}
+
+/// Whether `dir` holds a finished set of [`synth_once`]'s made with these settings (`Some(true)`)
+/// or with others (`Some(false)`); `None` when it holds no finished set.
+pub fn made_with(dir: &Path, job: &SynthJob, settings: &str) -> Option<bool> {
+    let stamp = std::fs::read_to_string(dir.join(SYNTH_STAMP)).ok()?;
+    Some(stamp == synth_stamp(job, settings))
+}
+
 /// Writes a synthetic set unless `dir` already holds a finished one made with the same
 /// settings (a marker written last records them).
 pub fn synth_once(dir: &Path, job: &SynthJob, what: &str, settings: &str) -> Result<()> {
-    let marker = dir.join(".dpvl-experiment-data");
-    let stamp = format!("count {} seed {}{settings}\n", job.count, job.seed);
-    if std::fs::read_to_string(&marker).is_ok_and(|s| s == stamp) {
+    if made_with(dir, job, settings) == Some(true) {
         return Ok(());
     }
+    let marker = dir.join(SYNTH_STAMP);
+    let stamp = synth_stamp(job, settings);
     if dir.exists() {
         std::fs::remove_dir_all(dir).with_context(|| format!("cannot clear {}", dir.display()))?;
     }

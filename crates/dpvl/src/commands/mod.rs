@@ -9,6 +9,7 @@ pub mod demo;
 pub mod eval;
 pub mod experiment;
 pub mod export;
+pub mod fit;
 pub mod keypoints;
 pub mod pnp;
 pub mod predict;
@@ -71,6 +72,11 @@ pub enum Command {
     /// freshly synthesised held-out images (the paper's table, overlays), then a short training
     /// run from scratch (curves), and a report of both.
     Demo(demo::Args),
+    /// One command from an object's mesh to a model file: synthesises its training and
+    /// held-out sets, trains with the study's recipe (--minutes), exports the weights
+    /// (OUT/model.safetensors) and scores them on the held-out images. A rerun goes on where
+    /// it stopped.
+    Fit(fit::Args),
 }
 
 pub fn run(cli: Cli) -> Result<()> {
@@ -86,5 +92,6 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::RenderGt(a) => render_gt::run(a),
         Command::Train(a) => train::run(a),
         Command::Demo(a) => demo::run(a),
+        Command::Fit(a) => fit::run(a),
     }
 }

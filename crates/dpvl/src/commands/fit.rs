@@ -1,0 +1,378 @@
+//! `dpvl fit`: one command from an object's mesh to a model file. It synthesises the object's
+//! training and held-out sets (cut and paste on backgrounds, the paper's Sec. 4.1 data made
+//! here), trains with the recipe the zoom-in study picks (docs/EXPERIMENTS.md, "The recipe the
+//! study picks": zoom-in windows, upright views, one cosine over the budget), exports the
+//! weights to ship (fp16), and scores them on the held-out images as the paper's tables do
+//! (Sec. 4.2, both PnP modes). Every stage stays in `--out`, and a rerun of the same command
+//! goes on from the first stage not finished: a kill loses at most the steps since the last
+//! checkpoint.
+
+use super::common::{
+    bar, made_with, minutes_budget, parse_size, resolve_object, split_backgrounds, synth_once,
+    RunFlags,
+};
+use crate::evaluate::{evaluate_checkpoints_in_modes, EvalArgs, Resume};
+use crate::predict::{PnpMode, PredictOptions};
+use anyhow::{bail, Context, Result};
+use dpvl_geometry::object_keypoints;
+use dpvl_net::samples::{BatchSize, TrainingSet};
+use dpvl_net::train::{checkpoint_path, log_path, train, RunOptions, TrainConfig, Validation};
+use dpvl_render::compose::SynthConfig;
+use dpvl_render::dataset::SynthJob;
+use dpvl_render::poses::PoseSampling;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::time::Instant;
+
+/// Marks a folder as a fit's own: only such a folder (or a new or empty one) is written into.
+const MARKER: &str = ".dpvl-fit";
+
+/// How many held-out crops the run's validation scores at each epoch's end.
+const VAL_CROPS: usize = 50;
+
+/// `dpvl fit`'s arguments.
+#[derive(clap::Args)]
+pub struct Args {
+    /// The object's CAD model (PLY, millimetres). Its id is taken from a name like
+    /// obj_000005.ply, else 1.
+    #[arg(long)]
+    pub model: PathBuf,
+    /// The fit's folder: data/, run/ (checkpoint, logs, curves), model.safetensors, eval/.
+    /// A rerun into it goes on where the last one stopped.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// The training budget: the learning rate follows one cosine sized to it. Once a run has
+    /// sized its cosine, a rerun trains to that cosine's end instead.
+    #[arg(long, default_value_t = 60.0)]
+    pub minutes: f64,
+    /// A budget in steps instead of --minutes (the cosine is this long).
+    #[arg(long)]
+    pub max_steps: Option<usize>,
+    /// A folder of photos for backgrounds, every sixth held out for the held-out set (default:
+    /// procedural backgrounds).
+    #[arg(long)]
+    pub backgrounds: Option<PathBuf>,
+    /// Other meshes pasted as occluders, in both sets.
+    #[arg(long, num_args = 1..)]
+    pub distractors: Vec<PathBuf>,
+    /// The views: the object standing before a camera above it, its +z within DEG of image up
+    /// (a table seen from above; the view the study's recipe trains on).
+    #[arg(long, default_value_t = 45.0, value_name = "DEG")]
+    pub upright: f64,
+    /// Views from the whole sphere instead of --upright.
+    #[arg(long)]
+    pub whole_sphere: bool,
+    #[arg(long, default_value_t = 4000)]
+    pub train_images: usize,
+    #[arg(long, default_value_t = 100)]
+    pub test_images: usize,
+    /// Training crops (see `dpvl train --size`).
+    #[arg(long, default_value = "zoom96")]
+    pub size: String,
+    #[arg(long, default_value_t = 16)]
+    pub batch: usize,
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    #[command(flatten)]
+    pub run: RunFlags,
+}
+
+/// The folder's parts.
+struct Layout {
+    train: PathBuf,
+    held: PathBuf,
+    run: PathBuf,
+    model: PathBuf,
+    eval: PathBuf,
+}
+
+impl Layout {
+    fn of(out: &Path) -> Layout {
+        Layout {
+            train: out.join("data/train"),
+            held: out.join("data/held"),
+            run: out.join("run"),
+            model: out.join("model.safetensors"),
+            eval: out.join("eval"),
+        }
+    }
+}
+
+pub fn run(a: Args) -> Result<()> {
+    check_args(&a)?;
+    let (device, precision) = a.run.resolve()?;
+    let budget = minutes_budget("--minutes", a.minutes)?;
+    let size = parse_size(&a.size)?;
+    claim_folder(&a)?;
+    let start = Instant::now();
+    let l = Layout::of(&a.out);
+
+    // The data: both sets made once, and again only when their settings change.
+    let (target, distractors) = crate::synth::load_objects(&a.model, &a.distractors)?;
+    let (train_bg, held_bg) = split_backgrounds(a.backgrounds.as_deref())?;
+    let cfg = SynthConfig {
+        poses: PoseSampling {
+            upright_deg: (!a.whole_sphere).then_some(a.upright),
+            ..Default::default()
+        },
+        ..Default::default()
+    };
+    let settings = format!(
+        " views {} backgrounds {} distractors {:?}",
+        if a.whole_sphere {
+            "sphere".to_string()
+        } else {
+            format!("upright {}", a.upright)
+        },
+        a.backgrounds
+            .as_ref()
+            .map_or("procedural".into(), |b| b.display().to_string()),
+        a.distractors
+    );
+    let job = |count, seed, backgrounds| SynthJob {
+        cfg: cfg.clone(),
+        count,
+        seed,
+        target: &target,
+        distractors: &distractors,
+        backgrounds,
+    };
+    // Another seed: other poses, lights, occluders' places and (with photos) other photos.
+    let held_seed = a.seed.wrapping_add(1_000_003);
+    let (train_job, held_job) = (
+        job(a.train_images, a.seed, &train_bg),
+        job(a.test_images, held_seed, &held_bg),
+    );
+    // A run trained on other data is not silently kept beside new data, nor lost.
+    if checkpoint_path(&l.run).is_file()
+        && made_with(&l.train, &train_job, &settings) == Some(false)
+    {
+        bail!(
+            "{} was trained on a training set made with other settings (images, views, backgrounds, distractors or seed); rerun with those, remove {} to train afresh on the new ones, or choose another --out",
+            l.run.display(),
+            l.run.display()
+        );
+    }
+    synth_once(&l.train, &train_job, "synth train   ", &settings)?;
+    synth_once(&l.held, &held_job, "synth held-out", &settings)?;
+
+    let steps = fit_network(&a, &l, size, budget, device, precision)?;
+    let curves = crate::plot::plot_training_log(&log_path(&l.run), &l.run.join("curves.png"))?;
+    let ckpt = checkpoint_path(&l.run);
+    if exported(&ckpt, &l.model) {
+        eprintln!("{}: exported already", l.model.display());
+    } else {
+        let (n, _) = dpvl_net::checkpoint::export_weights(&ckpt, &l.model, tch::Kind::Half, None)?;
+        eprintln!("wrote {} ({n} tensors, fp16)", l.model.display());
+    }
+
+    // The held-out images hold the mesh, so the silhouette refines each pose as `predict
+    // --model` does.
+    let modes = [PnpMode::Plain, PnpMode::Uncertainty];
+    let other_out = l.eval.join(format!("pnp_{}", modes[1]));
+    let (eval, others) = evaluate_checkpoints_in_modes(
+        &EvalArgs {
+            checkpoints: std::slice::from_ref(&l.model),
+            dataset: &l.held,
+            objects: None,
+            out: &l.eval,
+            device,
+            precision,
+            options: PredictOptions::default(),
+            overlays: 6,
+            max_images: None,
+            progress: true,
+            // A kill while scoring loses nothing; a model exported since is scored afresh.
+            resume: Resume::IfSameSettings,
+        },
+        &[(modes[1], other_out.as_path())],
+    )?;
+    let other = others
+        .first()
+        .context("the evaluation gave no second PnP mode")?;
+    print!("{}", crate::eval::format_table(&eval.report));
+    let summary = serde_json::json!({
+        "model": l.model,
+        "object": target.obj_id,
+        "steps": steps,
+        "held_out_images": eval.images,
+        "add_s": eval.report.mean_add_s,
+        "projection_2d": eval.report.mean_projection_2d,
+        "add_s_uncertainty": other.report.mean_add_s,
+        "projection_2d_uncertainty": other.report.mean_projection_2d,
+        "curves": curves,
+    });
+    dpvl_data::bop::write_json(&a.out.join("fit.json"), &summary)?;
+    println!(
+        "dpvl fit: object {} ({}): held-out synthetic ADD(-S) {:.1}%, 2D projection {:.1}% on {} images (plain PnP; uncertainty: {:.1}%, {:.1}%); trained {steps} steps; model {} ({:.1} min in all)",
+        target.obj_id,
+        a.model.display(),
+        eval.report.mean_add_s,
+        eval.report.mean_projection_2d,
+        eval.images,
+        other.report.mean_add_s,
+        other.report.mean_projection_2d,
+        l.model.display(),
+        start.elapsed().as_secs_f64() / 60.0
+    );
+    Ok(())
+}
+
+/// Whether `model` is the export of `ckpt` as it is now (the same step, written after it), so
+/// that a rerun keeps the file and the scores of it.
+fn exported(ckpt: &Path, model: &Path) -> bool {
+    let modified = |p: &Path| std::fs::metadata(p).and_then(|m| m.modified()).ok();
+    let step = |p: &Path| dpvl_net::checkpoint::load_meta(p).ok().map(|m| m.step);
+    matches!((modified(ckpt), modified(model)), (Some(c), Some(m)) if m >= c)
+        && step(model).is_some()
+        && step(model) == step(ckpt)
+}
+
+/// Bad numbers and paths, before anything is made.
+fn check_args(a: &Args) -> Result<()> {
+    if !a.model.is_file() {
+        bail!("--model {}: no such file", a.model.display());
+    }
+    for (flag, count) in [
+        ("--train-images", a.train_images),
+        ("--test-images", a.test_images),
+    ] {
+        dpvl_render::dataset::check_count(count).map_err(|e| anyhow::anyhow!("{flag}: {e}"))?;
+    }
+    if !(a.upright.is_finite() && (0.0..=180.0).contains(&a.upright)) {
+        bail!(
+            "--upright {}: expected degrees between 0 and 180",
+            a.upright
+        );
+    }
+    if a.batch == 0 {
+        bail!("--batch must be at least 1");
+    }
+    if a.max_steps == Some(0) {
+        bail!("--max-steps must be at least 1");
+    }
+    Ok(())
+}
+
+/// A new or empty folder becomes the fit's; a folder with other files in it is someone else's,
+/// and nothing an input needs may lie inside it (a set made again is removed first).
+fn claim_folder(a: &Args) -> Result<()> {
+    let out = &a.out;
+    if out.exists() && !out.join(MARKER).is_file() {
+        let mut entries =
+            std::fs::read_dir(out).with_context(|| format!("cannot read {}", out.display()))?;
+        if entries.next().is_some() {
+            bail!(
+                "{} is not empty and was not written by dpvl fit; choose another --out",
+                out.display()
+            );
+        }
+    }
+    std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
+    let out_dir = out.canonicalize()?;
+    let inputs = std::iter::once(("--model", &a.model))
+        .chain(a.distractors.iter().map(|d| ("--distractors", d)))
+        .chain(a.backgrounds.iter().map(|b| ("--backgrounds", b)));
+    for (flag, input) in inputs {
+        if input.canonicalize().is_ok_and(|i| i.starts_with(&out_dir)) {
+            bail!(
+                "{flag} {} is inside --out {}, which the fit writes; choose another --out",
+                input.display(),
+                out.display()
+            );
+        }
+    }
+    std::fs::write(
+        out.join(MARKER),
+        "written by dpvl fit; a rerun goes on from here\n",
+    )
+    .with_context(|| format!("cannot write into {}", out.display()))
+}
+
+/// Trains (or goes on training) the run in `l.run`, and returns the steps it has run. A run
+/// whose cosine is sized is taken to its end; a new one gets the budget.
+fn fit_network(
+    a: &Args,
+    l: &Layout,
+    size: BatchSize,
+    budget: std::time::Duration,
+    device: tch::Device,
+    precision: dpvl_net::precision::Precision,
+) -> Result<usize> {
+    let model = a.model.to_str().context("--model: the path is not UTF-8")?;
+    let (mesh, object) = resolve_object(model, std::slice::from_ref(&l.train))?;
+    let kps = object_keypoints(&mesh.vertices_f64()).map_err(anyhow::Error::msg)?;
+    let set = TrainingSet::open(std::slice::from_ref(&l.train), object.obj_id, kps.clone())?;
+    let held = Arc::new(TrainingSet::open(
+        std::slice::from_ref(&l.held),
+        object.obj_id,
+        kps,
+    )?);
+    let ckpt = checkpoint_path(&l.run);
+    // Where a checkpoint's cosine is sized, its end is the budget, whatever --minutes says now.
+    let sized = match ckpt.is_file() {
+        true => {
+            let meta = dpvl_net::checkpoint::load_meta(&ckpt)?;
+            let n = meta.config.get("cosine_steps").and_then(|v| v.as_u64());
+            n.map(|n| (meta.step, n as usize))
+        }
+        false => None,
+    };
+    if let Some((done, n)) = sized.filter(|&(done, n)| done >= n) {
+        eprintln!(
+            "{}: trained, step {done} of its cosine's {n}",
+            l.run.display()
+        );
+        return Ok(done);
+    }
+    let cfg = TrainConfig {
+        size,
+        batch: a.batch,
+        background_crops: match size {
+            BatchSize::Zoom(_) => 0.1,
+            _ => 0.25,
+        },
+        seed: a.seed,
+        // The budget ends the run; epochs only mark validations.
+        epochs: 100_000,
+        warmup_steps: 200,
+        cosine_to_budget: true,
+        ..Default::default()
+    };
+    let (max_steps, deadline) = match (sized, a.max_steps) {
+        (Some((_, n)), _) => (Some(n), None),
+        (None, Some(n)) => (Some(n), None),
+        (None, None) => (None, Some(Instant::now() + budget)),
+    };
+    let pb = bar(0, "train");
+    let mut steps = sized.map_or(0, |(done, _)| done);
+    train(
+        &set,
+        &object,
+        &cfg,
+        &l.run,
+        &RunOptions {
+            resume: true,
+            device,
+            max_steps,
+            deadline,
+            precision,
+            validation: Some(Validation {
+                set: held,
+                crops: VAL_CROPS,
+            }),
+            ..Default::default()
+        },
+        |r, total| {
+            pb.set_length(total as u64);
+            pb.set_position(r.step as u64 + 1);
+            pb.set_message(format!(
+                "seg {:.3} vec {:.3} ({:.1} px), lr {:.1e}",
+                r.seg, r.vector, r.proxy_distance_px, r.lr
+            ));
+            steps = r.step + 1;
+        },
+    )?;
+    pb.finish_and_clear();
+    Ok(steps)
+}

@@ -1,0 +1,167 @@
+//! `dpvl fit` as a user runs it: from a mesh to a model file in one command, which `predict`
+//! runs; a rerun redoes nothing finished; and a folder that is not the fit's, or that holds an
+//! input, is refused before anything is written.
+
+mod common;
+use common::{dpvl, fails_cleanly, floats_are_fp16, ok, tmp, APE};
+
+fn modified(p: &std::path::Path) -> std::time::SystemTime {
+    std::fs::metadata(p).unwrap().modified().unwrap()
+}
+
+#[test]
+fn a_fit_goes_from_a_mesh_to_a_model_that_predicts_and_a_rerun_redoes_nothing() {
+    let dir = tmp("fit");
+    let out = dir.join("fit");
+    let s = |p: &std::path::Path| p.to_str().unwrap().to_string();
+    let out_s = s(&out);
+    let args = [
+        "fit",
+        "--model",
+        APE,
+        "--out",
+        &out_s,
+        "--train-images",
+        "6",
+        "--test-images",
+        "2",
+        "--max-steps",
+        "2",
+        "--batch",
+        "2",
+        "--size",
+        "zoom64",
+        "--precision",
+        "fp32",
+    ];
+    let stdout = ok(&dpvl(&args));
+    assert!(
+        stdout.contains("dpvl fit: object 1 (") && stdout.contains("on 2 images"),
+        "{stdout}"
+    );
+    assert!(stdout.contains("trained 2 steps"), "{stdout}");
+    for f in [
+        "model.safetensors",
+        "run/checkpoint.safetensors",
+        "run/log.csv",
+        "run/val_log.csv",
+        "run/curves.png",
+        "eval/report.json",
+        "eval/pnp_uncertainty/report.json",
+        "fit.json",
+        "data/train/camera.json",
+        "data/held/camera.json",
+    ] {
+        assert!(out.join(f).exists(), "missing {f}");
+    }
+    // The model is the exported run: weights alone in fp16, the object's, at its last step.
+    let model = out.join("model.safetensors");
+    let (meta, tensors) = dpvl_net::checkpoint::load(&model).unwrap();
+    assert_eq!((meta.obj_id, meta.step), (1, 2));
+    assert!(floats_are_fp16(&tensors));
+    assert!(!tensors.keys().any(|n| n.starts_with("adam.")));
+    // Held out: another seed than training's, so other images.
+    let (train_img, held_img) = (
+        out.join("data/train/train/000000/rgb/000000.png"),
+        out.join("data/held/train/000000/rgb/000000.png"),
+    );
+    assert_ne!(
+        std::fs::read(&train_img).unwrap(),
+        std::fs::read(&held_img).unwrap()
+    );
+    // What it wrote, a user runs.
+    let predicted = ok(&dpvl(&[
+        "predict",
+        "--checkpoint",
+        &s(&model),
+        "--image",
+        &s(&held_img),
+        "--out",
+        &s(&dir.join("overlay.png")),
+        "--precision",
+        "fp32",
+    ]));
+    assert!(predicted.contains("\"found\""), "{predicted}");
+
+    // The same command again: the data, the training and the scores are kept.
+    let (data_at, ckpt_at) = (
+        modified(&train_img),
+        modified(&out.join("run/checkpoint.safetensors")),
+    );
+    let o = dpvl(&args);
+    let again = ok(&o);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("trained, step 2 of its cosine's 2"), "{err}");
+    assert!(err.contains("2 image(s) already scored"), "{err}");
+    assert_eq!(modified(&train_img), data_at, "the data was made again");
+    assert_eq!(
+        modified(&out.join("run/checkpoint.safetensors")),
+        ckpt_at,
+        "the run trained again"
+    );
+    let scores = |t: &str| {
+        let last = t.lines().last().unwrap_or("").to_string();
+        last.split("; model").next().unwrap_or("").to_string()
+    };
+    assert_eq!(scores(&again), scores(&stdout));
+
+    // Other views would make other data: refused while the run of the first is there, and
+    // nothing is made again.
+    let mut sphere = args.to_vec();
+    sphere.push("--whole-sphere");
+    fails_cleanly(
+        &dpvl(&sphere),
+        "trained on a training set made with other settings",
+    );
+    assert_eq!(modified(&train_img), data_at);
+    // Without the run, they are made, and a new run trains on them.
+    std::fs::remove_dir_all(out.join("run")).unwrap();
+    ok(&dpvl(&sphere));
+    assert_ne!(modified(&train_img), data_at, "new views, new data");
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
+fn a_fit_refuses_a_folder_that_is_not_its_own_and_inputs_inside_it() {
+    let dir = tmp("fit-refused");
+    let mine = dir.join("mine");
+    std::fs::create_dir_all(&mine).unwrap();
+    std::fs::write(mine.join("notes.txt"), "mine").unwrap();
+    let fit = |out: &std::path::Path, model: &str, extra: &[&str]| {
+        let mut a = vec!["fit", "--model", model, "--out", out.to_str().unwrap()];
+        a.extend_from_slice(extra);
+        dpvl(&a)
+    };
+    fails_cleanly(&fit(&mine, APE, &[]), "was not written by dpvl fit");
+    assert_eq!(
+        std::fs::read_to_string(mine.join("notes.txt")).unwrap(),
+        "mine"
+    );
+    assert_eq!(
+        std::fs::read_dir(&mine).unwrap().count(),
+        1,
+        "nothing written"
+    );
+    // A model inside the folder the fit writes (it makes its sets again there).
+    let out = dir.join("out");
+    std::fs::create_dir_all(&out).unwrap();
+    // A fit's own folder (its marker), with the model put in it.
+    std::fs::write(out.join(".dpvl-fit"), "").unwrap();
+    let inside = out.join("obj_000001.ply");
+    std::fs::copy(APE, &inside).unwrap();
+    fails_cleanly(&fit(&out, inside.to_str().unwrap(), &[]), "is inside --out");
+    assert!(inside.is_file());
+    for (flag, bad, why) in [
+        ("--upright", "200", "between 0 and 180"),
+        ("--train-images", "0", "--train-images"),
+        ("--minutes", "0", "--minutes must be a positive number"),
+        ("--max-steps", "0", "--max-steps must be at least 1"),
+    ] {
+        fails_cleanly(&fit(&dir.join("new"), APE, &[flag, bad]), why);
+    }
+    fails_cleanly(
+        &fit(&dir.join("new"), "/no/such/model.ply", &[]),
+        "no such file",
+    );
+    std::fs::remove_dir_all(&dir).unwrap();
+}
