@@ -163,5 +163,59 @@ fn a_fit_refuses_a_folder_that_is_not_its_own_and_inputs_inside_it() {
         &fit(&dir.join("new"), "/no/such/model.ply", &[]),
         "no such file",
     );
+    fails_cleanly(
+        &fit(
+            &dir.join("new"),
+            APE,
+            &["--init", "/no/such/weights.safetensors"],
+        ),
+        "--init /no/such/weights.safetensors: no such file",
+    );
+    assert!(!dir.join("new").exists(), "a refused fit makes no folder");
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+/// `--init` starts the run from a trained network: after one step at the warm-up's small rate
+/// the fitted model's backbone is still the shipped ape's, where a random start's is not.
+#[test]
+fn a_fit_with_init_starts_from_the_given_network() {
+    let dir = tmp("fit-init");
+    let conv1 = |p: &std::path::Path| {
+        let (_, t) = dpvl_net::checkpoint::load(p).unwrap();
+        t["model.resnet18_8s.conv1.weight"].to_kind(tch::Kind::Double)
+    };
+    let shipped = conv1(std::path::Path::new(dpvl::assets::SHIPPED_APE));
+    let relative = |w: &tch::Tensor| {
+        ((w - &shipped).norm().double_value(&[]) / shipped.norm().double_value(&[])).abs()
+    };
+    let fit = |name: &str, extra: &[&str]| {
+        let out = dir.join(name);
+        let mut a = vec![
+            "fit",
+            "--model",
+            APE,
+            "--out",
+            out.to_str().unwrap(),
+            "--train-images",
+            "4",
+            "--test-images",
+            "1",
+            "--max-steps",
+            "1",
+            "--batch",
+            "2",
+            "--size",
+            "zoom64",
+            "--precision",
+            "fp32",
+        ];
+        a.extend_from_slice(extra);
+        ok(&dpvl(&a));
+        conv1(&out.join("model.safetensors"))
+    };
+    let warm = relative(&fit("warm", &["--init", dpvl::assets::SHIPPED_APE]));
+    let cold = relative(&fit("cold", &[]));
+    assert!(warm < 1e-2, "warm start moved {warm} from the shipped ape");
+    assert!(cold > 0.5, "a random start is {cold} from it");
     std::fs::remove_dir_all(&dir).unwrap();
 }

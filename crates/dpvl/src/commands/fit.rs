@@ -73,6 +73,13 @@ pub struct Args {
     pub batch: usize,
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// Start from a trained network instead of random weights (a warm start: a dpvl
+    /// checkpoint or exported model, say models/driller.safetensors; its features carry over,
+    /// its keypoints do not). The ape's features gave the driller in 70 minutes a vector loss
+    /// the ape had needed 8,400 steps for (docs/EXPERIMENTS.md, "The driller, warm-started
+    /// from the ape").
+    #[arg(long)]
+    pub init: Option<PathBuf>,
     #[command(flatten)]
     pub run: RunFlags,
 }
@@ -248,6 +255,9 @@ fn check_args(a: &Args) -> Result<()> {
     if a.batch == 0 {
         bail!("--batch must be at least 1");
     }
+    if let Some(w) = a.init.as_ref().filter(|w| !w.is_file()) {
+        bail!("--init {}: no such file", w.display());
+    }
     if a.max_steps == Some(0) {
         bail!("--max-steps must be at least 1");
     }
@@ -272,7 +282,8 @@ fn claim_folder(a: &Args) -> Result<()> {
     let out_dir = out.canonicalize()?;
     let inputs = std::iter::once(("--model", &a.model))
         .chain(a.distractors.iter().map(|d| ("--distractors", d)))
-        .chain(a.backgrounds.iter().map(|b| ("--backgrounds", b)));
+        .chain(a.backgrounds.iter().map(|b| ("--backgrounds", b)))
+        .chain(a.init.iter().map(|w| ("--init", w)));
     for (flag, input) in inputs {
         if input.canonicalize().is_ok_and(|i| i.starts_with(&out_dir)) {
             bail!(
@@ -357,6 +368,7 @@ fn fit_network(
             max_steps,
             deadline,
             precision,
+            init_weights: a.init.clone(),
             validation: Some(Validation {
                 set: held,
                 crops: VAL_CROPS,
