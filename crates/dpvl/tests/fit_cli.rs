@@ -91,7 +91,7 @@ fn a_fit_goes_from_a_mesh_to_a_model_that_predicts_and_a_rerun_redoes_nothing() 
     let o = dpvl(&args);
     let again = ok(&o);
     let err = String::from_utf8_lossy(&o.stderr);
-    assert!(err.contains("trained, step 2 of its cosine's 2"), "{err}");
+    assert!(err.contains("fit/run: trained, step 2"), "{err}");
     assert!(err.contains("2 image(s) already scored"), "{err}");
     assert_eq!(modified(&train_img), data_at, "the data was made again");
     assert_eq!(
@@ -105,6 +105,24 @@ fn a_fit_goes_from_a_mesh_to_a_model_that_predicts_and_a_rerun_redoes_nothing() 
     };
     assert_eq!(scores(&again), scores(&stdout));
 
+    // Another mesh under the fit (here the ape's bytes with a comment more: by content, not
+    // by name) would make other data: refused while the run of the first is there.
+    let other = dir.join("obj_000001.ply");
+    let bytes = std::fs::read(APE).unwrap();
+    let at = bytes.windows(8).position(|w| w == b"comment ").unwrap();
+    std::fs::write(
+        &other,
+        [&bytes[..at], b"comment another\n", &bytes[at..]].concat(),
+    )
+    .unwrap();
+    let mut moved = args.to_vec();
+    let other_s = s(&other);
+    moved[2] = &other_s;
+    fails_cleanly(
+        &dpvl(&moved),
+        "trained on a training set made with other settings",
+    );
+
     // Other views would make other data: refused while the run of the first is there, and
     // nothing is made again.
     let mut sphere = args.to_vec();
@@ -115,9 +133,11 @@ fn a_fit_goes_from_a_mesh_to_a_model_that_predicts_and_a_rerun_redoes_nothing() 
     );
     assert_eq!(modified(&train_img), data_at);
     // Without the run, they are made, and a new run trains on them.
+    let model_at = modified(&model);
     std::fs::remove_dir_all(out.join("run")).unwrap();
     ok(&dpvl(&sphere));
     assert_ne!(modified(&train_img), data_at, "new views, new data");
+    assert_ne!(modified(&model), model_at, "the new run exported");
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
@@ -217,5 +237,45 @@ fn a_fit_with_init_starts_from_the_given_network() {
     let cold = relative(&fit("cold", &[]));
     assert!(warm < 1e-2, "warm start moved {warm} from the shipped ape");
     assert!(cold > 0.5, "a random start is {cold} from it");
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+/// A run that its --minutes ended (before its cosine's last step, or before the cosine was
+/// even sized) is finished: the same command again trains no more.
+#[test]
+fn a_fit_that_its_minutes_ended_is_kept_on_a_rerun() {
+    let dir = tmp("fit-minutes");
+    let out = dir.join("fit");
+    let args = [
+        "fit",
+        "--model",
+        APE,
+        "--out",
+        out.to_str().unwrap(),
+        "--train-images",
+        "4",
+        "--test-images",
+        "1",
+        "--minutes",
+        "0.05",
+        "--batch",
+        "2",
+        "--size",
+        "zoom64",
+        "--precision",
+        "fp32",
+    ];
+    ok(&dpvl(&args));
+    let ckpt = out.join("run/checkpoint.safetensors");
+    let (step, at) = (
+        dpvl_net::checkpoint::load_meta(&ckpt).unwrap().step,
+        modified(&ckpt),
+    );
+    assert!(step >= 1, "{step}");
+    let o = dpvl(&args);
+    ok(&o);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains(&format!("trained, step {step}")), "{err}");
+    assert_eq!(modified(&ckpt), at, "trained again");
     std::fs::remove_dir_all(&dir).unwrap();
 }

@@ -371,13 +371,14 @@ pub fn resolve_object(object: &str, data: &[PathBuf]) -> Result<(Mesh, ObjectSpe
 /// The marker [`synth_once`] writes last into a finished set, holding its settings.
 const SYNTH_STAMP: &str = ".dpvl-experiment-data";
 
-fn synth_stamp(job: &SynthJob, settings: &str) -> String {
+/// What [`synth_once`] records of a set: its count, seed and other settings.
+pub fn synth_stamp(job: &SynthJob, settings: &str) -> String {
     format!("count {} seed {}{settings}\n", job.count, job.seed)
 }
 
 /// Whether `dir` holds a finished set of [`synth_once`]'s made with these settings (`Some(true)`)
 /// or with others (`Some(false)`); `None` when it holds no finished set.
-pub fn made_with(dir: &Path, job: &SynthJob, settings: &str) -> Option<bool> {
+fn made_with(dir: &Path, job: &SynthJob, settings: &str) -> Option<bool> {
     let stamp = std::fs::read_to_string(dir.join(SYNTH_STAMP)).ok()?;
     Some(stamp == synth_stamp(job, settings))
 }

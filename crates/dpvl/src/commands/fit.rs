@@ -8,15 +8,17 @@
 //! checkpoint.
 
 use super::common::{
-    bar, made_with, minutes_budget, parse_size, resolve_object, split_backgrounds, synth_once,
+    bar, minutes_budget, parse_size, resolve_object, split_backgrounds, synth_once, synth_stamp,
     RunFlags,
 };
 use crate::evaluate::{evaluate_checkpoints_in_modes, EvalArgs, Resume};
 use crate::predict::{PnpMode, PredictOptions};
 use anyhow::{bail, Context, Result};
+use dpvl_data::bop::{read_models_info, write_models_info};
 use dpvl_geometry::object_keypoints;
 use dpvl_net::samples::{BatchSize, TrainingSet};
 use dpvl_net::train::{checkpoint_path, log_path, train, RunOptions, TrainConfig, Validation};
+use dpvl_render::background::Backgrounds;
 use dpvl_render::compose::SynthConfig;
 use dpvl_render::dataset::SynthJob;
 use dpvl_render::poses::PoseSampling;
@@ -26,6 +28,12 @@ use std::time::Instant;
 
 /// Marks a folder as a fit's own: only such a folder (or a new or empty one) is written into.
 const MARKER: &str = ".dpvl-fit";
+
+/// In the run folder: the stamp of the training set it trains on.
+const DATA_STAMP: &str = ".dpvl-fit-data";
+
+/// In the run folder: the step at which the run ended at its budget.
+const FINISHED: &str = ".dpvl-fit-finished";
 
 /// How many held-out crops the run's validation scores at each epoch's end.
 const VAL_CROPS: usize = 50;
@@ -46,7 +54,7 @@ pub struct Args {
     #[arg(long, default_value_t = 60.0)]
     pub minutes: f64,
     /// A budget in steps instead of --minutes (the cosine is this long).
-    #[arg(long)]
+    #[arg(long, conflicts_with = "minutes")]
     pub max_steps: Option<usize>,
     /// A folder of photos for backgrounds, every sixth held out for the held-out set (default:
     /// procedural backgrounds).
@@ -124,18 +132,7 @@ pub fn run(a: Args) -> Result<()> {
         },
         ..Default::default()
     };
-    let settings = format!(
-        " views {} backgrounds {} distractors {:?}",
-        if a.whole_sphere {
-            "sphere".to_string()
-        } else {
-            format!("upright {}", a.upright)
-        },
-        a.backgrounds
-            .as_ref()
-            .map_or("procedural".into(), |b| b.display().to_string()),
-        a.distractors
-    );
+    let settings = data_settings(&a, &train_bg, &held_bg)?;
     let job = |count, seed, backgrounds| SynthJob {
         cfg: cfg.clone(),
         count,
@@ -150,20 +147,34 @@ pub fn run(a: Args) -> Result<()> {
         job(a.train_images, a.seed, &train_bg),
         job(a.test_images, held_seed, &held_bg),
     );
-    // A run trained on other data is not silently kept beside new data, nor lost.
+    // A run trained on other data is not silently kept beside new data, nor lost: the run
+    // keeps the stamp of the set it trains on.
+    let data_stamp = synth_stamp(&train_job, &settings);
+    let run_stamp = l.run.join(DATA_STAMP);
     if checkpoint_path(&l.run).is_file()
-        && made_with(&l.train, &train_job, &settings) == Some(false)
+        && std::fs::read_to_string(&run_stamp).ok().as_deref() != Some(data_stamp.as_str())
     {
         bail!(
-            "{} was trained on a training set made with other settings (images, views, backgrounds, distractors or seed); rerun with those, remove {} to train afresh on the new ones, or choose another --out",
+            "{} was trained on a training set made with other settings (model, images, views, backgrounds, distractors or seed); rerun with those, remove {} to train afresh on the new ones, or choose another --out",
             l.run.display(),
             l.run.display()
         );
     }
     synth_once(&l.train, &train_job, "synth train   ", &settings)?;
     synth_once(&l.held, &held_job, "synth held-out", &settings)?;
+    let (mesh, object) = resolve_object(
+        a.model.to_str().context("--model: the path is not UTF-8")?,
+        &[],
+    )?;
+    if object.symmetric {
+        carry_symmetries(&a.model, object.obj_id, &[&l.train, &l.held])?;
+    }
+    std::fs::create_dir_all(&l.run)
+        .with_context(|| format!("cannot create {}", l.run.display()))?;
+    std::fs::write(&run_stamp, &data_stamp)
+        .with_context(|| format!("cannot write {}", run_stamp.display()))?;
 
-    let steps = fit_network(&a, &l, size, budget, device, precision)?;
+    let steps = fit_network(&a, &l, (&mesh, &object), size, budget, device, precision)?;
     let curves = crate::plot::plot_training_log(&log_path(&l.run), &l.run.join("curves.png"))?;
     let ckpt = checkpoint_path(&l.run);
     if exported(&ckpt, &l.model) {
@@ -255,6 +266,14 @@ fn check_args(a: &Args) -> Result<()> {
     if a.batch == 0 {
         bail!("--batch must be at least 1");
     }
+    for d in &a.distractors {
+        if !d.is_file() {
+            bail!("--distractors {}: no such file", d.display());
+        }
+    }
+    if let Some(b) = a.backgrounds.as_ref().filter(|b| !b.is_dir()) {
+        bail!("--backgrounds {}: no such folder", b.display());
+    }
     if let Some(w) = a.init.as_ref().filter(|w| !w.is_file()) {
         bail!("--init {}: no such file", w.display());
     }
@@ -305,13 +324,12 @@ fn claim_folder(a: &Args) -> Result<()> {
 fn fit_network(
     a: &Args,
     l: &Layout,
+    (mesh, object): (&dpvl_data::Mesh, &dpvl_net::train::ObjectSpec),
     size: BatchSize,
     budget: std::time::Duration,
     device: tch::Device,
     precision: dpvl_net::precision::Precision,
 ) -> Result<usize> {
-    let model = a.model.to_str().context("--model: the path is not UTF-8")?;
-    let (mesh, object) = resolve_object(model, std::slice::from_ref(&l.train))?;
     let kps = object_keypoints(&mesh.vertices_f64()).map_err(anyhow::Error::msg)?;
     let set = TrainingSet::open(std::slice::from_ref(&l.train), object.obj_id, kps.clone())?;
     let held = Arc::new(TrainingSet::open(
@@ -320,21 +338,37 @@ fn fit_network(
         kps,
     )?);
     let ckpt = checkpoint_path(&l.run);
-    // Where a checkpoint's cosine is sized, its end is the budget, whatever --minutes says now.
-    let sized = match ckpt.is_file() {
+    let finished = l.run.join(FINISHED);
+    // The step the checkpoint holds, and its cosine's length once sized: that cosine's end,
+    // or the step at which a run's budget ended it, is the run's end, whatever the flags say
+    // now.
+    let (done, sized) = match ckpt.is_file() {
         true => {
             let meta = dpvl_net::checkpoint::load_meta(&ckpt)?;
             let n = meta.config.get("cosine_steps").and_then(|v| v.as_u64());
-            n.map(|n| (meta.step, n as usize))
+            (meta.step, n.map(|n| n as usize))
         }
-        false => None,
+        false => (0, None),
     };
-    if let Some((done, n)) = sized.filter(|&(done, n)| done >= n) {
-        eprintln!(
-            "{}: trained, step {done} of its cosine's {n}",
-            l.run.display()
-        );
+    let ended = std::fs::read_to_string(&finished)
+        .ok()
+        .and_then(|t| t.trim().parse::<usize>().ok());
+    if ckpt.is_file() && (ended == Some(done) || sized.is_some_and(|n| done >= n)) {
+        eprintln!("{}: trained, step {done}", l.run.display());
         return Ok(done);
+    }
+    if ckpt.is_file() {
+        if let Some(n) = sized.filter(|&n| a.max_steps.is_some_and(|m| m != n)) {
+            eprintln!(
+                "--max-steps: the run's cosine was sized to {n} steps when it started; it trains to their end (remove {} to train afresh)",
+                l.run.display()
+            );
+        }
+        if a.init.is_some() {
+            eprintln!(
+                "--init: the run resumes from its checkpoint (step {done}); the warm start was for its start"
+            );
+        }
     }
     let cfg = TrainConfig {
         size,
@@ -351,15 +385,15 @@ fn fit_network(
         ..Default::default()
     };
     let (max_steps, deadline) = match (sized, a.max_steps) {
-        (Some((_, n)), _) => (Some(n), None),
+        (Some(n), _) => (Some(n), None),
         (None, Some(n)) => (Some(n), None),
         (None, None) => (None, Some(Instant::now() + budget)),
     };
     let pb = bar(0, "train");
-    let mut steps = sized.map_or(0, |(done, _)| done);
+    let mut steps = done;
     train(
         &set,
-        &object,
+        object,
         &cfg,
         &l.run,
         &RunOptions {
@@ -386,5 +420,83 @@ fn fit_network(
         },
     )?;
     pb.finish_and_clear();
+    // It ended at its budget (a deadline may end it before its cosine's last step): a rerun
+    // keeps it.
+    std::fs::write(&finished, format!("{steps}\n"))
+        .with_context(|| format!("cannot write {}", finished.display()))?;
     Ok(steps)
+}
+
+/// Every setting the sets are made from besides count and seed, as [`synth_once`] stamps
+/// them: the meshes and the photos by content and name, so that another mesh under the same
+/// name, or photos added to the folder (which would move the 5:1 split), make other sets.
+fn data_settings(a: &Args, train_bg: &Backgrounds, held_bg: &Backgrounds) -> Result<String> {
+    let mesh = |p: &Path| -> Result<String> {
+        let bytes = std::fs::read(p).with_context(|| format!("cannot read {}", p.display()))?;
+        Ok(format!("{:016x}", fnv1a(&bytes)))
+    };
+    let photos = |b: &Backgrounds| match b {
+        Backgrounds::Photos(files) => {
+            let names: Vec<u8> = files
+                .iter()
+                .flat_map(|f| {
+                    f.file_name()
+                        .unwrap_or_default()
+                        .as_encoded_bytes()
+                        .to_vec()
+                })
+                .collect();
+            format!("{} photos {:016x}", files.len(), fnv1a(&names))
+        }
+        _ => "procedural".to_string(),
+    };
+    let distractors = a
+        .distractors
+        .iter()
+        .map(|d| mesh(d))
+        .collect::<Result<Vec<_>>>()?;
+    Ok(format!(
+        " model {} views {} backgrounds {} / {} distractors {:?}",
+        mesh(&a.model)?,
+        match a.whole_sphere {
+            true => "sphere".to_string(),
+            false => format!("upright {}", a.upright),
+        },
+        photos(train_bg),
+        photos(held_bg),
+        distractors
+    ))
+}
+
+/// FNV-1a, 64 bits: a fingerprint of a file's content for the stamps (not for security).
+fn fnv1a(bytes: &[u8]) -> u64 {
+    bytes.iter().fold(0xcbf2_9ce4_8422_2325, |h, &b| {
+        (h ^ b as u64).wrapping_mul(0x0100_0000_01b3)
+    })
+}
+
+/// Writes the symmetries that the mesh's own `models_info.json` gives its object into the
+/// synthetic sets' (which `dpvl synth` writes without any), so that they are scored with
+/// ADD-S as the model's own dataset would be.
+fn carry_symmetries(model: &Path, obj_id: u32, sets: &[&Path]) -> Result<()> {
+    let Some(source) = model
+        .parent()
+        .map(|d| d.join("models_info.json"))
+        .filter(|p| p.is_file())
+    else {
+        return Ok(());
+    };
+    let Some(own) = read_models_info(&source)?.remove(&obj_id) else {
+        return Ok(());
+    };
+    for set in sets {
+        let path = set.join("models/models_info.json");
+        let mut info = read_models_info(&path)?;
+        if let Some(entry) = info.get_mut(&obj_id) {
+            entry.symmetries_discrete = own.symmetries_discrete.clone();
+            entry.symmetries_continuous = own.symmetries_continuous.clone();
+        }
+        write_models_info(&path, &info)?;
+    }
+    Ok(())
 }
