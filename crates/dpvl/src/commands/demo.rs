@@ -415,5 +415,9 @@ fn write_report(
     if run.curves {
         s += "![curves](run/curves.png)\n";
     }
+    s += "\n## Your own object\n\n`dpvl fit --model YOUR.ply --out DIR --minutes M` makes its \
+          data, trains this recipe for M minutes (or goes on with a run it stopped), and writes \
+          DIR/model.safetensors with this table on its own held-out images (README.md, \
+          \"Training your own object\").\n";
     std::fs::write(path, s).with_context(|| format!("cannot write {}", path.display()))
 }
