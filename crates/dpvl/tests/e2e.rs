@@ -370,7 +370,10 @@ fn the_demo_runs_end_to_end_and_writes_its_report() {
     }
     assert!(stdout.contains("models/ape.safetensors"), "{stdout}");
     assert!(report.contains("run/curves.png") && out.join("run/curves.png").is_file());
-    assert!(report.contains("dpvl fit --model"), "the way to one's own object");
+    assert!(
+        report.contains("dpvl fit --model"),
+        "the way to one's own object"
+    );
     assert!(out.join("eval/results.csv").is_file());
     // A rerun clears its own folder; a foreign folder is refused. The largest seed guards
     // the held-out set's seed, which is derived from it (an overflow panics in this build).
