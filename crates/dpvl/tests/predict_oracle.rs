@@ -608,10 +608,25 @@ fn a_checkpoint_with_absurd_metadata_is_refused_naming_the_file() {
         ("model box", |m| m.model_box = Some([[1.0; 3], [-1.0; 3]])),
         ("camera K", |m| m.camera_k[2] = 1e12),
     ];
+    // As an editor would leave it: `checkpoint::save` itself refuses to write such metadata.
+    let edit = |m: &Meta| {
+        let mut all: Vec<(String, tch::Tensor)> = named
+            .iter()
+            .map(|(n, t)| (n.clone(), t.shallow_clone()))
+            .collect();
+        let json = serde_json::to_vec(m).unwrap();
+        all.push(("__dpvl_meta__".to_string(), tch::Tensor::from_slice(&json)));
+        tch::Tensor::write_safetensors(&all, &out).unwrap();
+    };
     for (what, f) in absurd {
         let mut bad = meta.clone();
         f(&mut bad);
-        checkpoint::save(&out, &bad, &named).unwrap();
+        let refused = checkpoint::save(&dir.join("saved.safetensors"), &bad, &named);
+        assert!(
+            refused.is_err_and(|e| e.to_string().contains(what)),
+            "{what}"
+        );
+        edit(&bad);
         let e = Predictor::load(&out, Device::Cpu, Precision::Fp32)
             .map(|_| ())
             .unwrap_err()
