@@ -118,19 +118,19 @@ fn a_fit_goes_from_a_mesh_to_a_model_that_predicts_and_a_rerun_redoes_nothing() 
     let mut moved = args.to_vec();
     let other_s = s(&other);
     moved[2] = &other_s;
-    fails_cleanly(
-        &dpvl(&moved),
-        "trained on a training set made with other settings",
-    );
+    fails_cleanly(&dpvl(&moved), "was trained with other settings");
+
+    // Other crops, on a finished run (which would not train again to notice).
+    let mut batch = args.to_vec();
+    batch[12] = "1";
+    assert_eq!(args[11], "--batch");
+    fails_cleanly(&dpvl(&batch), "was trained with other settings");
 
     // Other views would make other data: refused while the run of the first is there, and
     // nothing is made again.
     let mut sphere = args.to_vec();
     sphere.push("--whole-sphere");
-    fails_cleanly(
-        &dpvl(&sphere),
-        "trained on a training set made with other settings",
-    );
+    fails_cleanly(&dpvl(&sphere), "was trained with other settings");
     assert_eq!(modified(&train_img), data_at);
     // Without the run, they are made, and a new run trains on them.
     let model_at = modified(&model);

@@ -147,15 +147,21 @@ pub fn run(a: Args) -> Result<()> {
         job(a.train_images, a.seed, &train_bg),
         job(a.test_images, held_seed, &held_bg),
     );
-    // A run trained on other data is not silently kept beside new data, nor lost: the run
-    // keeps the stamp of the set it trains on.
-    let data_stamp = synth_stamp(&train_job, &settings);
+    // A run trained on other data, or with other crops, is not silently kept (a finished run
+    // is not trained again, so nothing else would notice), nor lost: the run keeps the stamp
+    // of the set it trains on and of its own settings.
+    let data_stamp = format!(
+        "{}batch {} size {}\n",
+        synth_stamp(&train_job, &settings),
+        a.batch,
+        a.size
+    );
     let run_stamp = l.run.join(DATA_STAMP);
     if checkpoint_path(&l.run).is_file()
         && std::fs::read_to_string(&run_stamp).ok().as_deref() != Some(data_stamp.as_str())
     {
         bail!(
-            "{} was trained on a training set made with other settings (model, images, views, backgrounds, distractors or seed); rerun with those, remove {} to train afresh on the new ones, or choose another --out",
+            "{} was trained with other settings (model, images, views, backgrounds, distractors, seed, batch or size); rerun with those, remove {} to train afresh with the new ones, or choose another --out",
             l.run.display(),
             l.run.display()
         );
