@@ -26,6 +26,12 @@ pub fn ape_info() -> ModelInfo {
 
 /// The shipped ape model of this clone (models/README.md is its model card).
 pub const SHIPPED_APE: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../../models/ape.safetensors");
+/// The shipped driller (`models/driller.safetensors`), where the repository is: `dpvl fit`'s
+/// warm start.
+pub const SHIPPED_DRILLER: &str = concat!(
+    env!("CARGO_MANIFEST_DIR"),
+    "/../../models/driller.safetensors"
+);
 
 /// The views the shipped ape was last trained on, so that `dpvl demo` shows it on the views it
 /// is for: upright, seen from above as on a table (LM-O's test views; the model's +z within 45

@@ -34,10 +34,17 @@ fn a_fit_goes_from_a_mesh_to_a_model_that_predicts_and_a_rerun_redoes_nothing() 
         "--precision",
         "fp32",
     ];
-    let stdout = ok(&dpvl(&args));
+    let o = dpvl(&args);
+    let stdout = ok(&o);
     assert!(
         stdout.contains("dpvl fit: object 1 (") && stdout.contains("on 2 images"),
         "{stdout}"
+    );
+    // By default, from the shipped driller's network.
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        err.contains("warm start: ") && err.contains("models/driller.safetensors"),
+        "{err}"
     );
     assert!(stdout.contains("trained 2 steps"), "{stdout}");
     for f in [
@@ -196,7 +203,7 @@ fn a_fit_refuses_a_folder_that_is_not_its_own_and_inputs_inside_it() {
 }
 
 /// `--init` starts the run from a trained network: after one step at the warm-up's small rate
-/// the fitted model's backbone is still the shipped ape's, where a random start's is not.
+/// the fitted model's backbone is still the shipped ape's, where `--from-scratch`'s is not.
 #[test]
 fn a_fit_with_init_starts_from_the_given_network() {
     let dir = tmp("fit-init");
@@ -234,7 +241,7 @@ fn a_fit_with_init_starts_from_the_given_network() {
         conv1(&out.join("model.safetensors"))
     };
     let warm = relative(&fit("warm", &["--init", dpvl::assets::SHIPPED_APE]));
-    let cold = relative(&fit("cold", &[]));
+    let cold = relative(&fit("cold", &["--from-scratch"]));
     assert!(warm < 1e-2, "warm start moved {warm} from the shipped ape");
     assert!(cold > 0.5, "a random start is {cold} from it");
     std::fs::remove_dir_all(&dir).unwrap();

@@ -81,13 +81,16 @@ pub struct Args {
     pub batch: usize,
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
-    /// Start from a trained network instead of random weights (a warm start: a dpvl
-    /// checkpoint or exported model, say models/driller.safetensors; its features carry over,
-    /// its keypoints do not). The ape's features gave the driller in 70 minutes a vector loss
-    /// the ape had needed 8,400 steps for (docs/EXPERIMENTS.md, "The driller, warm-started
-    /// from the ape").
-    #[arg(long)]
+    /// The trained network to start from (a warm start: a dpvl checkpoint or exported model;
+    /// its features carry over, its keypoints do not). Default: the shipped driller
+    /// (models/driller.safetensors), which gave the ape 25% ADD(-S) and 46% 2D projection on
+    /// held-out images after 367 steps, where random weights gave 1% and 6%
+    /// (docs/EXPERIMENTS.md, "A warm start from another object").
+    #[arg(long, conflicts_with = "from_scratch")]
     pub init: Option<PathBuf>,
+    /// Start from random weights instead.
+    #[arg(long)]
+    pub from_scratch: bool,
     #[command(flatten)]
     pub run: RunFlags,
 }
@@ -408,7 +411,8 @@ fn fit_network(
             max_steps,
             deadline,
             precision,
-            init_weights: a.init.clone(),
+            // A resumed run goes on from its checkpoint.
+            init_weights: (!ckpt.is_file()).then(|| warm_start(a)).flatten(),
             validation: Some(Validation {
                 set: held,
                 crops: VAL_CROPS,
@@ -431,6 +435,28 @@ fn fit_network(
     std::fs::write(&finished, format!("{steps}\n"))
         .with_context(|| format!("cannot write {}", finished.display()))?;
     Ok(steps)
+}
+
+/// The network a new run starts from: `--init`, else the shipped driller where the
+/// repository is, else (or with `--from-scratch`) random weights.
+fn warm_start(a: &Args) -> Option<PathBuf> {
+    if a.from_scratch {
+        return None;
+    }
+    if let Some(w) = &a.init {
+        return Some(w.clone());
+    }
+    let shipped = Path::new(crate::assets::SHIPPED_DRILLER);
+    if shipped.is_file() {
+        eprintln!("warm start: {}", shipped.display());
+        Some(shipped.to_path_buf())
+    } else {
+        eprintln!(
+            "the shipped driller is not at {} (a binary moved from its repository?): training from random weights; --init W to start from a trained network",
+            shipped.display()
+        );
+        None
+    }
 }
 
 /// Every setting the sets are made from besides count and seed, as [`synth_once`] stamps
