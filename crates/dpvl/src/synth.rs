@@ -120,6 +120,24 @@ fn progress_bar(len: usize, what: &str) -> ProgressBar {
     pb
 }
 
+/// An error naming the first of `inputs` (flag, path) that lies inside `out`, a folder the
+/// command `writes` (and may clear); none while `out` does not exist.
+pub fn refuse_inputs_inside(out: &Path, inputs: &[(&str, &Path)], writes: &str) -> Result<()> {
+    let Ok(out_dir) = out.canonicalize() else {
+        return Ok(());
+    };
+    for (flag, input) in inputs {
+        if input.canonicalize().is_ok_and(|i| i.starts_with(&out_dir)) {
+            bail!(
+                "{flag} {} is inside --out {}, which {writes}; choose another --out",
+                input.display(),
+                out.display()
+            );
+        }
+    }
+    Ok(())
+}
+
 /// The target (id from its name, else 1) and the distractors (from their names, else 1000 on),
 /// each id once; a word on stderr when the target's size is implausible for millimetres.
 pub fn load_objects(
@@ -191,20 +209,11 @@ pub fn synth(
     // No input may live in the folder synth writes and --overwrite clears: the photos are read
     // one by one as the images are made, so clearing their folder would lose them halfway, and
     // a mesh there would be deleted (and written back under another name).
-    if let Ok(out_dir) = out.canonicalize() {
-        let inputs = std::iter::once(("--model", model))
-            .chain(distractors.iter().map(|d| ("--distractors", d.as_path())))
-            .chain(backgrounds.map(|b| ("--backgrounds", b)));
-        for (flag, input) in inputs {
-            if input.canonicalize().is_ok_and(|i| i.starts_with(&out_dir)) {
-                bail!(
-                    "{flag} {} is inside --out {}, which synth writes (and --overwrite clears); choose another --out",
-                    input.display(),
-                    out.display()
-                );
-            }
-        }
-    }
+    let inputs: Vec<(&str, &Path)> = std::iter::once(("--model", model))
+        .chain(distractors.iter().map(|d| ("--distractors", d.as_path())))
+        .chain(backgrounds.map(|b| ("--backgrounds", b)))
+        .collect();
+    refuse_inputs_inside(out, &inputs, "synth writes (and --overwrite clears)")?;
     let (target, others) = load_objects(model, distractors)?;
     let backgrounds = match backgrounds {
         Some(dir) => Backgrounds::from_folder(dir).map_err(anyhow::Error::msg)?,

@@ -307,20 +307,12 @@ fn claim_folder(a: &Args) -> Result<()> {
         }
     }
     std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
-    let out_dir = out.canonicalize()?;
-    let inputs = std::iter::once(("--model", &a.model))
-        .chain(a.distractors.iter().map(|d| ("--distractors", d)))
-        .chain(a.backgrounds.iter().map(|b| ("--backgrounds", b)))
-        .chain(a.init.iter().map(|w| ("--init", w)));
-    for (flag, input) in inputs {
-        if input.canonicalize().is_ok_and(|i| i.starts_with(&out_dir)) {
-            bail!(
-                "{flag} {} is inside --out {}, which the fit writes; choose another --out",
-                input.display(),
-                out.display()
-            );
-        }
-    }
+    let inputs: Vec<(&str, &Path)> = std::iter::once(("--model", a.model.as_path()))
+        .chain(a.distractors.iter().map(|d| ("--distractors", d.as_path())))
+        .chain(a.backgrounds.iter().map(|b| ("--backgrounds", b.as_path())))
+        .chain(a.init.iter().map(|w| ("--init", w.as_path())))
+        .collect();
+    crate::synth::refuse_inputs_inside(out, &inputs, "the fit writes")?;
     std::fs::write(
         out.join(MARKER),
         "written by dpvl fit; a rerun goes on from here\n",
@@ -339,34 +331,28 @@ fn fit_network(
     device: tch::Device,
     precision: dpvl_net::precision::Precision,
 ) -> Result<usize> {
-    let kps = object_keypoints(&mesh.vertices_f64()).map_err(anyhow::Error::msg)?;
-    let set = TrainingSet::open(std::slice::from_ref(&l.train), object.obj_id, kps.clone())?;
-    let held = Arc::new(TrainingSet::open(
-        std::slice::from_ref(&l.held),
-        object.obj_id,
-        kps,
-    )?);
     let ckpt = checkpoint_path(&l.run);
-    let finished = l.run.join(FINISHED);
     // The step the checkpoint holds, and its cosine's length once sized: that cosine's end,
     // or the step at which a run's budget ended it, is the run's end, whatever the flags say
     // now.
-    let (done, sized) = match ckpt.is_file() {
-        true => {
-            let meta = dpvl_net::checkpoint::load_meta(&ckpt)?;
-            let n = meta.config.get("cosine_steps").and_then(|v| v.as_u64());
-            (meta.step, n.map(|n| n as usize))
-        }
-        false => (0, None),
+    let saved = match ckpt.is_file() {
+        true => Some(dpvl_net::checkpoint::load_meta(&ckpt)?),
+        false => None,
     };
+    let done = saved.as_ref().map_or(0, |m| m.step);
+    let sized = saved
+        .as_ref()
+        .and_then(|m| m.config.get("cosine_steps")?.as_u64())
+        .map(|n| n as usize);
+    let finished = l.run.join(FINISHED);
     let ended = std::fs::read_to_string(&finished)
         .ok()
         .and_then(|t| t.trim().parse::<usize>().ok());
-    if ckpt.is_file() && (ended == Some(done) || sized.is_some_and(|n| done >= n)) {
-        eprintln!("{}: trained, step {done}", l.run.display());
-        return Ok(done);
-    }
-    if ckpt.is_file() {
+    if saved.is_some() {
+        if ended == Some(done) || sized.is_some_and(|n| done >= n) {
+            eprintln!("{}: trained, step {done}", l.run.display());
+            return Ok(done);
+        }
         if let Some(n) = sized.filter(|&n| a.max_steps.is_some_and(|m| m != n)) {
             eprintln!(
                 "--max-steps: the run's cosine was sized to {n} steps when it started; it trains to their end (remove {} to train afresh)",
@@ -379,6 +365,14 @@ fn fit_network(
             );
         }
     }
+    // Opened only for a run that trains: 4,000 images' annotations.
+    let kps = object_keypoints(&mesh.vertices_f64()).map_err(anyhow::Error::msg)?;
+    let set = TrainingSet::open(std::slice::from_ref(&l.train), object.obj_id, kps.clone())?;
+    let held = Arc::new(TrainingSet::open(
+        std::slice::from_ref(&l.held),
+        object.obj_id,
+        kps,
+    )?);
     let cfg = TrainConfig {
         size,
         batch: a.batch,
@@ -412,7 +406,7 @@ fn fit_network(
             deadline,
             precision,
             // A resumed run goes on from its checkpoint.
-            init_weights: (!ckpt.is_file()).then(|| warm_start(a)).flatten(),
+            init_weights: saved.is_none().then(|| warm_start(a)).flatten(),
             validation: Some(Validation {
                 set: held,
                 crops: VAL_CROPS,
