@@ -5,6 +5,33 @@
 mod common;
 use common::{dpvl, fails_cleanly, floats_are_fp16, ok, tmp, APE};
 
+/// The smallest fit into `out` (4 training and 1 held-out image, batch 2 at zoom64, fp32),
+/// stopped by `stop`.
+fn tiny_fit(out: &std::path::Path, stop: &[&str]) -> Vec<String> {
+    let mut a: Vec<String> = [
+        "fit",
+        "--model",
+        APE,
+        "--out",
+        out.to_str().unwrap(),
+        "--train-images",
+        "4",
+        "--test-images",
+        "1",
+        "--batch",
+        "2",
+        "--size",
+        "zoom64",
+        "--precision",
+        "fp32",
+    ]
+    .iter()
+    .map(|x| x.to_string())
+    .collect();
+    a.extend(stop.iter().map(|x| x.to_string()));
+    a
+}
+
 fn modified(p: &std::path::Path) -> std::time::SystemTime {
     std::fs::metadata(p).unwrap().modified().unwrap()
 }
@@ -217,27 +244,9 @@ fn a_fit_with_init_starts_from_the_given_network() {
     };
     let fit = |name: &str, extra: &[&str]| {
         let out = dir.join(name);
-        let mut a = vec![
-            "fit",
-            "--model",
-            APE,
-            "--out",
-            out.to_str().unwrap(),
-            "--train-images",
-            "4",
-            "--test-images",
-            "1",
-            "--max-steps",
-            "1",
-            "--batch",
-            "2",
-            "--size",
-            "zoom64",
-            "--precision",
-            "fp32",
-        ];
-        a.extend_from_slice(extra);
-        ok(&dpvl(&a));
+        let mut a = tiny_fit(&out, &["--max-steps", "1"]);
+        a.extend(extra.iter().map(|x| x.to_string()));
+        ok(&dpvl(&a.iter().map(String::as_str).collect::<Vec<_>>()));
         conv1(&out.join("model.safetensors"))
     };
     let warm = relative(&fit("warm", &["--init", dpvl::assets::SHIPPED_APE]));
@@ -253,25 +262,8 @@ fn a_fit_with_init_starts_from_the_given_network() {
 fn a_fit_that_its_minutes_ended_is_kept_on_a_rerun() {
     let dir = tmp("fit-minutes");
     let out = dir.join("fit");
-    let args = [
-        "fit",
-        "--model",
-        APE,
-        "--out",
-        out.to_str().unwrap(),
-        "--train-images",
-        "4",
-        "--test-images",
-        "1",
-        "--minutes",
-        "0.05",
-        "--batch",
-        "2",
-        "--size",
-        "zoom64",
-        "--precision",
-        "fp32",
-    ];
+    let args = tiny_fit(&out, &["--minutes", "0.05"]);
+    let args: Vec<&str> = args.iter().map(String::as_str).collect();
     ok(&dpvl(&args));
     let ckpt = out.join("run/checkpoint.safetensors");
     let (step, at) = (
