@@ -1,7 +1,8 @@
 //! Training (paper Sec. 3.3-4.1): L = L_seg + L_vf + lambda * L_pv with Adam, PVNet's
 //! schedule, batches prepared on worker threads, a CSV log of every loss component (the proxy
 //! voting distance too, even at lambda = 0, as the paper's Fig. 4), and atomic checkpoints that
-//! a killed run resumes from exactly.
+//! a killed run resumes from exactly. A run asked to stop (`RunOptions::stop`, which the CLI
+//! sets on Ctrl-C) saves a checkpoint after the step it is in and ends with [`Interrupted`].
 
 use crate::adam::{cosine_learning_rate, learning_rate, warmed_up, Adam};
 use crate::checkpoint::{self, Meta};
@@ -18,6 +19,8 @@ pub use dpvl_data::augment::Photometric;
 use serde::{Deserialize, Serialize};
 use std::io::Write;
 use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
 use std::time::Instant;
 use tch::{nn, Device, Tensor};
 
@@ -557,7 +560,32 @@ pub struct RunOptions {
     pub precision: Precision,
     /// Channels-last memory layout for images and weights.
     pub channels_last: bool,
+    /// Set (by a signal handler) to stop the run: it finishes the step it is in, saves a
+    /// checkpoint of it and returns [`Interrupted`], so that nothing trained is lost.
+    pub stop: Option<Arc<AtomicBool>>,
 }
+
+/// The error of a run stopped through [`RunOptions::stop`] before its end: its checkpoint holds
+/// every step it ran, and resuming it goes on exactly as if it had never stopped.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Interrupted {
+    /// The steps run in all, which the checkpoint holds.
+    pub step: usize,
+    pub checkpoint: PathBuf,
+}
+
+impl std::fmt::Display for Interrupted {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "stopped by a signal after step {}, which {} holds",
+            self.step,
+            self.checkpoint.display()
+        )
+    }
+}
+
+impl std::error::Error for Interrupted {}
 
 /// Held-out crops scored after every epoch and when a run stops (the paper's Fig. 4 plots the
 /// proxy-voting distance per epoch on training and held-out data): `crops` unaugmented crops
@@ -675,13 +703,16 @@ impl Default for RunOptions {
             )
             .0,
             channels_last: true,
+            stop: None,
         }
     }
 }
 
 /// Trains, or continues a run when `opts.resume` is set and the run has a checkpoint. Stops
 /// after the configured epochs, at `max_steps`, or at the deadline, whichever comes first,
-/// always with a final checkpoint. `on_step(record, total_steps)` reports progress.
+/// always with a final checkpoint; asked to stop before that (`opts.stop`), it checkpoints the
+/// step it was in and fails with [`Interrupted`]. `on_step(record, total_steps)` reports
+/// progress.
 pub fn train(
     set: &TrainingSet,
     object: &ObjectSpec,
@@ -950,6 +981,7 @@ pub fn train(
         checkpoint::save(&ckpt, &meta, &named)
     };
 
+    let mut interrupted = None;
     std::thread::scope(|scope| -> Result<()> {
         let (send, receive) = std::sync::mpsc::sync_channel::<Result<Batch>>(2);
         let producer = scope.spawn(move || {
@@ -1047,6 +1079,9 @@ pub fn train(
                 }
             }
             let out_of_time = deadline.is_some_and(|d| Instant::now() >= d);
+            // Checked once per step, after it: a step is never cut in half.
+            let stop_asked =
+                done < total_steps && opts.stop.as_ref().is_some_and(|s| s.load(Ordering::SeqCst));
             if let Some(v) = &opts.validation {
                 // Also when the time runs out, so that a run budgeted in minutes ends with the
                 // held-out loss of the weights it saves, not that of the last epoch's end.
@@ -1056,9 +1091,14 @@ pub fn train(
                     writeln!(f, "{epoch},{done},{vs},{vv},{vp},{vd}")?;
                 }
             }
-            if done % cfg.checkpoint_every == 0 || done == total_steps || out_of_time {
+            if done % cfg.checkpoint_every == 0 || done == total_steps || out_of_time || stop_asked
+            {
                 save(&model, &adam, &gradnorm, &sched, done)?;
                 last_saved = done;
+            }
+            if stop_asked {
+                interrupted = Some(done);
+                break;
             }
             if out_of_time {
                 break;
@@ -1068,6 +1108,13 @@ pub fn train(
         let _ = producer.join();
         Ok(())
     })?;
+    if let Some(step) = interrupted {
+        return Err(Interrupted {
+            step,
+            checkpoint: ckpt,
+        }
+        .into());
+    }
     Ok(model)
 }
 

@@ -154,6 +154,54 @@ fn a_run_out_of_time_validates_the_weights_it_saves() {
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
+/// A run asked to stop (as Ctrl-C does) between checkpoints saves the step it was in and
+/// fails with `Interrupted`; resumed, it ends with the weights of a run never stopped.
+#[test]
+fn a_run_asked_to_stop_saves_its_last_step_and_resumes_exactly() {
+    use std::sync::atomic::{AtomicBool, Ordering};
+    let dir = tmp("stop");
+    let data = dataset(&dir, 6, Mode::Paste);
+    let set = training_set(&data, 1).unwrap();
+    // No checkpoint falls on the steps run: only the stop can save one.
+    let cfg = TrainConfig {
+        checkpoint_every: 100,
+        ..small_config()
+    };
+    let straight = run_steps(&set, &cfg, &dir.join("a"), false, 4).unwrap();
+    let stop = std::sync::Arc::new(AtomicBool::new(false));
+    let run = dir.join("b");
+    let opts = RunOptions {
+        max_steps: Some(4),
+        stop: Some(stop.clone()),
+        ..Default::default()
+    };
+    // The signal comes during the second step (index 1).
+    let e = train(&set, &object(), &cfg, &run, &opts, |r, _| {
+        if r.step == 1 {
+            stop.store(true, Ordering::SeqCst)
+        }
+    })
+    .err()
+    .expect("a stopped run is an error");
+    let i = e
+        .downcast_ref::<dpvl_net::train::Interrupted>()
+        .unwrap_or_else(|| panic!("not Interrupted: {e:#}"));
+    assert_eq!(i.step, 2, "{e}");
+    assert_eq!(i.checkpoint, checkpoint_path(&run));
+    let meta = dpvl_net::checkpoint::load_meta(&checkpoint_path(&run)).unwrap();
+    assert_eq!(meta.step, 2, "the checkpoint holds both steps run");
+    let resumed = run_steps(&set, &cfg, &run, true, 4).unwrap();
+    assert_eq!(weights(&straight), weights(&resumed));
+    // Asked to stop at the last step there is nothing to lose: the run simply ends.
+    let end = RunOptions {
+        max_steps: Some(1),
+        stop: Some(std::sync::Arc::new(AtomicBool::new(true))),
+        ..Default::default()
+    };
+    train(&set, &object(), &cfg, &dir.join("c"), &end, |_, _| {}).unwrap();
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
 /// With a warm-up the logged learning rate climbs linearly to its value, and a resumed run
 /// carries on the same climb.
 #[test]

@@ -12,6 +12,7 @@ pub mod commands;
 pub mod estimator;
 pub mod eval;
 pub mod evaluate;
+pub mod interrupt;
 pub mod journal;
 pub mod overlay;
 pub mod plot;

@@ -18,11 +18,24 @@ fn main() {
         }
     }));
     let cli = dpvl::commands::Cli::parse();
+    let interrupt = match dpvl::interrupt::Interrupt::install() {
+        Ok(i) => i,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            std::process::exit(1);
+        }
+    };
     // The commands guard their big allocations with a message of their own; this catches any
     // other one (a benchmark's, a batch moved to the GPU), which would otherwise end the process
     // silently, its panic message kept from the hook above.
-    let result = dpvl_net::network::guard_memory("the command", || dpvl::commands::run(cli));
+    let result =
+        dpvl_net::network::guard_memory("the command", || dpvl::commands::run(cli, &interrupt));
     if let Err(e) = result {
+        // A run stopped on request is not a failure of it: say where it stands.
+        if e.is::<dpvl_net::train::Interrupted>() {
+            eprintln!("dpvl: {e:#}");
+            std::process::exit(dpvl::interrupt::EXIT_STATUS);
+        }
         eprintln!("error: {e:#}");
         std::process::exit(1);
     }

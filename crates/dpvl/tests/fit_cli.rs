@@ -3,7 +3,7 @@
 //! input, is refused before anything is written.
 
 mod common;
-use common::{dpvl, fails_cleanly, floats_are_fp16, ok, tmp, APE};
+use common::{dpvl, fails_cleanly, floats_are_fp16, logged_steps, ok, signalled, tmp, APE};
 
 /// The smallest fit into `out` (4 training and 1 held-out image, batch 2 at zoom64, fp32),
 /// stopped by `stop`.
@@ -276,5 +276,36 @@ fn a_fit_that_its_minutes_ended_is_kept_on_a_rerun() {
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(err.contains(&format!("trained, step {step}")), "{err}");
     assert_eq!(modified(&ckpt), at, "trained again");
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+/// SIGTERM (what `kill` and a shutting-down machine send) while a fit trains: it saves its
+/// last step and exits with 130, not marked finished, and the same command goes on from that
+/// step to the end.
+#[test]
+fn a_fit_stopped_by_sigterm_goes_on_from_its_last_step() {
+    let dir = tmp("fit-term");
+    let out = dir.join("fit");
+    let args = tiny_fit(&out, &["--max-steps", "30"]);
+    let run = out.join("run");
+    let o = signalled(&args, &run, 2, "TERM");
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(130), "{err}");
+    assert!(
+        err.contains("training stopped (the same command goes on)"),
+        "{err}"
+    );
+    assert!(!run.join(".dpvl-fit-finished").exists());
+    assert!(!out.join("model.safetensors").exists(), "nothing exported");
+    let stopped = dpvl_net::checkpoint::load_meta(&run.join("checkpoint.safetensors"))
+        .unwrap()
+        .step;
+    assert_eq!(stopped, logged_steps(&run));
+    let o = std::process::Command::new(env!("CARGO_BIN_EXE_dpvl"))
+        .args(&args)
+        .output()
+        .unwrap();
+    assert!(ok(&o).contains("trained 30 steps"));
+    assert_eq!(logged_steps(&run), 30);
     std::fs::remove_dir_all(&dir).unwrap();
 }

@@ -2,7 +2,7 @@
 //! and refuses bad settings with a clear error.
 
 mod common;
-use common::{dpvl, fails_cleanly, ok, tmp, APE};
+use common::{dpvl, fails_cleanly, logged_steps, ok, signalled, tmp, APE};
 
 /// `dpvl train` on the ape (object 1) of `data` into `out`, with `extra` flags.
 fn train(data: &std::path::Path, out: &std::path::Path, extra: &[&str]) -> std::process::Output {
@@ -254,6 +254,79 @@ fn a_run_killed_between_checkpoints_resumes_to_the_uninterrupted_result() {
             "{name} differs after the crash and resume"
         );
     }
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+/// Ctrl-C (SIGINT) between checkpoints: the run finishes its step, saves it, says how to go
+/// on and exits with 130; `--resume` goes on from the step it stopped at, none lost.
+#[test]
+fn ctrl_c_saves_the_last_step_and_resume_goes_on_from_it() {
+    let dir = tmp("sigint");
+    let data = dir.join("data");
+    ok(&dpvl(&[
+        "synth",
+        "--model",
+        APE,
+        "--out",
+        data.to_str().unwrap(),
+        "--count",
+        "4",
+        "--seed",
+        "3",
+    ]));
+    let run = dir.join("run");
+    let args: Vec<String> = [
+        "train",
+        "--data",
+        data.to_str().unwrap(),
+        "--object",
+        "1",
+        "--out",
+        run.to_str().unwrap(),
+        "--size",
+        "64x64",
+        "--batch",
+        "2",
+        "--checkpoint-every",
+        "1000",
+        "--max-steps",
+        "40",
+        "--precision",
+        "fp32",
+    ]
+    .map(String::from)
+    .to_vec();
+    let o = signalled(&args, &run, 2, "INT");
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(130), "{err}");
+    assert!(
+        err.contains("training stopped (the same command with --resume goes on)")
+            && err.contains("stopped by a signal after step"),
+        "{err}"
+    );
+    let meta = dpvl_net::checkpoint::load_meta(&run.join("checkpoint.safetensors")).unwrap();
+    let logged = logged_steps(&run);
+    assert!(meta.step >= 2 && meta.step < 40, "stopped at {}", meta.step);
+    assert_eq!(meta.step, logged, "every logged step is in the checkpoint");
+    assert!(err.contains(&format!("after step {logged},")), "{err}");
+    let mut resume = args.clone();
+    resume.push("--resume".into());
+    let o = std::process::Command::new(env!("CARGO_BIN_EXE_dpvl"))
+        .args(&resume)
+        .output()
+        .unwrap();
+    assert!(ok(&o).contains("trained to step 40"));
+    let log = std::fs::read_to_string(run.join("log.csv")).unwrap();
+    let steps: Vec<usize> = log
+        .lines()
+        .skip(1)
+        .map(|l| l.split(',').next().unwrap().parse().unwrap())
+        .collect();
+    assert_eq!(
+        steps,
+        (0..40).collect::<Vec<_>>(),
+        "each step once, in order"
+    );
     std::fs::remove_dir_all(&dir).unwrap();
 }
 

@@ -116,7 +116,7 @@ impl Layout {
     }
 }
 
-pub fn run(a: Args) -> Result<()> {
+pub fn run(a: Args, interrupt: &crate::interrupt::Interrupt) -> Result<()> {
     check_args(&a)?;
     let (device, precision) = a.run.resolve()?;
     let budget = minutes_budget("--minutes", a.minutes)?;
@@ -183,7 +183,15 @@ pub fn run(a: Args) -> Result<()> {
     std::fs::write(&run_stamp, &data_stamp)
         .with_context(|| format!("cannot write {}", run_stamp.display()))?;
 
-    let steps = fit_network(&a, &l, (&mesh, &object), size, budget, device, precision)?;
+    let steps = interrupt
+        .while_training(|stop| {
+            let setup = (size, budget, device, precision, stop);
+            fit_network(&a, &l, (&mesh, &object), setup)
+        })
+        .map_err(|e| match e.is::<dpvl_net::train::Interrupted>() {
+            true => e.context("training stopped (the same command goes on)"),
+            false => e,
+        })?;
     let curves = crate::plot::plot_training_log(&log_path(&l.run), &l.run.join("curves.png"))?;
     let ckpt = checkpoint_path(&l.run);
     if exported(&ckpt, &l.model) {
@@ -320,16 +328,22 @@ fn claim_folder(a: &Args) -> Result<()> {
     .with_context(|| format!("cannot write into {}", out.display()))
 }
 
+/// How `fit_network` trains: crops, budget, device, precision, and the flag that stops it.
+type TrainSetup = (
+    BatchSize,
+    std::time::Duration,
+    tch::Device,
+    dpvl_net::precision::Precision,
+    Arc<std::sync::atomic::AtomicBool>,
+);
+
 /// Trains (or goes on training) the run in `l.run`, and returns the steps it has run. A run
 /// whose cosine is sized is taken to its end; a new one gets the budget.
 fn fit_network(
     a: &Args,
     l: &Layout,
     (mesh, object): (&dpvl_data::Mesh, &dpvl_net::train::ObjectSpec),
-    size: BatchSize,
-    budget: std::time::Duration,
-    device: tch::Device,
-    precision: dpvl_net::precision::Precision,
+    (size, budget, device, precision, stop): TrainSetup,
 ) -> Result<usize> {
     let ckpt = checkpoint_path(&l.run);
     // The step the checkpoint holds, and its cosine's length once sized: that cosine's end,
@@ -411,6 +425,7 @@ fn fit_network(
                 set: held,
                 crops: VAL_CROPS,
             }),
+            stop: Some(stop),
             ..Default::default()
         },
         |r, total| {

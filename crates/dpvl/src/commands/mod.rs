@@ -79,7 +79,9 @@ pub enum Command {
     Fit(fit::Args),
 }
 
-pub fn run(cli: Cli) -> Result<()> {
+/// Runs the command. The commands that train take `interrupt`, so that a signal stops their
+/// run after a step and a checkpoint instead of between checkpoints.
+pub fn run(cli: Cli, interrupt: &crate::interrupt::Interrupt) -> Result<()> {
     match cli.command {
         Command::Keypoints(a) => keypoints::run(a),
         Command::Pnp(a) => pnp::run(a),
@@ -90,8 +92,8 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Export(a) => export::run(a),
         Command::Synth(a) => synth::run(a),
         Command::RenderGt(a) => render_gt::run(a),
-        Command::Train(a) => train::run(a),
+        Command::Train(a) => train::run(a, interrupt),
         Command::Demo(a) => demo::run(a),
-        Command::Fit(a) => fit::run(a),
+        Command::Fit(a) => fit::run(a, interrupt),
     }
 }

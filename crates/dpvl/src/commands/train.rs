@@ -182,7 +182,7 @@ fn parse_jitter(s: &str) -> Result<[f32; 4], String> {
     })
 }
 
-pub fn run(a: Args) -> Result<()> {
+pub fn run(a: Args, interrupt: &crate::interrupt::Interrupt) -> Result<()> {
     let size = parse_size(&a.size)?;
     let background_crops = a.background_crops.unwrap_or(match size {
         BatchSize::Zoom(_) => 0.1,
@@ -257,7 +257,7 @@ pub fn run(a: Args) -> Result<()> {
         }
         _ => a.val_count,
     };
-    let opts = RunOptions {
+    let mut opts = RunOptions {
         resume: a.resume,
         device,
         max_steps: a.max_steps,
@@ -271,6 +271,7 @@ pub fn run(a: Args) -> Result<()> {
         }),
         precision,
         channels_last: true,
+        stop: None,
     };
     let ckpt = dpvl_net::train::checkpoint_path(&a.out);
     eprintln!(
@@ -292,21 +293,28 @@ pub fn run(a: Args) -> Result<()> {
     let pb = bar(0, "train");
     let start = Instant::now();
     let mut last = None;
-    let model = train(&set, &object, &config, &a.out, &opts, |r, total| {
-        pb.set_length(total as u64);
-        pb.set_position(r.step as u64 + 1);
-        let weights = if config.balance == dpvl_net::train::Balance::GradNorm {
-            format!(" w {:.2}/{:.2}", r.weight_seg, r.weight_vector)
-        } else {
-            String::new()
-        };
-        pb.set_message(format!(
-            "seg {:.4} vec {:.4} pv {:.3} ({:.1} px){weights} lr {:.1e} {:.1} img/s",
-            r.seg, r.vector, r.proxy_voting, r.proxy_distance_px, r.lr, r.images_per_s
-        ));
-        last = Some(r.clone());
-    })?;
+    let trained = interrupt.while_training(|stop| {
+        opts.stop = Some(stop);
+        train(&set, &object, &config, &a.out, &opts, |r, total| {
+            pb.set_length(total as u64);
+            pb.set_position(r.step as u64 + 1);
+            let weights = if config.balance == dpvl_net::train::Balance::GradNorm {
+                format!(" w {:.2}/{:.2}", r.weight_seg, r.weight_vector)
+            } else {
+                String::new()
+            };
+            pb.set_message(format!(
+                "seg {:.4} vec {:.4} pv {:.3} ({:.1} px){weights} lr {:.1e} {:.1} img/s",
+                r.seg, r.vector, r.proxy_voting, r.proxy_distance_px, r.lr, r.images_per_s
+            ));
+            last = Some(r.clone());
+        })
+    });
     pb.finish_and_clear();
+    let model = trained.map_err(|e| match e.is::<dpvl_net::train::Interrupted>() {
+        true => e.context("training stopped (the same command with --resume goes on)"),
+        false => e,
+    })?;
     if let Some(val) = &val {
         let iou = dpvl_net::train::segmentation_iou(&model, val, val_count)?;
         // And on crops like the training ones, when training used one fixed size.

@@ -85,3 +85,53 @@ pub fn procedural_ape_images(
     dpvl_render::dataset::write_synthetic_dataset(dir, &job, |_| {}).unwrap();
     dpvl_data::BopDataset::open(dir).unwrap()
 }
+
+/// The data rows logged so far in a run folder's `log.csv`, whole rows only (a row being
+/// written may be seen half-way).
+pub fn logged_steps(run: &std::path::Path) -> usize {
+    let log = std::fs::read_to_string(run.join("log.csv")).unwrap_or_default();
+    let rows = log.lines().count().saturating_sub(1);
+    rows - usize::from(!log.is_empty() && !log.ends_with('\n') && rows > 0)
+}
+
+/// Runs `dpvl args`, sends it `signal` (`INT` or `TERM`, by its PID) once `run`'s log holds
+/// `after` steps, and returns how it ended. The process is killed if the test fails first.
+pub fn signalled(args: &[String], run: &std::path::Path, after: usize, signal: &str) -> Output {
+    struct KillOnDrop(Option<std::process::Child>);
+    impl Drop for KillOnDrop {
+        fn drop(&mut self) {
+            if let Some(c) = &mut self.0 {
+                let _ = c.kill();
+                let _ = c.wait();
+            }
+        }
+    }
+    let mut child = KillOnDrop(Some(
+        Command::new(env!("CARGO_BIN_EXE_dpvl"))
+            .args(args)
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped())
+            .spawn()
+            .unwrap(),
+    ));
+    let start = std::time::Instant::now();
+    while logged_steps(run) < after {
+        let c = child.0.as_mut().unwrap();
+        assert!(
+            c.try_wait().unwrap().is_none(),
+            "the run ended before the signal"
+        );
+        assert!(
+            start.elapsed().as_secs() < 600,
+            "the run never reached step {after}"
+        );
+        std::thread::sleep(std::time::Duration::from_millis(2));
+    }
+    let pid = child.0.as_ref().unwrap().id().to_string();
+    let sent = Command::new("kill")
+        .args([format!("-{signal}"), pid])
+        .status()
+        .unwrap();
+    assert!(sent.success(), "kill -{signal} failed");
+    child.0.take().unwrap().wait_with_output().unwrap()
+}
