@@ -74,6 +74,14 @@ fn a_fit_goes_from_a_mesh_to_a_model_that_predicts_and_a_rerun_redoes_nothing() 
         "{err}"
     );
     assert!(stdout.contains("trained 2 steps"), "{stdout}");
+    let summary: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("fit.json")).unwrap()).unwrap();
+    assert!(
+        summary["init"]
+            .as_str()
+            .is_some_and(|i| i.ends_with("models/driller.safetensors")),
+        "{summary}"
+    );
     for f in [
         "model.safetensors",
         "run/checkpoint.safetensors",
@@ -253,6 +261,13 @@ fn a_fit_with_init_starts_from_the_given_network() {
     let cold = relative(&fit("cold", &["--from-scratch"]));
     assert!(warm < 1e-2, "warm start moved {warm} from the shipped ape");
     assert!(cold > 0.5, "a random start is {cold} from it");
+    // fit.json says which.
+    let init = |name: &str| {
+        let t = std::fs::read_to_string(dir.join(name).join("fit.json")).unwrap();
+        serde_json::from_str::<serde_json::Value>(&t).unwrap()["init"].clone()
+    };
+    assert_eq!(init("warm"), dpvl::assets::SHIPPED_APE);
+    assert_eq!(init("cold"), "random weights");
     std::fs::remove_dir_all(&dir).unwrap();
 }
 

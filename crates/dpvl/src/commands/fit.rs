@@ -35,6 +35,10 @@ const DATA_STAMP: &str = ".dpvl-fit-data";
 /// In the run folder: the step at which the run ended at its budget.
 const FINISHED: &str = ".dpvl-fit-finished";
 
+/// In the run folder: what the run started from (a weights file, or random weights), written
+/// when it starts, since a resumed run no longer knows.
+const INIT: &str = ".dpvl-fit-init";
+
 /// How many held-out crops the run's validation scores at each epoch's end.
 const VAL_CROPS: usize = 50;
 
@@ -230,6 +234,8 @@ pub fn run(a: Args, interrupt: &crate::interrupt::Interrupt) -> Result<()> {
         "model": l.model,
         "object": target.obj_id,
         "steps": steps,
+        // Null for a run started before the file was written.
+        "init": std::fs::read_to_string(l.run.join(INIT)).ok().map(|t| t.trim().to_string()),
         "held_out_images": eval.images,
         "add_s": eval.report.mean_add_s,
         "projection_2d": eval.report.mean_projection_2d,
@@ -406,6 +412,15 @@ fn fit_network(
         (None, Some(n)) => (Some(n), None),
         (None, None) => (None, Some(Instant::now() + budget)),
     };
+    let init = saved.is_none().then(|| warm_start(a)).flatten();
+    if saved.is_none() {
+        let from = init
+            .as_ref()
+            .map_or("random weights".to_string(), |w| w.display().to_string());
+        let at = l.run.join(INIT);
+        std::fs::write(&at, format!("{from}\n"))
+            .with_context(|| format!("cannot write {}", at.display()))?;
+    }
     let pb = bar(0, "train");
     let mut steps = done;
     train(
@@ -420,7 +435,7 @@ fn fit_network(
             deadline,
             precision,
             // A resumed run goes on from its checkpoint.
-            init_weights: saved.is_none().then(|| warm_start(a)).flatten(),
+            init_weights: init,
             validation: Some(Validation {
                 set: held,
                 crops: VAL_CROPS,
