@@ -578,7 +578,7 @@ impl std::fmt::Display for Interrupted {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         write!(
             f,
-            "stopped by a signal after step {}, which {} holds",
+            "step {} is saved in {}",
             self.step,
             self.checkpoint.display()
         )
@@ -1079,9 +1079,11 @@ pub fn train(
                 }
             }
             let out_of_time = deadline.is_some_and(|d| Instant::now() >= d);
-            // Checked once per step, after it: a step is never cut in half.
-            let stop_asked =
-                done < total_steps && opts.stop.as_ref().is_some_and(|s| s.load(Ordering::SeqCst));
+            // Checked once per step, after it: a step is never cut in half. A run at its end
+            // (its last step, or its deadline) ends as it would have anyway.
+            let stop_asked = done < total_steps
+                && !out_of_time
+                && opts.stop.as_ref().is_some_and(|s| s.load(Ordering::SeqCst));
             if let Some(v) = &opts.validation {
                 // Also when the time runs out, so that a run budgeted in minutes ends with the
                 // held-out loss of the weights it saves, not that of the last epoch's end.

@@ -192,13 +192,22 @@ fn a_run_asked_to_stop_saves_its_last_step_and_resumes_exactly() {
     assert_eq!(meta.step, 2, "the checkpoint holds both steps run");
     let resumed = run_steps(&set, &cfg, &run, true, 4).unwrap();
     assert_eq!(weights(&straight), weights(&resumed));
-    // Asked to stop at the last step there is nothing to lose: the run simply ends.
-    let end = RunOptions {
+    // Asked to stop at the last step, or at the deadline, there is nothing to lose: the run
+    // simply ends, as it would have.
+    let asked = || Some(std::sync::Arc::new(AtomicBool::new(true)));
+    let last = RunOptions {
         max_steps: Some(1),
-        stop: Some(std::sync::Arc::new(AtomicBool::new(true))),
+        stop: asked(),
         ..Default::default()
     };
-    train(&set, &object(), &cfg, &dir.join("c"), &end, |_, _| {}).unwrap();
+    train(&set, &object(), &cfg, &dir.join("c"), &last, |_, _| {}).unwrap();
+    let deadline = RunOptions {
+        max_steps: Some(4),
+        deadline: Some(std::time::Instant::now()),
+        stop: asked(),
+        ..Default::default()
+    };
+    train(&set, &object(), &cfg, &dir.join("d"), &deadline, |_, _| {}).unwrap();
     std::fs::remove_dir_all(&dir).unwrap();
 }
 

@@ -1,45 +1,74 @@
 //! Ctrl-C (SIGINT) and SIGTERM during training: the run finishes the step it is in, saves a
-//! checkpoint of it and ends (exit status [`EXIT_STATUS`]), so that stopping a long run by hand loses
-//! nothing and `--resume` goes on from the very step it stopped at. Outside training, and at a
-//! second signal, the process ends at once, as it would without any handler: the other stages
-//! (synthesis, evaluation) keep their work by writing files whole and journalling.
+//! checkpoint of it, and only then does the process end by the signal, so that stopping a long
+//! run by hand loses nothing and `--resume` goes on from the very step it stopped at. Outside
+//! training, and at a second signal, the process ends at once, as it would without any handler:
+//! the other stages (synthesis, evaluation) keep their work by writing files whole and by
+//! journalling.
+//!
+//! The process still ends *by the signal* (not with an exit status of its own), because that is
+//! what a shell and a job scheduler read: a shell loop over runs stops at Ctrl-C instead of
+//! starting the next one, and SIGTERM reads as SIGTERM.
 //!
 //! SIGHUP is left alone, so that `nohup` keeps a run going after its terminal closes.
 
 use anyhow::{Context, Result};
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::sync::Arc;
 
-/// The exit status of a run stopped by a signal (128 + SIGINT, as a shell reports Ctrl-C).
-pub const EXIT_STATUS: i32 = 130;
+/// The signals that stop a run gracefully.
+const SIGNALS: [i32; 2] = [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM];
 
 /// The process's signal handlers, installed once by `main` and lent to the commands that train.
 pub struct Interrupt {
     /// While a run trains: whether a signal has asked it to stop. Outside training it stays
     /// set, which makes the next signal end the process at once.
     flag: Arc<AtomicBool>,
+    /// The last signal that came, to end the process by it once the run is saved.
+    signal: Arc<AtomicUsize>,
 }
 
 impl Interrupt {
-    /// Installs the handlers. Each signal runs two actions in order: the first takes the
+    /// Installs the handlers. Each signal runs its actions in order: the first takes the
     /// signal's default action (the process ends, killed by it) if the flag is already set
-    /// (outside training, or a second signal), the second sets it.
+    /// (outside training, or a second signal); the others set the flag and note the signal.
     pub fn install() -> Result<Interrupt> {
         let flag = Arc::new(AtomicBool::new(true));
-        for signal in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
-            signal_hook::flag::register_conditional_default(signal, flag.clone())
-                .and_then(|_| signal_hook::flag::register(signal, flag.clone()))
-                .with_context(|| format!("cannot install a handler for signal {signal}"))?;
+        let signal = Arc::new(AtomicUsize::new(0));
+        for s in SIGNALS {
+            signal_hook::flag::register_conditional_default(s, flag.clone())
+                .and_then(|_| signal_hook::flag::register(s, flag.clone()))
+                .and_then(|_| signal_hook::flag::register_usize(s, signal.clone(), s as usize))
+                .with_context(|| format!("cannot install a handler for signal {s}"))?;
         }
-        Ok(Interrupt { flag })
+        Ok(Interrupt { flag, signal })
     }
 
     /// Runs `train` with the flag that a run polls after each step
-    /// (`dpvl_net::train::RunOptions::stop`): during it, the first signal asks the run to stop.
-    pub fn while_training<T>(&self, train: impl FnOnce(Arc<AtomicBool>) -> T) -> T {
+    /// (`dpvl_net::train::RunOptions::stop`): from here on, the first signal asks the run to
+    /// stop (a run stopped before its end fails with `dpvl_net::train::Interrupted`). A signal
+    /// that came too late for the run to see (in its last step, or while it saved) ends the
+    /// process once `train` has returned, with everything saved, instead of being lost.
+    pub fn while_training<T>(&self, train: impl FnOnce(Arc<AtomicBool>) -> Result<T>) -> Result<T> {
         self.flag.store(false, Ordering::SeqCst);
         let out = train(self.flag.clone());
-        self.flag.store(true, Ordering::SeqCst);
-        out
+        let signalled = self.flag.swap(true, Ordering::SeqCst);
+        match out {
+            Ok(_) if signalled => self.end_process(
+                "dpvl: stopped by a signal as the training ended; every step is saved",
+            ),
+            other => other,
+        }
+    }
+
+    /// Prints `message` and ends the process by the signal that came, as its default action
+    /// would have (with the status a shell gives it, should raising it fail).
+    pub fn end_process(&self, message: &str) -> ! {
+        eprintln!("{message}");
+        let s = match self.signal.load(Ordering::SeqCst) as i32 {
+            0 => signal_hook::consts::SIGINT,
+            s => s,
+        };
+        let _ = signal_hook::low_level::emulate_default_handler(s);
+        std::process::exit(128 + s)
     }
 }

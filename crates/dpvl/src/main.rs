@@ -31,10 +31,10 @@ fn main() {
     let result =
         dpvl_net::network::guard_memory("the command", || dpvl::commands::run(cli, &interrupt));
     if let Err(e) = result {
-        // A run stopped on request is not a failure of it: say where it stands.
+        // A run stopped on request is not a failure of it: say where it stands, and end by
+        // the signal that stopped it.
         if e.is::<dpvl_net::train::Interrupted>() {
-            eprintln!("dpvl: {e:#}");
-            std::process::exit(dpvl::interrupt::EXIT_STATUS);
+            interrupt.end_process(&format!("dpvl: {e:#}"));
         }
         eprintln!("error: {e:#}");
         std::process::exit(1);

@@ -266,7 +266,8 @@ fn a_fit_with_init_starts_from_the_given_network() {
         let t = std::fs::read_to_string(dir.join(name).join("fit.json")).unwrap();
         serde_json::from_str::<serde_json::Value>(&t).unwrap()["init"].clone()
     };
-    assert_eq!(init("warm"), dpvl::assets::SHIPPED_APE);
+    let shipped = std::fs::canonicalize(dpvl::assets::SHIPPED_APE).unwrap();
+    assert_eq!(init("warm"), shipped.to_str().unwrap());
     assert_eq!(init("cold"), "random weights");
     std::fs::remove_dir_all(&dir).unwrap();
 }
@@ -295,7 +296,7 @@ fn a_fit_that_its_minutes_ended_is_kept_on_a_rerun() {
 }
 
 /// SIGTERM (what `kill` and a shutting-down machine send) while a fit trains: it saves its
-/// last step and exits with 130, not marked finished, and the same command goes on from that
+/// last step and ends by the signal, not marked finished, and the same command goes on from that
 /// step to the end.
 #[test]
 fn a_fit_stopped_by_sigterm_goes_on_from_its_last_step() {
@@ -305,9 +306,10 @@ fn a_fit_stopped_by_sigterm_goes_on_from_its_last_step() {
     let run = out.join("run");
     let o = signalled(&args, &run, 2, "TERM");
     let err = String::from_utf8_lossy(&o.stderr);
-    assert_eq!(o.status.code(), Some(130), "{err}");
+    use std::os::unix::process::ExitStatusExt;
+    assert_eq!(o.status.signal(), Some(15), "{:?}: {err}", o.status);
     assert!(
-        err.contains("training stopped (the same command goes on)"),
+        err.contains("training stopped by a signal (rerun the same command to go on)"),
         "{err}"
     );
     assert!(!run.join(".dpvl-fit-finished").exists());

@@ -258,7 +258,7 @@ fn a_run_killed_between_checkpoints_resumes_to_the_uninterrupted_result() {
 }
 
 /// Ctrl-C (SIGINT) between checkpoints: the run finishes its step, saves it, says how to go
-/// on and exits with 130; `--resume` goes on from the step it stopped at, none lost.
+/// on and ends by the signal; `--resume` goes on from the step it stopped at, none lost.
 #[test]
 fn ctrl_c_saves_the_last_step_and_resume_goes_on_from_it() {
     let dir = tmp("sigint");
@@ -298,17 +298,18 @@ fn ctrl_c_saves_the_last_step_and_resume_goes_on_from_it() {
     .to_vec();
     let o = signalled(&args, &run, 2, "INT");
     let err = String::from_utf8_lossy(&o.stderr);
-    assert_eq!(o.status.code(), Some(130), "{err}");
+    // It ends by the signal, as a shell expects (a loop over runs stops at Ctrl-C).
+    use std::os::unix::process::ExitStatusExt;
+    assert_eq!(o.status.signal(), Some(2), "{:?}: {err}", o.status);
     assert!(
-        err.contains("training stopped (the same command with --resume goes on)")
-            && err.contains("stopped by a signal after step"),
+        err.contains("dpvl: training stopped by a signal (rerun with --resume to go on): step "),
         "{err}"
     );
     let meta = dpvl_net::checkpoint::load_meta(&run.join("checkpoint.safetensors")).unwrap();
     let logged = logged_steps(&run);
     assert!(meta.step >= 2 && meta.step < 40, "stopped at {}", meta.step);
     assert_eq!(meta.step, logged, "every logged step is in the checkpoint");
-    assert!(err.contains(&format!("after step {logged},")), "{err}");
+    assert!(err.contains(&format!("step {logged} is saved in")), "{err}");
     let mut resume = args.clone();
     resume.push("--resume".into());
     let o = std::process::Command::new(env!("CARGO_BIN_EXE_dpvl"))

@@ -189,12 +189,21 @@ pub fn run(a: Args, interrupt: &crate::interrupt::Interrupt) -> Result<()> {
 
     let steps = interrupt
         .while_training(|stop| {
-            let setup = (size, budget, device, precision, stop);
+            let setup = TrainSetup {
+                size,
+                budget,
+                device,
+                precision,
+                stop,
+            };
             fit_network(&a, &l, (&mesh, &object), setup)
         })
-        .map_err(|e| match e.is::<dpvl_net::train::Interrupted>() {
-            true => e.context("training stopped (the same command goes on)"),
-            false => e,
+        .map_err(|e| {
+            if e.is::<dpvl_net::train::Interrupted>() {
+                e.context("training stopped by a signal (rerun the same command to go on)")
+            } else {
+                e
+            }
         })?;
     let curves = crate::plot::plot_training_log(&log_path(&l.run), &l.run.join("curves.png"))?;
     let ckpt = checkpoint_path(&l.run);
@@ -334,14 +343,16 @@ fn claim_folder(a: &Args) -> Result<()> {
     .with_context(|| format!("cannot write into {}", out.display()))
 }
 
-/// How `fit_network` trains: crops, budget, device, precision, and the flag that stops it.
-type TrainSetup = (
-    BatchSize,
-    std::time::Duration,
-    tch::Device,
-    dpvl_net::precision::Precision,
-    Arc<std::sync::atomic::AtomicBool>,
-);
+/// How `fit_network` trains.
+struct TrainSetup {
+    size: BatchSize,
+    /// For a run that has not sized its cosine yet.
+    budget: std::time::Duration,
+    device: tch::Device,
+    precision: dpvl_net::precision::Precision,
+    /// Set by a signal: the run saves its step and stops (`crate::interrupt`).
+    stop: Arc<std::sync::atomic::AtomicBool>,
+}
 
 /// Trains (or goes on training) the run in `l.run`, and returns the steps it has run. A run
 /// whose cosine is sized is taken to its end; a new one gets the budget.
@@ -349,7 +360,13 @@ fn fit_network(
     a: &Args,
     l: &Layout,
     (mesh, object): (&dpvl_data::Mesh, &dpvl_net::train::ObjectSpec),
-    (size, budget, device, precision, stop): TrainSetup,
+    TrainSetup {
+        size,
+        budget,
+        device,
+        precision,
+        stop,
+    }: TrainSetup,
 ) -> Result<usize> {
     let ckpt = checkpoint_path(&l.run);
     // The step the checkpoint holds, and its cosine's length once sized: that cosine's end,
@@ -414,16 +431,20 @@ fn fit_network(
     };
     let init = saved.is_none().then(|| warm_start(a)).flatten();
     if saved.is_none() {
-        let from = init
-            .as_ref()
-            .map_or("random weights".to_string(), |w| w.display().to_string());
+        // Absolute, since fit.json is read from elsewhere than the command ran.
+        let from = init.as_ref().map_or("random weights".to_string(), |w| {
+            std::fs::canonicalize(w)
+                .unwrap_or_else(|_| w.clone())
+                .display()
+                .to_string()
+        });
         let at = l.run.join(INIT);
         std::fs::write(&at, format!("{from}\n"))
             .with_context(|| format!("cannot write {}", at.display()))?;
     }
     let pb = bar(0, "train");
     let mut steps = done;
-    train(
+    let trained = train(
         &set,
         object,
         &cfg,
@@ -452,8 +473,10 @@ fn fit_network(
             ));
             steps = r.step + 1;
         },
-    )?;
+    );
+    // Cleared on a stop too, so that the message is not printed beside a stale bar.
     pb.finish_and_clear();
+    trained?;
     // It ended at its budget (a deadline may end it before its cosine's last step): a rerun
     // keeps it.
     std::fs::write(&finished, format!("{steps}\n"))

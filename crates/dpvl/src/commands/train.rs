@@ -311,9 +311,12 @@ pub fn run(a: Args, interrupt: &crate::interrupt::Interrupt) -> Result<()> {
         })
     });
     pb.finish_and_clear();
-    let model = trained.map_err(|e| match e.is::<dpvl_net::train::Interrupted>() {
-        true => e.context("training stopped (the same command with --resume goes on)"),
-        false => e,
+    let model = trained.map_err(|e| {
+        if e.is::<dpvl_net::train::Interrupted>() {
+            e.context("training stopped by a signal (rerun with --resume to go on)")
+        } else {
+            e
+        }
     })?;
     if let Some(val) = &val {
         let iou = dpvl_net::train::segmentation_iou(&model, val, val_count)?;
