@@ -493,7 +493,9 @@ impl BopDataset {
             }
             Some((s.width, s.height))
         } else {
-            None
+            // No camera.json (T-LESS has camera_primesense.json; a set of one's own may have
+            // none): the images say their size, so that masks rendered for them fit them.
+            first_image_size(&scenes)?
         };
         Ok(BopDataset {
             root,
@@ -527,8 +529,8 @@ impl BopDataset {
             .collect()
     }
 
-    /// The camera of an image; the image size comes from `camera.json` or defaults to
-    /// 640x480 when the dataset has none.
+    /// The camera of an image; the image size comes from `camera.json`, else from the first
+    /// image's header, and is 640x480 (LINEMOD's) only for a dataset with neither.
     pub fn camera(&self, image: &SceneImage) -> Result<Camera> {
         let (w, h) = self.image_size.unwrap_or((640, 480));
         Camera::from_k(&image.cam_k, w, h)
@@ -546,6 +548,27 @@ impl BopDataset {
             })
         })
     }
+}
+
+/// The size of the first image of the first scene that has one (read from its header), within
+/// the same bounds as `camera.json`'s; `None` for a dataset without images.
+fn first_image_size(scenes: &[Scene]) -> Result<Option<(u32, u32)>> {
+    let Some(path) = scenes
+        .iter()
+        .flat_map(|s| s.images.keys().filter_map(move |&id| s.rgb_path(id).ok()))
+        .next()
+    else {
+        return Ok(None);
+    };
+    let (w, h) = image::image_dimensions(&path)
+        .map_err(|e| DataError::new(&path, format!("cannot read the image's size: {e}")))?;
+    if !(1..=16_384).contains(&w) || !(1..=16_384).contains(&h) {
+        return Err(DataError::new(
+            &path,
+            format!("image size {w}x{h} is not between 1 and 16384 per side"),
+        ));
+    }
+    Ok(Some((w, h)))
 }
 
 /// The `scene_gt.json.tmp` of a scene whose writer never finished (`BopWriter` renames it

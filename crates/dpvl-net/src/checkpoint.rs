@@ -95,7 +95,10 @@ pub fn export_weights(
     kind: Kind,
     zoom_input: Option<u32>,
 ) -> Result<(usize, Option<u32>)> {
-    if dst.exists() && dst.canonicalize().ok() == src.canonicalize().ok() {
+    // The file is written under a temporary name first: that name must not be the source's
+    // either (exporting `X.safetensors.tmp` to `X.safetensors`).
+    let same = |p: &Path| p.exists() && p.canonicalize().ok() == src.canonicalize().ok();
+    if same(dst) || same(&dst.with_extension("safetensors.tmp")) {
         bail!(
             "{} would overwrite the checkpoint it exports",
             dst.display()

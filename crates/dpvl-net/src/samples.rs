@@ -201,6 +201,43 @@ impl TrainingSet {
     }
 }
 
+/// How many samples in a row [`TrainingSet::load_or_next`] tries before it gives up.
+const MAX_UNREADABLE: usize = 8;
+
+impl TrainingSet {
+    /// Sample `i`, or, when its files cannot be read (a truncated image, a mask of another
+    /// size, a file gone), the first readable one after it, with a warning naming the file.
+    /// Which samples a step draws is fixed by the run's seed, so failing instead would end the
+    /// run at that step, and again at every resume; a set that is unreadable through and
+    /// through still fails, at the first [`MAX_UNREADABLE`] samples in a row.
+    pub fn load_or_next(&self, i: usize) -> Result<LabelledImage> {
+        let n = self.samples.len();
+        let mut first = None;
+        for k in 0..MAX_UNREADABLE.min(n) {
+            let j = (i + k) % n;
+            match self.load(j) {
+                Ok(x) => {
+                    if let Some(e) = &first {
+                        eprintln!(
+                            "warning: skipped an unreadable sample ({e:#}); used {} instead",
+                            self.samples[j].rgb.display()
+                        );
+                    }
+                    return Ok(x);
+                }
+                Err(e) => {
+                    first.get_or_insert(e);
+                }
+            }
+        }
+        let e = first.unwrap_or_else(|| anyhow::anyhow!("the set has no samples"));
+        Err(e.context(format!(
+            "sample {i} and the {} after it cannot be read",
+            MAX_UNREADABLE.min(n) - 1
+        )))
+    }
+}
+
 /// A batch as tensors: images `[B, 3, H, W]` in [0, 1], masks `[B, H, W]` (0/1), vector
 /// targets `[B, 18, H, W]`, keypoints `[B, 9, 2]` (pixels), and for an amodal run the whole
 /// silhouettes `[B, H, W]` (0/1).
@@ -265,7 +302,7 @@ pub fn make_batch(
         .par_iter()
         .enumerate()
         .map(|(slot, &i)| -> Result<LabelledImage> {
-            let input = set.load(i)?;
+            let input = set.load_or_next(i)?;
             let mut rng = sample_rng(seed, step, slot);
             Ok(match size {
                 // The share of background crops is the share of negative windows here.

@@ -726,6 +726,9 @@ pub fn train(
     if cfg.batch == 0 || cfg.epochs == 0 || cfg.checkpoint_every == 0 {
         bail!("batch, epochs and checkpoint interval must be at least 1");
     }
+    if max_steps == Some(0) {
+        bail!("--max-steps must be at least 1");
+    }
     if !(0.0..=1.0).contains(&cfg.background_crops) {
         bail!(
             "the share of background crops must be in [0, 1], got {}",
@@ -996,10 +999,19 @@ pub fn train(
         let mut probe = ProbeTimer::new(start);
         for step in start..total_steps {
             let t0 = Instant::now();
-            let batch = receive
-                .recv()
-                .context("the batch producer stopped")??
-                .to_device(device);
+            let batch = match receive.recv().context("the batch producer stopped")? {
+                Ok(b) => b.to_device(device),
+                Err(e) => {
+                    // The steps since the last checkpoint are not lost to the data's fault.
+                    if step > last_saved {
+                        save(&model, &adam, &gradnorm, &sched, step)?;
+                    }
+                    return Err(e.context(format!(
+                        "training stopped before step {step}: {} holds the steps before it",
+                        ckpt.display()
+                    )));
+                }
+            };
             let epoch = step / per_epoch;
             let lr = match sched.cosine_steps {
                 None if sched.cosine_to_budget => warmed_up(
@@ -1088,7 +1100,16 @@ pub fn train(
                 // Also when the time runs out, so that a run budgeted in minutes ends with the
                 // held-out loss of the weights it saves, not that of the last epoch's end.
                 if done % per_epoch == 0 || done == total_steps || out_of_time {
-                    let [vs, vv, vp, vd] = validation_losses(&model, v, cfg.size)?;
+                    let [vs, vv, vp, vd] = match validation_losses(&model, v, cfg.size) {
+                        Ok(losses) => losses,
+                        Err(e) => {
+                            save(&model, &adam, &gradnorm, &sched, done)?;
+                            return Err(e.context(format!(
+                                "the held-out validation after step {done} failed: {} holds every step",
+                                ckpt.display()
+                            )));
+                        }
+                    };
                     let mut f = std::fs::OpenOptions::new().append(true).open(&val_log)?;
                     writeln!(f, "{epoch},{done},{vs},{vv},{vp},{vd}")?;
                 }
@@ -1128,11 +1149,13 @@ struct Iou {
 }
 
 impl Iou {
-    /// Adds one image: `images` `[1, 3, H, W]`, `mask` its `H * W` ground truth.
+    /// Adds one image: `images` `[1, 3, H, W]`, `mask` its ground truth over the top-left
+    /// `h x w` pixels (the rest is padding, not scored).
     fn add(
         &mut self,
         model: &Model,
         images: &Tensor,
+        (h, w): (i64, i64),
         mask: impl Iterator<Item = bool>,
     ) -> Result<()> {
         let pred = tch::no_grad(|| {
@@ -1142,6 +1165,8 @@ impl Iou {
         })?
         .segmentation
         .argmax(1, false)
+        .narrow(1, 0, h)
+        .narrow(2, 0, w)
         .flatten(0, -1)
         .to_device(Device::Cpu);
         for (p, m) in Vec::<i64>::try_from(&pred)?.iter().zip(mask) {
@@ -1174,7 +1199,8 @@ pub fn segmentation_iou_crops(
     for i in 0..count {
         let b = make_batch(set, 0, i, 1, size, None)?;
         let mask = Vec::<f32>::try_from(b.masks.flatten(0, -1))?;
-        iou.add(model, &b.images, mask.iter().map(|&m| m > 0.5))?;
+        let (h, w) = (b.images.size()[2], b.images.size()[3]);
+        iou.add(model, &b.images, (h, w), mask.iter().map(|&m| m > 0.5))?;
     }
     Ok(iou.value())
 }
@@ -1184,14 +1210,18 @@ pub fn segmentation_iou_crops(
 pub fn segmentation_iou(model: &Model, set: &TrainingSet, count: usize) -> Result<f64> {
     let mut iou = Iou::default();
     for i in 0..count.min(set.samples.len()) {
-        let s = set.load(i)?;
+        let s = set.load_or_next(i)?;
         let (w, h) = s.image.dimensions();
+        let (w, h) = (w as i64, h as i64);
         let raw = s.image.as_raw();
         let planar: Vec<f32> = (0..3)
             .flat_map(|c| raw.iter().skip(c).step_by(3).map(|&v| v as f32 / 255.0))
             .collect();
-        let x = Tensor::from_slice(&planar).view([1, 3, h as i64, w as i64]);
-        iou.add(model, &x, s.mask.iter().copied())?;
+        // The network takes sides that are multiples of its stride (8): pad right and below.
+        let x = Tensor::from_slice(&planar)
+            .view([1, 3, h, w])
+            .constant_pad_nd([0, (8 - w % 8) % 8, 0, (8 - h % 8) % 8]);
+        iou.add(model, &x, (h, w), s.mask.iter().copied())?;
     }
     Ok(iou.value())
 }

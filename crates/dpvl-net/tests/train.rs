@@ -211,6 +211,88 @@ fn a_run_asked_to_stop_saves_its_last_step_and_resumes_exactly() {
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
+/// One unreadable image in the set costs a warning, not the run (the steps that draw it would
+/// fail again at every resume); a set that turns unreadable part way stops the run with a
+/// checkpoint of every step it ran.
+#[test]
+fn a_bad_image_is_skipped_and_a_failing_set_keeps_the_steps_run() {
+    let dir = tmp("bad-image");
+    let data = dataset(&dir, 6, Mode::Paste);
+    let rgb = |i: usize| data.join(format!("train/000000/rgb/{i:06}.png"));
+    let set = training_set(&data, 1).unwrap();
+    // Truncated, as a copy stopped half-way leaves it.
+    let bytes = std::fs::read(rgb(2)).unwrap();
+    std::fs::write(rgb(2), &bytes[..bytes.len() / 3]).unwrap();
+    assert!(set.load(2).is_err());
+    let next = set.load_or_next(2).unwrap();
+    assert_eq!(
+        next.image,
+        set.load(3).unwrap().image,
+        "the next sample stands in"
+    );
+    let cfg = TrainConfig {
+        checkpoint_every: 100,
+        ..small_config()
+    };
+    // 8 steps of 2 from 6 samples: the bad one is drawn.
+    run_steps(&set, &cfg, &dir.join("skip"), false, 8).unwrap();
+    // Every image unreadable from the first step's end on: the run stops at a later batch.
+    let run = dir.join("fails");
+    let opts = RunOptions {
+        max_steps: Some(50),
+        ..Default::default()
+    };
+    let e = train(&set, &object(), &cfg, &run, &opts, |r, _| {
+        if r.step == 0 {
+            for i in 0..6 {
+                std::fs::write(rgb(i), b"not a png").unwrap();
+            }
+        }
+    })
+    .err()
+    .expect("an unreadable set ends the run");
+    let msg = format!("{e:#}");
+    assert!(
+        msg.contains("cannot be read") && msg.contains("holds the steps before it"),
+        "{msg}"
+    );
+    let meta = dpvl_net::checkpoint::load_meta(&checkpoint_path(&run)).unwrap();
+    let logged = std::fs::read_to_string(run.join("log.csv"))
+        .unwrap()
+        .lines()
+        .count()
+        - 1;
+    assert!(meta.step >= 1, "{msg}");
+    assert_eq!(meta.step, logged, "every step run is in the checkpoint");
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+/// The whole-image segmentation IoU (`train --val`'s val.json) takes images whose sides are
+/// not multiples of the network's stride, as T-LESS's 720x540 are: padded, and scored on the
+/// image's own pixels only.
+#[test]
+fn whole_image_iou_takes_sides_that_are_not_multiples_of_8() {
+    let dir = tmp("iou-size");
+    let data = dataset(&dir, 2, Mode::Render);
+    std::fs::remove_file(data.join("camera.json")).unwrap();
+    let scene = data.join("train/000000");
+    for sub in ["rgb", "mask_visib", "mask"] {
+        for entry in std::fs::read_dir(scene.join(sub)).unwrap() {
+            let p = entry.unwrap().path();
+            let img = image::open(&p).unwrap();
+            img.resize_exact(100, 60, image::imageops::FilterType::Nearest)
+                .save(&p)
+                .unwrap();
+        }
+    }
+    let set = training_set(&data, 1).unwrap();
+    assert_eq!(set.image_size, (100, 60));
+    let model = Model::new(tch::Device::Cpu, 0);
+    let iou = dpvl_net::train::segmentation_iou(&model, &set, 2).unwrap();
+    assert!((0.0..=1.0).contains(&iou), "{iou}");
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
 /// With a warm-up the logged learning rate climbs linearly to its value, and a resumed run
 /// carries on the same climb.
 #[test]
@@ -612,6 +694,14 @@ fn bad_training_input_is_a_clear_error() {
     assert!(e.to_string().contains("must share one size"), "{e}");
     let data = dataset(&dir, 3, Mode::Render);
     let set = training_set(&data, 1).unwrap();
+    // No step to run: refused rather than "trained" with no checkpoint written.
+    let e = run_steps(&set, &small_config(), &dir.join("zero"), false, 0)
+        .err()
+        .unwrap();
+    assert!(
+        e.to_string().contains("--max-steps must be at least 1"),
+        "{e}"
+    );
     // A corrupt checkpoint.
     let run = dir.join("corrupt");
     std::fs::create_dir_all(&run).unwrap();

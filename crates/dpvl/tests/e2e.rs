@@ -796,6 +796,22 @@ fn exported_weights_predict_and_warm_start_training() {
         dpvl(&args)
     };
     fails_cleanly(&export_to(&link, true), "would overwrite");
+    // Nor through the temporary name the file is first written under: exporting a run's
+    // leftover `X.safetensors.tmp` to `X.safetensors` would write over the source.
+    let leftover = f.dir.join("salvage.safetensors.tmp");
+    std::fs::copy(&f.checkpoint, &leftover).unwrap();
+    let before = std::fs::read(&leftover).unwrap();
+    fails_cleanly(
+        &dpvl(&[
+            "export",
+            "--checkpoint",
+            s(&leftover),
+            "--out",
+            s(&f.dir.join("salvage.safetensors")),
+        ]),
+        "would overwrite",
+    );
+    assert_eq!(std::fs::read(&leftover).unwrap(), before);
     // An existing file is replaced only when asked, and only when it is weights itself.
     fails_cleanly(&export_to(&out, false), "--overwrite");
     ok(&export_to(&out, true));

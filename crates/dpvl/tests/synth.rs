@@ -252,6 +252,46 @@ fn a_stopped_synth_is_named_unfinished_and_made_again_with_overwrite() {
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
+/// A dataset without camera.json (T-LESS ships camera_primesense.json): its images' own size,
+/// not LINEMOD's 640x480, is the size of the masks render-gt writes for them.
+#[test]
+fn render_gt_takes_the_image_size_from_the_images_without_a_camera_json() {
+    let dir = tmp("gt-size");
+    let data = dir.join("data");
+    synth(&data, &[]);
+    std::fs::remove_file(data.join("camera.json")).unwrap();
+    for entry in std::fs::read_dir(data.join("train/000000/rgb")).unwrap() {
+        let rgb = entry.unwrap().path();
+        let small = dpvl::image::open(&rgb).unwrap().resize_exact(
+            320,
+            240,
+            dpvl::image::imageops::FilterType::Triangle,
+        );
+        small.save(&rgb).unwrap();
+    }
+    assert_eq!(
+        BopDataset::open(&data).unwrap().image_size,
+        Some((320, 240))
+    );
+    let out = dir.join("gt");
+    let o = dpvl(&[
+        "render-gt",
+        "--dataset",
+        data.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let mask = out.join("000000/mask_visib/000000_000000.png");
+    assert_eq!(
+        dpvl::image::image_dimensions(&mask).unwrap(),
+        (320, 240),
+        "{}",
+        mask.display()
+    );
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
 #[test]
 fn render_gt_writes_masks_for_lmo() {
     let Some(lmo) = dpvl_data::testdata::lmo_dir() else {

@@ -1,7 +1,7 @@
 //! `dpvl bench`: speed benchmarks, each printed with the reference it is measured against (the
 //! measuring is in [`crate::bench`]).
 
-use super::common::{parse_count, parse_size, resolve_precision};
+use super::common::{parse_count, parse_repeats, parse_size, resolve_precision};
 use anyhow::{bail, Result};
 use clap::Subcommand;
 use std::path::PathBuf;
@@ -45,7 +45,7 @@ pub enum Bench {
         size: String,
         #[arg(long, default_value_t = 10, value_parser = parse_count)]
         steps: usize,
-        #[arg(long, default_value_t = 3)]
+        #[arg(long, default_value_t = 3, value_parser = parse_repeats)]
         warmup: usize,
         /// fp32, bf16 (autocast: convolutions in bfloat16, fp32 weights and losses), or auto:
         /// bf16 on CUDA and on CPUs with AMX-BF16 or AVX512-BF16, fp32 elsewhere.
@@ -66,7 +66,7 @@ pub enum Bench {
         image: Option<PathBuf>,
         #[arg(long, default_value_t = 10, value_parser = parse_count)]
         runs: usize,
-        #[arg(long, default_value_t = 2)]
+        #[arg(long, default_value_t = 2, value_parser = parse_repeats)]
         warmup: usize,
         /// With a zoom-in checkpoint: time the whole-image path instead of locate-and-zoom.
         #[arg(long)]

@@ -97,8 +97,20 @@ pub fn parse_zoom_input(s: &str) -> std::result::Result<u32, String> {
 /// A clap parser for a count of runs, steps or images that must not be 0 (a benchmark of 0
 /// runs would print a median of nothing as 0 ms, or a rate of infinity).
 pub fn parse_count(s: &str) -> std::result::Result<usize, String> {
+    match parse_repeats(s)? {
+        0 => Err("must be at least 1".into()),
+        n => Ok(n),
+    }
+}
+
+/// The most repetitions a benchmark takes: far more than any timing needs, and few enough
+/// that counting them cannot overflow or allocate absurdly.
+pub const MAX_REPEATS: usize = 100_000;
+
+/// A count of repetitions that may be 0 (a warm-up), at most [`MAX_REPEATS`].
+pub fn parse_repeats(s: &str) -> std::result::Result<usize, String> {
     match s.parse::<usize>() {
-        Ok(0) => Err("must be at least 1".into()),
+        Ok(n) if n > MAX_REPEATS => Err(format!("{n}: at most {MAX_REPEATS}")),
         Ok(n) => Ok(n),
         Err(e) => Err(e.to_string()),
     }
@@ -391,6 +403,16 @@ pub fn synth_once(dir: &Path, job: &SynthJob, what: &str, settings: &str) -> Res
     }
     let marker = dir.join(SYNTH_STAMP);
     let stamp = synth_stamp(job, settings);
+    // What writing would refuse, refused before the old set is removed: an absurd count must
+    // not cost the set there is. (The room is counted with the old set still on the disk.)
+    dpvl_render::dataset::check_count(job.count)
+        .map_err(|e| anyhow::anyhow!("{}: {e}", dir.display()))?;
+    dpvl_render::dataset::check_room(
+        dir,
+        job.count,
+        &job.cfg.camera,
+        matches!(job.backgrounds, Backgrounds::Photos(_)),
+    )?;
     if dir.exists() {
         std::fs::remove_dir_all(dir).with_context(|| format!("cannot clear {}", dir.display()))?;
     }
@@ -429,6 +451,30 @@ mod tests {
     use super::*;
     use std::time::Instant;
 
+    /// A count that writing would refuse is refused before the old set is removed.
+    #[test]
+    fn synth_once_keeps_the_old_set_when_the_new_one_cannot_be_made() {
+        let dir = std::env::temp_dir().join(format!("dpvl-synth-once-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        std::fs::write(dir.join("scene_gt.json"), "the old set").unwrap();
+        let target = dpvl_render::compose::SceneObject::new(1, crate::assets::ape_mesh()).unwrap();
+        let job = SynthJob {
+            cfg: Default::default(),
+            count: 2_000_000,
+            seed: 0,
+            target: &target,
+            distractors: &[],
+            backgrounds: &Backgrounds::Procedural,
+        };
+        let e = synth_once(&dir, &job, "test", "").unwrap_err();
+        assert!(format!("{e:#}").contains("2000000 images"), "{e:#}");
+        assert_eq!(
+            std::fs::read_to_string(dir.join("scene_gt.json")).unwrap(),
+            "the old set"
+        );
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
     #[test]
     fn a_share_is_a_finite_number_from_0_to_1() {
         assert_eq!(parse_share("0.25"), Ok(0.25));
@@ -448,6 +494,9 @@ mod tests {
         }
         assert_eq!(parse_count("3"), Ok(3));
         assert!(parse_count("0").is_err() && parse_count("-1").is_err());
+        assert!(parse_count("100001").is_err() && parse_count("100000").is_ok());
+        assert_eq!(parse_repeats("0"), Ok(0));
+        assert!(parse_repeats("18446744073709551615").is_err());
     }
 
     #[test]
