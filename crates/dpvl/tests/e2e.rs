@@ -415,6 +415,48 @@ fn the_demo_runs_end_to_end_and_writes_its_report() {
     );
 }
 
+/// Ctrl-C while an ablation variant trains: the variant saves its last step and the process
+/// ends by the signal; the same command goes on from that step.
+#[test]
+fn an_ablation_stopped_by_ctrl_c_keeps_its_last_step() {
+    let dir = tmp("ablation-int");
+    let out = dir.join("abl");
+    let args: Vec<String> = [
+        "experiment",
+        "ablation",
+        "--out",
+        s(&out),
+        "--steps",
+        "40",
+        "--batch",
+        "2",
+        "--size",
+        "64x64",
+        "--train-images",
+        "4",
+        "--test-images",
+        "1",
+        "--lambdas",
+        "0",
+        "--seeds",
+        "0",
+    ]
+    .map(String::from)
+    .to_vec();
+    let run = out.join("runs/obj000001/lambda0_seed0");
+    let o = common::signalled(&args, &run, 2, "INT");
+    let err = String::from_utf8_lossy(&o.stderr);
+    use std::os::unix::process::ExitStatusExt;
+    assert_eq!(o.status.signal(), Some(2), "{:?}: {err}", o.status);
+    assert!(err.contains("the ablation stopped by a signal"), "{err}");
+    let step = dpvl_net::checkpoint::load_meta(&run.join("checkpoint.safetensors"))
+        .unwrap()
+        .step;
+    assert_eq!(step, common::logged_steps(&run));
+    assert!(step < 40, "{step}");
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
 /// The ablation on a tiny budget: every run trains and is scored, the fairness check passes
 /// on the saved configs, the figure and tables are written, and a rerun does no work again
 /// except for a run whose results were lost, whose scores come back from their journal.

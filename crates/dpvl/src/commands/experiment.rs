@@ -335,7 +335,12 @@ fn scores(e: &CheckpointEval) -> Scores {
 
 /// Runs (or continues) the whole experiment and writes `ablation.md`, `ablation.json` and
 /// `fig4_proxy_distance.png` into `out`.
-pub fn ablation(a: &AblationArgs) -> Result<Vec<RunSummary>> {
+/// Runs every variant (resuming what is done); a signal stops the variant training at a
+/// checkpoint of its last step (`interrupt`).
+pub fn ablation(
+    a: &AblationArgs,
+    interrupt: &crate::interrupt::Interrupt,
+) -> Result<Vec<RunSummary>> {
     if [
         a.steps,
         a.batch,
@@ -405,7 +410,8 @@ pub fn ablation(a: &AblationArgs) -> Result<Vec<RunSummary>> {
             );
         }
         for v in &variants(&a.lambdas, &a.seeds, a.extras.contains(&id)) {
-            summaries.push(run_variant(a, &obj, v, &set, &held, &held_dir, precision)?);
+            let held = (&held, held_dir.as_path());
+            summaries.push(run_variant(a, &obj, v, &set, held, precision, interrupt)?);
         }
         check_fair(&summaries, id)?;
     }
@@ -418,9 +424,9 @@ fn run_variant(
     obj: &Object,
     v: &Variant,
     set: &TrainingSet,
-    held: &Arc<TrainingSet>,
-    held_dir: &Path,
+    (held, held_dir): (&Arc<TrainingSet>, &Path),
     precision: dpvl_net::precision::Precision,
+    interrupt: &crate::interrupt::Interrupt,
 ) -> Result<RunSummary> {
     let dir = a.out.join(format!("runs/obj{:06}/{}", obj.id, v.name));
     let summary_path = dir.join("summary.json");
@@ -455,32 +461,42 @@ fn run_variant(
         }
     } else {
         let pb = bar(a.steps, &format!("obj {} {:<22}", obj.id, v.name));
-        train(
-            set,
-            &obj.spec,
-            &cfg,
-            &dir,
-            &RunOptions {
-                // A variant killed before its first checkpoint starts again.
-                resume: true,
-                device: a.device,
-                precision,
-                max_steps: Some(a.steps),
-                validation: Some(Validation {
-                    set: held.clone(),
-                    crops: a.val_crops,
-                }),
-                ..Default::default()
-            },
-            |r, _| {
-                pb.set_position(r.step as u64 + 1);
-                pb.set_message(format!(
-                    "seg {:.3} vec {:.3} {:.1} px",
-                    r.seg, r.vector, r.proxy_distance_px
-                ));
-            },
-        )?;
+        let trained = interrupt.while_training(|stop| {
+            train(
+                set,
+                &obj.spec,
+                &cfg,
+                &dir,
+                &RunOptions {
+                    // A variant killed before its first checkpoint starts again.
+                    resume: true,
+                    device: a.device,
+                    precision,
+                    max_steps: Some(a.steps),
+                    validation: Some(Validation {
+                        set: held.clone(),
+                        crops: a.val_crops,
+                    }),
+                    stop: Some(stop),
+                    ..Default::default()
+                },
+                |r, _| {
+                    pb.set_position(r.step as u64 + 1);
+                    pb.set_message(format!(
+                        "seg {:.3} vec {:.3} {:.1} px",
+                        r.seg, r.vector, r.proxy_distance_px
+                    ));
+                },
+            )
+        });
         pb.finish_and_clear();
+        trained.map_err(|e| {
+            if e.is::<dpvl_net::train::Interrupted>() {
+                e.context("the ablation stopped by a signal (rerun the same command to go on)")
+            } else {
+                e
+            }
+        })?;
         let _ = crate::plot::plot_training_log(&log_path(&dir), &dir.join("curves.png"));
     }
     let meta = dpvl_net::checkpoint::load_meta(&ckpt)?;
@@ -711,10 +727,10 @@ pub enum Experiment {
     Ablation(AblationArgs),
 }
 
-pub fn run(which: Experiment) -> Result<()> {
+pub fn run(which: Experiment, interrupt: &crate::interrupt::Interrupt) -> Result<()> {
     match which {
         Experiment::Ablation(args) => {
-            let runs = ablation(&args)?;
+            let runs = ablation(&args, interrupt)?;
             print!(
                 "{}",
                 std::fs::read_to_string(args.out.join("ablation.md")).unwrap_or_default()

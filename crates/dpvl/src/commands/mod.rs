@@ -87,7 +87,7 @@ pub fn run(cli: Cli, interrupt: &crate::interrupt::Interrupt) -> Result<()> {
         Command::Pnp(a) => pnp::run(a),
         Command::Predict(a) => predict::run(a),
         Command::Eval(a) => eval::run(a),
-        Command::Experiment { which } => experiment::run(which),
+        Command::Experiment { which } => experiment::run(which, interrupt),
         Command::Bench { which } => bench::run(which),
         Command::Export(a) => export::run(a),
         Command::Synth(a) => synth::run(a),
