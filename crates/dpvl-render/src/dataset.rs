@@ -114,6 +114,19 @@ fn fits(count: usize, camera: &Camera, photos: bool, free: u64) -> Result<(), St
     ))
 }
 
+/// What [`write_synthetic_dataset`] refuses before it writes anything: a count out of range, or
+/// more images than the disk under `out` can hold. A caller about to remove an old set checks
+/// this first, so that a bad job does not cost it the set there is.
+pub fn check_job(out: &Path, job: &SynthJob) -> Result<(), DataError> {
+    check_count(job.count).map_err(|e| DataError::new(out, e))?;
+    check_room(
+        out,
+        job.count,
+        &job.cfg.camera,
+        matches!(job.backgrounds, Backgrounds::Photos(_)),
+    )
+}
+
 /// Writes the job's images as scene 0 of split `train` under `out`. `progress(done)` is
 /// called after each chunk. A job larger than the free disk is refused before anything is
 /// written.
@@ -122,13 +135,7 @@ pub fn write_synthetic_dataset(
     job: &SynthJob,
     mut progress: impl FnMut(usize),
 ) -> Result<(), DataError> {
-    check_count(job.count).map_err(|e| DataError::new(out, e))?;
-    check_room(
-        out,
-        job.count,
-        &job.cfg.camera,
-        matches!(job.backgrounds, Backgrounds::Photos(_)),
-    )?;
+    check_job(out, job)?;
     let SynthJob {
         cfg,
         count,

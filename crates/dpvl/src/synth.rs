@@ -244,12 +244,7 @@ pub fn synth(
     // Only now that the inputs are read and the disk can hold the new one: a bad model or
     // count must not cost the old dataset.
     dpvl_render::dataset::check_count(o.count).map_err(|e| anyhow::anyhow!("--count: {e}"))?;
-    dpvl_render::dataset::check_room(
-        out,
-        o.count,
-        &job.cfg.camera,
-        matches!(job.backgrounds, Backgrounds::Photos(_)),
-    )?;
+    dpvl_render::dataset::check_job(out, &job)?;
     prepare_output(out, o.overwrite)?;
     let pb = progress_bar(o.count, "synth");
     let start = Instant::now();

@@ -405,14 +405,7 @@ pub fn synth_once(dir: &Path, job: &SynthJob, what: &str, settings: &str) -> Res
     let stamp = synth_stamp(job, settings);
     // What writing would refuse, refused before the old set is removed: an absurd count must
     // not cost the set there is. (The room is counted with the old set still on the disk.)
-    dpvl_render::dataset::check_count(job.count)
-        .map_err(|e| anyhow::anyhow!("{}: {e}", dir.display()))?;
-    dpvl_render::dataset::check_room(
-        dir,
-        job.count,
-        &job.cfg.camera,
-        matches!(job.backgrounds, Backgrounds::Photos(_)),
-    )?;
+    dpvl_render::dataset::check_job(dir, job)?;
     if dir.exists() {
         std::fs::remove_dir_all(dir).with_context(|| format!("cannot clear {}", dir.display()))?;
     }
