@@ -48,7 +48,12 @@ impl Interrupt {
     /// stop (a run stopped before its end fails with `dpvl_net::train::Interrupted`). A signal
     /// that came too late for the run to see (in its last step, or while it saved) ends the
     /// process once `train` has returned, with everything saved, instead of being lost.
-    pub fn while_training<T>(&self, train: impl FnOnce(Arc<AtomicBool>) -> Result<T>) -> Result<T> {
+    /// `on_stop` leads the message of a stopped run: what stopped, and how to go on.
+    pub fn while_training<T>(
+        &self,
+        on_stop: &'static str,
+        train: impl FnOnce(Arc<AtomicBool>) -> Result<T>,
+    ) -> Result<T> {
         self.flag.store(false, Ordering::SeqCst);
         let out = train(self.flag.clone());
         let signalled = self.flag.swap(true, Ordering::SeqCst);
@@ -56,6 +61,7 @@ impl Interrupt {
             Ok(_) if signalled => self.end_process(
                 "dpvl: stopped by a signal as the training ended; every step is saved",
             ),
+            Err(e) if e.is::<dpvl_net::train::Interrupted>() => Err(e.context(on_stop)),
             other => other,
         }
     }

@@ -461,7 +461,8 @@ fn run_variant(
         }
     } else {
         let pb = bar(a.steps, &format!("obj {} {:<22}", obj.id, v.name));
-        let trained = interrupt.while_training(|stop| {
+        let on_stop = "the ablation stopped by a signal (rerun the same command to go on)";
+        let trained = interrupt.while_training(on_stop, |stop| {
             train(
                 set,
                 &obj.spec,
@@ -490,13 +491,7 @@ fn run_variant(
             )
         });
         pb.finish_and_clear();
-        trained.map_err(|e| {
-            if e.is::<dpvl_net::train::Interrupted>() {
-                e.context("the ablation stopped by a signal (rerun the same command to go on)")
-            } else {
-                e
-            }
-        })?;
+        trained?;
         let _ = crate::plot::plot_training_log(&log_path(&dir), &dir.join("curves.png"));
     }
     let meta = dpvl_net::checkpoint::load_meta(&ckpt)?;

@@ -187,24 +187,17 @@ pub fn run(a: Args, interrupt: &crate::interrupt::Interrupt) -> Result<()> {
     std::fs::write(&run_stamp, &data_stamp)
         .with_context(|| format!("cannot write {}", run_stamp.display()))?;
 
-    let steps = interrupt
-        .while_training(|stop| {
-            let setup = TrainSetup {
-                size,
-                budget,
-                device,
-                precision,
-                stop,
-            };
-            fit_network(&a, &l, (&mesh, &object), setup)
-        })
-        .map_err(|e| {
-            if e.is::<dpvl_net::train::Interrupted>() {
-                e.context("training stopped by a signal (rerun the same command to go on)")
-            } else {
-                e
-            }
-        })?;
+    let on_stop = "training stopped by a signal (rerun the same command to go on)";
+    let steps = interrupt.while_training(on_stop, |stop| {
+        let setup = TrainSetup {
+            size,
+            budget,
+            device,
+            precision,
+            stop,
+        };
+        fit_network(&a, &l, (&mesh, &object), setup)
+    })?;
     let curves = crate::plot::plot_training_log(&log_path(&l.run), &l.run.join("curves.png"))?;
     let ckpt = checkpoint_path(&l.run);
     if exported(&ckpt, &l.model) {
@@ -429,19 +422,24 @@ fn fit_network(
         (None, Some(n)) => (Some(n), None),
         (None, None) => (None, Some(Instant::now() + budget)),
     };
-    let init = saved.is_none().then(|| warm_start(a)).flatten();
-    if saved.is_none() {
-        // Absolute, since fit.json is read from elsewhere than the command ran.
-        let from = init.as_ref().map_or("random weights".to_string(), |w| {
-            std::fs::canonicalize(w)
-                .unwrap_or_else(|_| w.clone())
-                .display()
-                .to_string()
-        });
-        let at = l.run.join(INIT);
-        std::fs::write(&at, format!("{from}\n"))
-            .with_context(|| format!("cannot write {}", at.display()))?;
-    }
+    // A resumed run goes on from its checkpoint; a new one records what it starts from.
+    let init = match saved {
+        Some(_) => None,
+        None => {
+            let init = warm_start(a);
+            // Absolute, since fit.json is read from elsewhere than the command ran.
+            let from = init.as_ref().map_or("random weights".to_string(), |w| {
+                std::fs::canonicalize(w)
+                    .unwrap_or_else(|_| w.clone())
+                    .display()
+                    .to_string()
+            });
+            let at = l.run.join(INIT);
+            std::fs::write(&at, format!("{from}\n"))
+                .with_context(|| format!("cannot write {}", at.display()))?;
+            init
+        }
+    };
     let pb = bar(0, "train");
     let mut steps = done;
     let trained = train(
@@ -455,7 +453,6 @@ fn fit_network(
             max_steps,
             deadline,
             precision,
-            // A resumed run goes on from its checkpoint.
             init_weights: init,
             validation: Some(Validation {
                 set: held,

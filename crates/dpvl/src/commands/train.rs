@@ -293,7 +293,8 @@ pub fn run(a: Args, interrupt: &crate::interrupt::Interrupt) -> Result<()> {
     let pb = bar(0, "train");
     let start = Instant::now();
     let mut last = None;
-    let trained = interrupt.while_training(|stop| {
+    let on_stop = "training stopped by a signal (rerun with --resume to go on)";
+    let trained = interrupt.while_training(on_stop, |stop| {
         opts.stop = Some(stop);
         train(&set, &object, &config, &a.out, &opts, |r, total| {
             pb.set_length(total as u64);
@@ -311,13 +312,7 @@ pub fn run(a: Args, interrupt: &crate::interrupt::Interrupt) -> Result<()> {
         })
     });
     pb.finish_and_clear();
-    let model = trained.map_err(|e| {
-        if e.is::<dpvl_net::train::Interrupted>() {
-            e.context("training stopped by a signal (rerun with --resume to go on)")
-        } else {
-            e
-        }
-    })?;
+    let model = trained?;
     if let Some(val) = &val {
         let iou = dpvl_net::train::segmentation_iou(&model, val, val_count)?;
         // And on crops like the training ones, when training used one fixed size.
