@@ -57,6 +57,22 @@ fn parse_id(path: &Path, key: &str, what: &str) -> Result<u32> {
         .map_err(|_| DataError::new(path, format!("'{key}' is not a valid {what} id")))
 }
 
+/// A file's entries by their parsed ids. Keys like "3" and "003" name one id, and the second
+/// would silently replace the first: refused.
+fn by_id<T>(path: &Path, raw: BTreeMap<String, T>, what: &str) -> Result<BTreeMap<u32, T>> {
+    let mut out = BTreeMap::new();
+    for (key, v) in raw {
+        let id = parse_id(path, &key, what)?;
+        if out.insert(id, v).is_some() {
+            return Err(DataError::new(
+                path,
+                format!("{what} {id} is given twice (keys that name the same id)"),
+            ));
+        }
+    }
+    Ok(out)
+}
+
 /// Reads `models_info.json`.
 pub fn read_models_info(path: &Path) -> Result<ModelsInfo> {
     let raw: BTreeMap<String, RawModelInfo> = read_json(path)?;
@@ -72,8 +88,7 @@ pub fn parse_models_info(text: &str, name: &str) -> Result<ModelsInfo> {
 
 fn models_info_from_raw(raw: BTreeMap<String, RawModelInfo>, path: &Path) -> Result<ModelsInfo> {
     let mut out = BTreeMap::new();
-    for (key, r) in raw {
-        let id = parse_id(path, &key, "object")?;
+    for (id, r) in by_id(path, raw, "object")? {
         if !(r.diameter.is_finite() && r.diameter > 0.0) {
             return Err(DataError::new(
                 path,
@@ -242,16 +257,15 @@ impl Scene {
         let gt_path = dir.join("scene_gt.json");
         let cam_path = dir.join("scene_camera.json");
         let info_path = dir.join("scene_gt_info.json");
-        let gt: BTreeMap<String, Vec<RawGt>> = read_json(&gt_path)?;
-        let cams: BTreeMap<String, RawCamera> = read_json(&cam_path)?;
-        let infos: Option<BTreeMap<String, Vec<GtInfo>>> = if info_path.exists() {
-            Some(read_json(&info_path)?)
+        let gt: BTreeMap<u32, Vec<RawGt>> = by_id(&gt_path, read_json(&gt_path)?, "image")?;
+        let cams: BTreeMap<u32, RawCamera> = by_id(&cam_path, read_json(&cam_path)?, "image")?;
+        let infos: Option<BTreeMap<u32, Vec<GtInfo>>> = if info_path.exists() {
+            Some(by_id(&info_path, read_json(&info_path)?, "image")?)
         } else {
             None
         };
         let mut cam_by_id = BTreeMap::new();
-        for (key, c) in cams {
-            let im = parse_id(&cam_path, &key, "image")?;
+        for (im, c) in cams {
             let k: [f64; 9] = c.cam_k.try_into().map_err(|_| {
                 DataError::new(&cam_path, format!("image {im}: cam_K must have 9 values"))
             })?;
@@ -264,8 +278,7 @@ impl Scene {
             cam_by_id.insert(im, (k, c.depth_scale));
         }
         let mut images = BTreeMap::new();
-        for (key, raw) in gt {
-            let im_id = parse_id(&gt_path, &key, "image")?;
+        for (im_id, raw) in gt {
             let (cam_k, depth_scale) = *cam_by_id.get(&im_id).ok_or_else(|| {
                 DataError::new(
                     &cam_path,
@@ -282,6 +295,17 @@ impl Scene {
                 if !rm.iter().chain(&tm).all(|v| v.is_finite()) {
                     return Err(bad());
                 }
+                if tm
+                    .iter()
+                    .any(|v| v.abs() > crate::results::MAX_TRANSLATION_MM)
+                {
+                    return Err(DataError::new(
+                        &gt_path,
+                        format!(
+                            "image {im_id}, instance {i}: cam_t_m2c is absurdly far (over 1e12 mm)"
+                        ),
+                    ));
+                }
                 if !Pose::is_rotation(&rm, crate::results::ROTATION_TOLERANCE) {
                     return Err(DataError::new(
                         &gt_path,
@@ -295,7 +319,7 @@ impl Scene {
             }
             let info = match &infos {
                 Some(all) => {
-                    let v = all.get(&key).cloned().unwrap_or_default();
+                    let v = all.get(&im_id).cloned().unwrap_or_default();
                     if v.len() != instances.len() {
                         return Err(DataError::new(
                             &info_path,

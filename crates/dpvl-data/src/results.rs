@@ -11,6 +11,10 @@ pub const HEADER: &str = "scene_id,im_id,obj_id,score,R,t,time";
 /// truth is off by up to 0.002.
 pub const ROTATION_TOLERANCE: f64 = 1e-2;
 
+/// The farthest a pose's translation may be, in millimetres: beyond about a light-year the
+/// errors overflow to infinity and would score as no estimate at all.
+pub const MAX_TRANSLATION_MM: f64 = 1e12;
+
 /// One estimate.
 #[derive(Clone, Debug, PartialEq)]
 pub struct BopResult {
@@ -64,6 +68,13 @@ pub fn parse_results(text: &str, path: &Path) -> Result<Vec<BopResult>> {
         let pose = Pose::from_bop(&r, &t);
         if !pose.is_finite() {
             return Err(bad("the pose is not finite"));
+        }
+        if t.iter().any(|v| v.abs() > MAX_TRANSLATION_MM) {
+            return Err(bad("t is absurdly far (over 1e12 mm)"));
+        }
+        // BOP writes -1 for an unknown time; NaN or infinity is no time at all.
+        if !(score.is_finite() && time.is_finite()) {
+            return Err(bad("score and time must be finite numbers"));
         }
         if !Pose::is_rotation(&r, ROTATION_TOLERANCE) {
             return Err(bad(
@@ -154,6 +165,9 @@ mod tests {
         // A rotation rounded to 6 digits, as BOP files store it, is one.
         let rounded = "2,3,1,1.0,0.707107 -0.707107 0 0.707107 0.707107 0 0 0 1,0 0 500,0.1";
         assert!(parse_results(&format!("{HEADER}\n{rounded}\n"), p).is_ok());
+        // BOP's "time unknown".
+        let unknown = "2,3,1,1.0,1 0 0 0 1 0 0 0 1,0 0 500,-1";
+        assert!(parse_results(&format!("{HEADER}\n{unknown}\n"), p).is_ok());
         for bad in [
             "2,3,1,1.0,1 0 0 0 1 0 0 0,0 0 500,0.1",
             "2,3,1,1.0,1 0 0 0 1 0 0 0 1,0 0,0.1",
@@ -164,6 +178,10 @@ mod tests {
             "2,3,1,1.0,0.9 0 0 0 0.9 0 0 0 0.9,0 0 500,0.1",
             "2,3,1,1.0,3 0 0 0 3 0 0 0 3,0 0 500,0.1",
             "2,3,1,1.0,-1 0 0 0 1 0 0 0 1,0 0 500,0.1",
+            // A light-year away the errors overflow and score as no estimate at all.
+            "2,3,1,1.0,1 0 0 0 1 0 0 0 1,0 0 1.7e308,0.1",
+            "2,3,1,NaN,1 0 0 0 1 0 0 0 1,0 0 500,0.1",
+            "2,3,1,1.0,1 0 0 0 1 0 0 0 1,0 0 500,inf",
         ] {
             let e = parse_results(&format!("{HEADER}\n{row}\n{bad}\n"), p).unwrap_err();
             assert!(e.to_string().contains("line 3"), "{e}");

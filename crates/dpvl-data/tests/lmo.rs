@@ -116,9 +116,44 @@ fn broken_dataset_files_give_errors_that_name_them() {
         "{\"3\": [{\"cam_R_m2c\": [1, 0], \"cam_t_m2c\": [0, 0, 1], \"obj_id\": 1}]}",
     );
     check("scene_gt.json", "{\"three\": []}");
+    let one =
+        "[{\"cam_R_m2c\": [1, 0, 0, 0, 1, 0, 0, 0, 1], \"cam_t_m2c\": [0, 0, 500], \"obj_id\": 1}]";
+    let far = "[{\"cam_R_m2c\": [1, 0, 0, 0, 1, 0, 0, 0, 1], \"cam_t_m2c\": [0, 0, 1.7e308], \"obj_id\": 1}]";
+    let check_says = |file: &str, content: &str, needle: &str| {
+        std::fs::write(scene.join(file), content).unwrap();
+        let e = BopDataset::open(&tmp).unwrap_err().to_string();
+        assert!(e.contains(file) && e.contains(needle), "{file}: {e}");
+    };
+    // "3" and "003" name one image: the second would silently replace the first.
+    check_says(
+        "scene_gt.json",
+        &format!("{{\"3\": {one}, \"003\": {one}}}"),
+        "image 3 is given twice",
+    );
+    check_says(
+        "scene_gt.json",
+        &format!("{{\"3\": {far}}}"),
+        "absurdly far",
+    );
+    // A key with leading zeros is that image, in the info file as in the others.
+    let info = std::fs::read_to_string(scene.join("scene_gt_info.json")).unwrap();
+    let info3: serde_json::Value = serde_json::from_str(&info).unwrap();
+    let info3 = serde_json::json!({ "3": [info3["3"][0].clone()] });
+    std::fs::write(scene.join("scene_gt_info.json"), info3.to_string()).unwrap();
+    std::fs::write(scene.join("scene_gt.json"), format!("{{\"003\": {one}}}")).unwrap();
+    let d = BopDataset::open(&tmp).unwrap();
+    assert_eq!(d.scenes[0].images[&3].instances.len(), 1);
+    assert_eq!(d.scenes[0].images[&3].info.as_ref().unwrap().len(), 1);
+    std::fs::write(scene.join("scene_gt_info.json"), &info).unwrap();
     std::fs::write(scene.join("scene_gt.json"), &original).unwrap();
     let cams = std::fs::read_to_string(scene.join("scene_camera.json")).unwrap();
     check("scene_camera.json", "[1, 2, 3]");
+    let cam3: serde_json::Value = serde_json::from_str(&cams).unwrap();
+    check_says(
+        "scene_camera.json",
+        &serde_json::json!({ "3": cam3["3"].clone(), "03": cam3["3"].clone() }).to_string(),
+        "image 3 is given twice",
+    );
     std::fs::write(scene.join("scene_camera.json"), &cams).unwrap();
     check("scene_gt_info.json", "{}");
     std::fs::remove_file(scene.join("scene_gt_info.json")).unwrap();
@@ -147,11 +182,15 @@ fn broken_dataset_files_give_errors_that_name_them() {
     }
     check_root(&tmp, "two scene folders have the id 2");
     std::fs::remove_dir_all(tmp.join("test/2")).unwrap();
+    let info_path = tmp.join("models/models_info.json");
     std::fs::write(
-        tmp.join("models/models_info.json"),
-        "{\"1\": {\"diameter\": -3}}",
+        &info_path,
+        "{\"1\": {\"diameter\": 100}, \"01\": {\"diameter\": 200}}",
     )
     .unwrap();
+    let e = BopDataset::open(&tmp).unwrap_err().to_string();
+    assert!(e.contains("object 1 is given twice"), "{e}");
+    std::fs::write(&info_path, "{\"1\": {\"diameter\": -3}}").unwrap();
     assert!(BopDataset::open(&tmp)
         .unwrap_err()
         .to_string()

@@ -18,6 +18,10 @@ use std::path::Path;
 /// the dataset's size.
 const CHUNK: usize = 32;
 
+/// The most GT instances `render_gt` renders in one image. Each holds two masks in memory
+/// until its image is written, and the renderer's instance buffer is 16-bit.
+pub const MAX_INSTANCES_PER_IMAGE: usize = 1000;
+
 /// `models_info.json`'s entry for a mesh: diameter, bounding box, no symmetry.
 pub fn model_info(mesh: &Mesh) -> ModelInfo {
     let v = mesh.vertices_f64();
@@ -236,6 +240,22 @@ pub fn render_gt(
                 ));
             }
             e.insert(mesh);
+        }
+    }
+    for scene in &dataset.scenes {
+        if let Some(im) = scene
+            .images
+            .values()
+            .find(|im| im.instances.len() > MAX_INSTANCES_PER_IMAGE)
+        {
+            return Err(DataError::new(
+                scene.dir.join("scene_gt.json"),
+                format!(
+                    "image {} has {} instances; render-gt renders at most {MAX_INSTANCES_PER_IMAGE} per image",
+                    im.im_id,
+                    im.instances.len()
+                ),
+            ));
         }
     }
     let mut summary = RenderGtSummary::default();

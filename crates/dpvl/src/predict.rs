@@ -90,6 +90,9 @@ pub struct PredictOptions {
     pub whole_mask_below: f64,
 }
 
+/// The most pixels [`Predictor::network`] takes at once: 4096 x 4096.
+pub const MAX_NETWORK_PIXELS: u64 = 4096 * 4096;
+
 impl Default for PredictOptions {
     fn default() -> Self {
         PredictOptions {
@@ -233,6 +236,14 @@ impl Predictor {
     pub fn network(&self, image: &RgbImage) -> Result<NetworkOutputs> {
         let (w, h) = image.dimensions();
         let (pw, ph) = (w.div_ceil(8) * 8, h.div_ceil(8) * 8);
+        // The decoder holds about 400 bytes a pixel at full resolution, and an allocation
+        // that fails aborts the process rather than returning an error.
+        if pw as u64 * ph as u64 > MAX_NETWORK_PIXELS {
+            bail!(
+                "the network's input would be {pw}x{ph} pixels, over its limit of {:.1} Mpx (about 7 GB of memory): downscale the image and its camera, or use smaller --locator-scales (or leave out --no-zoom)",
+                MAX_NETWORK_PIXELS as f64 / 1e6
+            );
+        }
         let raw = image.as_raw();
         let mut planar = vec![0f32; 3 * (pw * ph) as usize];
         for c in 0..3 {
@@ -1147,7 +1158,10 @@ pub fn read_pose(path: &Path) -> Result<Pose> {
         );
     }
     // Beyond a light-year the errors overflow to nothing.
-    if p.cam_t_m2c.iter().any(|v| v.abs() > 1e12) {
+    if p.cam_t_m2c
+        .iter()
+        .any(|v| v.abs() > dpvl_data::results::MAX_TRANSLATION_MM)
+    {
         bail!(
             "{}: cam_t_m2c is absurdly far (over 1e12 mm)",
             path.display()

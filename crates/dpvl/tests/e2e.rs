@@ -661,9 +661,13 @@ fn careless_use_loses_no_file_and_makes_up_no_number() {
     .unwrap();
     let link = f.dir.join("link.png");
     std::fs::hard_link(&copy, &link).unwrap();
+    // The mesh for the silhouette fit is an input as well.
+    let mesh = f.dir.join("mesh.png");
+    std::fs::write(&mesh, "ply\nformat ascii 1.0\nend_header\n").unwrap();
     for (out, extra) in [
         (&camera, vec!["--camera", s(&camera)]),
         (&gt, vec!["--gt", s(&gt)]),
+        (&mesh, vec!["--model", s(&mesh)]),
         (&link, vec![]),
     ] {
         let kept = std::fs::read(out).unwrap();
@@ -676,6 +680,14 @@ fn careless_use_loses_no_file_and_makes_up_no_number() {
         );
     }
     assert_eq!(std::fs::read(&copy).unwrap(), before);
+    // An image the network cannot hold (its decoder would want about 7 GB, and a failed
+    // allocation aborts) is refused, not left to the allocator.
+    let big = f.dir.join("big.png");
+    image::RgbImage::new(4104, 4104).save(&big).unwrap();
+    let big_out = f.dir.join("big_o.png");
+    let mut args = vec!["predict", "--checkpoint", ck, "--image", s(&big)];
+    args.extend_from_slice(&["--camera", s(&camera), "--out", s(&big_out)]);
+    fails_cleanly(&dpvl(&args), "over its limit of 16.8 Mpx");
     let flat = f.dir.join("flat_gt.json");
     std::fs::write(
         &flat,
@@ -729,6 +741,14 @@ fn careless_use_loses_no_file_and_makes_up_no_number() {
         "would overwrite the input",
     );
     assert_eq!(std::fs::read_to_string(&cam).unwrap(), "my camera");
+    // A mesh named like an overlay (read before the outputs are checked, so a real one).
+    let mesh = out.join("a_png_overlay.png");
+    std::fs::copy(APE, &mesh).unwrap();
+    fails_cleanly(
+        &predict_images(&dir, &out, &["--model", s(&mesh)]),
+        "would overwrite the input",
+    );
+    assert_eq!(std::fs::read(&mesh).unwrap(), std::fs::read(APE).unwrap());
     // A results file whose R is 0.9 x a rotation is refused; one for images the dataset does
     // not have is scored, with a warning; an object it does not show is an error.
     let dataset = s(f.test.parent().unwrap().parent().unwrap());

@@ -292,6 +292,34 @@ fn render_gt_takes_the_image_size_from_the_images_without_a_camera_json() {
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
+/// An image with more instances than render-gt holds (each keeps two masks in memory, and the
+/// renderer's instance buffer is 16-bit) is refused before anything is rendered.
+#[test]
+fn render_gt_refuses_an_image_with_absurdly_many_instances() {
+    let dir = tmp("gt-many");
+    let data = dir.join("data");
+    synth(&data, &[]);
+    let scene = data.join("train/000000");
+    let _ = std::fs::remove_file(scene.join("scene_gt_info.json"));
+    let gt: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(scene.join("scene_gt.json")).unwrap())
+            .unwrap();
+    let first = gt["0"][0].clone();
+    let many = serde_json::json!({ "0": vec![first; 1001] });
+    std::fs::write(scene.join("scene_gt.json"), many.to_string()).unwrap();
+    let out = dir.join("gt");
+    let o = dpvl(&[
+        "render-gt",
+        "--dataset",
+        data.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    fails_cleanly(&o, "image 0 has 1001 instances");
+    assert!(!out.join("000000/mask").exists());
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
 #[test]
 fn render_gt_writes_masks_for_lmo() {
     let Some(lmo) = dpvl_data::testdata::lmo_dir() else {

@@ -201,6 +201,7 @@ pub fn run(a: Args) -> Result<()> {
                 Some(&a.checkpoint),
                 a.camera.as_ref(),
                 a.gt.as_ref(),
+                a.model.as_ref(),
             ];
             let inputs: Vec<&Path> = inputs.into_iter().flatten().map(|p| p.as_path()).collect();
             refuse_to_overwrite(&overlay_path, &inputs)?;
@@ -325,6 +326,7 @@ fn predict_folder(
     let mut inputs: Vec<&Path> = files.iter().map(|f| f.as_path()).collect();
     inputs.push(a.checkpoint.as_path());
     inputs.extend(a.camera.as_deref());
+    inputs.extend(a.model.as_deref());
     for name in stems
         .iter()
         .flat_map(|s| [format!("{s}.json"), format!("{s}_overlay.png")])
