@@ -495,6 +495,18 @@ fn the_ablation_runs_resumes_and_compares_fairly() {
         &dpvl(&["experiment", "ablation", "--out", s(&out), "--extras", "8"]),
         "object 8 is not among --objects",
     );
+    // A folder of someone else's is not written into (its sets would be removed first).
+    let foreign = dir.join("foreign");
+    std::fs::create_dir_all(foreign.join("data/obj000001/train")).unwrap();
+    let notes = foreign.join("data/obj000001/train/my_notes.txt");
+    std::fs::write(&notes, "mine").unwrap();
+    let mut into_foreign = args.to_vec();
+    into_foreign[3] = s(&foreign);
+    fails_cleanly(
+        &dpvl(&into_foreign),
+        "not written by dpvl experiment ablation",
+    );
+    assert_eq!(std::fs::read_to_string(&notes).unwrap(), "mine");
     let o = dpvl(&args);
     let stdout = ok(&o);
     assert!(stdout.contains("4 runs"), "{stdout}");
@@ -532,6 +544,11 @@ fn the_ablation_runs_resumes_and_compares_fairly() {
     let md = std::fs::read_to_string(out.join("ablation.md")).unwrap();
     assert!(md.contains("| 1 | gradnorm_seed0 |"), "{md}");
 
+    // A rerun with other data would take the runs made on this data for done: refused.
+    let mut other = args.to_vec();
+    let i = other.iter().position(|a| *a == "--train-images").unwrap();
+    other[i + 1] = "3";
+    fails_cleanly(&dpvl(&other), "made with other settings");
     // Rerun: nothing to do; lose one run's results: only that one is scored again.
     let lost = out.join("runs/obj000001/lambda0_seed0/summary.json");
     std::fs::remove_file(&lost).unwrap();

@@ -403,12 +403,27 @@ pub fn synth_once(dir: &Path, job: &SynthJob, what: &str, settings: &str) -> Res
     }
     let marker = dir.join(SYNTH_STAMP);
     let stamp = synth_stamp(job, settings);
+    // Only a set this function began may be removed: its stamp is written before the first
+    // image (and replaced once the set is finished), so a folder without one is not ours.
+    if dir.exists() && !marker.is_file() {
+        let mut entries =
+            std::fs::read_dir(dir).with_context(|| format!("cannot read {}", dir.display()))?;
+        if entries.next().is_some() {
+            bail!(
+                "{} holds files that dpvl did not write (it has no {SYNTH_STAMP}); nothing was removed: remove it yourself, or choose another --out",
+                dir.display()
+            );
+        }
+    }
     // What writing would refuse, refused before the old set is removed: an absurd count must
     // not cost the set there is. (The room is counted with the old set still on the disk.)
     dpvl_render::dataset::check_job(dir, job)?;
     if dir.exists() {
         std::fs::remove_dir_all(dir).with_context(|| format!("cannot clear {}", dir.display()))?;
     }
+    std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+    std::fs::write(&marker, "unfinished\n")
+        .with_context(|| format!("cannot write {}", marker.display()))?;
     let pb = bar(job.count, what);
     write_synthetic_dataset(dir, job, |d| pb.set_position(d as u64))
         .with_context(|| format!("writing {}", dir.display()))?;
@@ -450,6 +465,7 @@ mod tests {
         let dir = std::env::temp_dir().join(format!("dpvl-synth-once-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();
         std::fs::write(dir.join("scene_gt.json"), "the old set").unwrap();
+        std::fs::write(dir.join(SYNTH_STAMP), "count 5 seed 0\n").unwrap();
         let target = dpvl_render::compose::SceneObject::new(1, crate::assets::ape_mesh()).unwrap();
         let job = SynthJob {
             cfg: Default::default(),
@@ -465,6 +481,38 @@ mod tests {
             std::fs::read_to_string(dir.join("scene_gt.json")).unwrap(),
             "the old set"
         );
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    /// A folder that holds files but no stamp of this function's was not written by it (a
+    /// user's folder given as an --out, or photos inside it): nothing is removed. An empty
+    /// one, or one with a stamp (a set begun or finished with other settings), is made again.
+    #[test]
+    fn synth_once_removes_only_a_set_it_began() {
+        let dir = std::env::temp_dir().join(format!("dpvl-synth-own-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).unwrap();
+        std::fs::write(dir.join("my_notes.txt"), "mine").unwrap();
+        let target = dpvl_render::compose::SceneObject::new(1, crate::assets::ape_mesh()).unwrap();
+        let job = SynthJob {
+            cfg: Default::default(),
+            count: 1,
+            seed: 0,
+            target: &target,
+            distractors: &[],
+            backgrounds: &Backgrounds::Procedural,
+        };
+        let e = synth_once(&dir, &job, "test", "").unwrap_err();
+        assert!(format!("{e:#}").contains("nothing was removed"), "{e:#}");
+        assert_eq!(
+            std::fs::read_to_string(dir.join("my_notes.txt")).unwrap(),
+            "mine"
+        );
+        // A set killed while it was written holds the "unfinished" stamp: made again.
+        std::fs::write(dir.join(SYNTH_STAMP), "unfinished\n").unwrap();
+        synth_once(&dir, &job, "test", "").unwrap();
+        assert!(!dir.join("my_notes.txt").exists());
+        assert_eq!(made_with(&dir, &job, ""), Some(true));
         std::fs::remove_dir_all(&dir).unwrap();
     }
 

@@ -333,6 +333,70 @@ fn scores(e: &CheckpointEval) -> Scores {
     }
 }
 
+/// Marks a folder as an ablation's own, holding the settings its data and runs were made with.
+const MARKER: &str = ".dpvl-ablation";
+
+/// What the sets and the runs in an ablation's folder depend on, beyond each run's own variant
+/// and steps: a rerun with other settings would take runs made with these for done.
+fn settings_stamp(a: &AblationArgs) -> String {
+    let path = |p: &Option<PathBuf>| p.as_ref().map(|p| p.display().to_string());
+    format!(
+        "written by dpvl experiment ablation\nmodels {:?}\ndistractors {:?}\nbatch {}\nsize {:?}\ntrain images {}\ntest images {}\nbackgrounds {:?}\nreal {:?}\nmax real images {:?}\nval crops {}\naugment {}\nlr every epochs {}\n",
+        path(&a.models),
+        a.distractors,
+        a.batch,
+        a.size,
+        a.train_images,
+        a.test_images,
+        path(&a.backgrounds),
+        path(&a.real),
+        a.max_real_images,
+        a.val_crops,
+        !a.no_augment,
+        a.lr_every_epochs
+    )
+}
+
+/// A new or empty folder becomes the ablation's; one with other files is someone else's, and
+/// one an ablation made with other settings is refused rather than its runs reused. Nothing an
+/// input needs may lie inside it, since a set made again is removed first.
+fn claim_folder(a: &AblationArgs) -> Result<()> {
+    let out = &a.out;
+    let marker = out.join(MARKER);
+    let stamp = settings_stamp(a);
+    if out.exists() {
+        match std::fs::read_to_string(&marker) {
+            Ok(old) if old != stamp => bail!(
+                "{} holds an ablation made with other settings (models, distractors, batch, size, images, backgrounds, real images, validation crops, augmentation or schedule; they are in {}); rerun with those, or choose another --out",
+                out.display(),
+                marker.display()
+            ),
+            Ok(_) => {}
+            Err(_) => {
+                let mut entries = std::fs::read_dir(out)
+                    .with_context(|| format!("cannot read {}", out.display()))?;
+                if entries.next().is_some() {
+                    bail!(
+                        "{} is not empty and was not written by dpvl experiment ablation; choose another --out",
+                        out.display()
+                    );
+                }
+            }
+        }
+    }
+    std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
+    let inputs: Vec<(&str, &Path)> = [
+        ("--models", &a.models),
+        ("--backgrounds", &a.backgrounds),
+        ("--real", &a.real),
+    ]
+    .into_iter()
+    .filter_map(|(flag, p)| p.as_deref().map(|p| (flag, p)))
+    .collect();
+    crate::synth::refuse_inputs_inside(out, &inputs, "the ablation writes")?;
+    std::fs::write(&marker, stamp).with_context(|| format!("cannot write into {}", out.display()))
+}
+
 /// Runs (or continues) the whole experiment and writes `ablation.md`, `ablation.json` and
 /// `fig4_proxy_distance.png` into `out`.
 /// Runs every variant (resuming what is done); a signal stops the variant training at a
@@ -359,8 +423,7 @@ pub fn ablation(
     if let Some(e) = a.extras.iter().find(|e| !a.objects.contains(e)) {
         bail!("--extras {e}: object {e} is not among --objects");
     }
-    std::fs::create_dir_all(&a.out)
-        .with_context(|| format!("cannot create {}", a.out.display()))?;
+    claim_folder(a)?;
     let (train_bg, held_bg) = split_backgrounds(a.backgrounds.as_deref())?;
     let mut distractors = vec![];
     for &d in &a.distractors {
