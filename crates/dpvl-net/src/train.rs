@@ -708,6 +708,37 @@ impl Default for RunOptions {
     }
 }
 
+/// What differs between the object a checkpoint was trained on and the one a resume gives:
+/// switching mid-run would train the later steps towards other keypoints.
+fn changed_object(meta: &Meta, object: &ObjectSpec, set: &TrainingSet) -> Option<String> {
+    let close = |a: f64, b: f64| (a - b).abs() <= 1e-6 * a.abs().max(b.abs()).max(1.0);
+    if meta.obj_id != object.obj_id {
+        return Some(format!("object {}, not {}", meta.obj_id, object.obj_id));
+    }
+    let same_keypoints = meta.keypoints_3d.len() == set.keypoints_3d.len()
+        && meta
+            .keypoints_3d
+            .iter()
+            .zip(set.keypoints_3d.iter())
+            .all(|(a, b)| close(a[0], b.x) && close(a[1], b.y) && close(a[2], b.z));
+    if !same_keypoints {
+        return Some("other keypoints: another mesh".into());
+    }
+    if !close(meta.diameter, object.diameter) {
+        return Some(format!(
+            "diameter {} mm, not {} mm",
+            meta.diameter, object.diameter
+        ));
+    }
+    if meta.symmetric != object.symmetric {
+        return Some(format!(
+            "symmetric {}, not {}",
+            meta.symmetric, object.symmetric
+        ));
+    }
+    None
+}
+
 /// Trains, or continues a run when `opts.resume` is set and the run has a checkpoint. Stops
 /// after the configured epochs, at `max_steps`, or at the deadline, whichever comes first,
 /// always with a final checkpoint; asked to stop before that (`opts.stop`), it checkpoints the
@@ -822,6 +853,12 @@ pub fn train(
     }
     if resume && ckpt.is_file() {
         let (meta, tensors) = checkpoint::load(&ckpt)?;
+        if let Some(what) = changed_object(&meta, object, set) {
+            bail!(
+                "{} was trained on another object ({what}); resume it with the same object and mesh, or choose another --out",
+                ckpt.display()
+            );
+        }
         let saved: TrainConfig = serde_json::from_value(meta.config.clone())
             .with_context(|| format!("{}: unreadable config", ckpt.display()))?;
         if sched.cosine_to_budget && sched.cosine_steps.is_none() {

@@ -87,6 +87,23 @@ fn a_short_run_checkpoints_logs_plots_and_resumes() {
     assert_eq!(log.lines().count(), 1 + 3, "{log}");
     // Without --resume the run is not overwritten.
     fails_cleanly(&dpvl(&common), "--resume");
+    // Resumed on another mesh of the same id, its later steps would learn other keypoints.
+    let mut mesh = dpvl_data::Mesh::read_ply(std::path::Path::new(APE)).unwrap();
+    for v in &mut mesh.vertices {
+        v[0] *= 1.1;
+    }
+    let other = dir.join("other/obj_000001.ply");
+    std::fs::create_dir_all(other.parent().unwrap()).unwrap();
+    mesh.write_ply(&other).unwrap();
+    let mut on_other = again.clone();
+    let i = on_other.iter().position(|a| *a == "--object").unwrap();
+    on_other[i + 1] = other.to_str().unwrap();
+    let n = on_other.len();
+    on_other[n - 2] = "4";
+    fails_cleanly(
+        &dpvl(&on_other),
+        "trained on another object (other keypoints",
+    );
 
     // With --resume but the checkpoint moved away, the run starts afresh and the logs of the
     // steps it lost are kept beside the new ones.
