@@ -66,6 +66,15 @@ pub fn save(path: &Path, meta: &Meta, named: &[(String, Tensor)]) -> Result<()> 
         .collect();
     all.push((META.to_string(), meta_t));
     let tmp = path.with_extension("safetensors.tmp");
+    // Writing truncates in place, so a hard link at the temporary name (to the checkpoint
+    // being exported, say) would be written through: the old name goes first. Only the name
+    // goes; a file linked there keeps its data.
+    match std::fs::remove_file(&tmp) {
+        Err(e) if e.kind() != std::io::ErrorKind::NotFound => {
+            return Err(e).with_context(|| format!("cannot replace {}", tmp.display()));
+        }
+        _ => {}
+    }
     Tensor::write_safetensors(&all, &tmp)
         .with_context(|| format!("cannot write {}", tmp.display()))?;
     std::fs::rename(&tmp, path).with_context(|| format!("cannot write {}", path.display()))?;

@@ -891,6 +891,13 @@ fn exported_weights_predict_and_warm_start_training() {
         "would overwrite",
     );
     assert_eq!(std::fs::read(&leftover).unwrap(), before);
+    // A hard link to the source at the temporary name is unlinked, not written through.
+    let linked = f.dir.join("linked.safetensors");
+    let source = std::fs::read(&f.checkpoint).unwrap();
+    std::fs::hard_link(&f.checkpoint, linked.with_extension("safetensors.tmp")).unwrap();
+    ok(&export_to(&linked, false));
+    assert_eq!(std::fs::read(&f.checkpoint).unwrap(), source);
+    assert!(dpvl_net::checkpoint::load(&linked).is_ok());
     // An existing file is replaced only when asked, and only when it is weights itself.
     fails_cleanly(&export_to(&out, false), "--overwrite");
     ok(&export_to(&out, true));
