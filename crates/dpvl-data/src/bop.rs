@@ -389,6 +389,7 @@ impl Scene {
 /// Loads an 8-bit RGB image. Grayscale images are an error (a colour network cannot use
 /// them); an alpha channel is dropped.
 pub fn read_rgb(path: &Path) -> Result<image::RgbImage> {
+    crate::error::check_regular_file(path)?;
     let img = image::ImageReader::open(path)
         .map_err(|e| DataError::new(path, format!("cannot open image: {e}")))?
         .with_guessed_format()

@@ -88,8 +88,7 @@ impl Mesh {
 
     /// Reads a PLY file.
     pub fn read_ply(path: &Path) -> Result<Mesh> {
-        let bytes =
-            std::fs::read(path).map_err(|e| DataError::new(path, format!("cannot open: {e}")))?;
+        let bytes = crate::error::read_file(path)?;
         read_ply_from(&mut std::io::Cursor::new(bytes)).map_err(|m| DataError::new(path, m))
     }
 

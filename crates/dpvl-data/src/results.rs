@@ -94,8 +94,7 @@ pub fn parse_results(text: &str, path: &Path) -> Result<Vec<BopResult>> {
 }
 
 pub fn read_results(path: &Path) -> Result<Vec<BopResult>> {
-    let text = std::fs::read_to_string(path)
-        .map_err(|e| DataError::new(path, format!("cannot read: {e}")))?;
+    let text = crate::error::read_text(path)?;
     parse_results(&text, path)
 }
 

@@ -91,8 +91,7 @@ fn time_solver(
 }
 
 pub fn bench_pnp(fixture: &Path, repeats: usize) -> Result<PnpBench> {
-    let text = std::fs::read_to_string(fixture)
-        .with_context(|| format!("cannot read {}", fixture.display()))?;
+    let text = dpvl_data::error::read_text(fixture)?;
     let fx: Fixture = serde_json::from_str(&text)
         .with_context(|| format!("{} is not a PnP fixture", fixture.display()))?;
     let cam = Camera::from_k(&fx.k, 640, 480).map_err(anyhow::Error::msg)?;

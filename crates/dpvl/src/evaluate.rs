@@ -403,7 +403,8 @@ fn file_identity(p: &Path) -> Result<serde_json::Value> {
 
 /// What a journal must have been written with to be resumed: the same binary and checkpoint
 /// files (path, size and time: a rebuilt binary or a model re-exported in between scores
-/// otherwise, and one run's numbers must come from one of each), dataset, set of objects,
+/// otherwise, and one run's numbers must come from one of each), dataset and its annotation
+/// files (the same identity), set of objects,
 /// image cap, device, precision, options, PnP modes and overlay count.
 fn journal_settings(
     a: &EvalArgs,
@@ -424,6 +425,20 @@ fn journal_settings(
     let binary = std::env::current_exe()
         .ok()
         .and_then(|exe| file_identity(&exe).ok());
+    // The dataset's ground truth by its files (path, size, time): a set made again into the
+    // same folder would otherwise have its old estimates scored against its new poses. A path
+    // that is no dataset has none (the evaluation itself says why).
+    let annotations: Vec<serde_json::Value> = dpvl_data::BopDataset::open(a.dataset)
+        .map(|d| {
+            let scene_files = d.scenes.iter().flat_map(|s| {
+                ["scene_gt.json", "scene_camera.json", "scene_gt_info.json"].map(|f| s.dir.join(f))
+            });
+            std::iter::once(d.root.join("models/models_info.json"))
+                .chain(scene_files)
+                .filter_map(|p| file_identity(&p).ok())
+                .collect()
+        })
+        .unwrap_or_default();
     // Only which objects count: the same ones in another order score the same images.
     let objects = a.objects.map(|o| {
         let mut o = o.to_vec();
@@ -436,6 +451,7 @@ fn journal_settings(
         "binary": binary,
         "checkpoints": checkpoints,
         "dataset": canonical(a.dataset),
+        "annotations": annotations,
         "objects": objects,
         "max_images": a.max_images,
         "device": format!("{:?}", a.device),

@@ -1095,8 +1095,7 @@ fn label_components(mask: &[bool], w: usize, h: usize) -> (Vec<u32>, Vec<usize>)
 /// Reads a camera: BOP's `{"cam_K": [9 values]}` (a `scene_camera.json` entry) or
 /// `{"fx", "fy", "cx", "cy"}`, with optional `"width"` and `"height"` (default: the image's).
 pub fn read_camera(path: &Path, image_size: (u32, u32)) -> Result<Camera> {
-    let text = std::fs::read_to_string(path)
-        .with_context(|| format!("cannot read the camera file {}", path.display()))?;
+    let text = dpvl_data::error::read_text(path).context("cannot read the camera file")?;
     let v: serde_json::Value = serde_json::from_str(&text)
         .with_context(|| format!("{}: not valid JSON", path.display()))?;
     let num = |key: &str| v.get(key).and_then(|x| x.as_f64());
@@ -1137,8 +1136,7 @@ pub fn read_pose(path: &Path) -> Result<Pose> {
         cam_r_m2c: [f64; 9],
         cam_t_m2c: [f64; 3],
     }
-    let text = std::fs::read_to_string(path)
-        .with_context(|| format!("cannot read the pose file {}", path.display()))?;
+    let text = dpvl_data::error::read_text(path).context("cannot read the pose file")?;
     let text = text.replace("cam_R_m2c", "cam_r_m2c");
     let p: PoseFile = serde_json::from_str(&text).with_context(|| {
         format!(

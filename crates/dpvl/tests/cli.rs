@@ -116,6 +116,23 @@ fn keypoints_of_bad_models_are_errors_naming_the_file() {
         &dpvl(&["keypoints", "--model", tiny.to_str().unwrap()], ""),
         "distinct vertices",
     );
+    // A pipe would block the read forever and a device fill the memory: refused unread.
+    let fifo = d.join("fifo.ply");
+    assert!(std::process::Command::new("mkfifo")
+        .arg(&fifo)
+        .status()
+        .unwrap()
+        .success());
+    for special in [fifo.to_str().unwrap(), "/dev/zero"] {
+        fails_cleanly(
+            &dpvl(&["keypoints", "--model", special], ""),
+            "is not a regular file",
+        );
+    }
+    fails_cleanly(
+        &dpvl(&["keypoints", "--model", d.to_str().unwrap()], ""),
+        "is a folder",
+    );
     // And a good one: 9 keypoints, the last the bounding-box centre.
     let good = d.join("ape.ply");
     std::fs::write(&good, bytes).unwrap();

@@ -243,6 +243,20 @@ fn a_killed_eval_resumes_where_it_stopped() {
     common::fails_cleanly(&o, "other settings (binary)");
     assert_eq!(std::fs::read(&journal).unwrap(), before);
     std::fs::remove_file(&other).unwrap();
+    // Ground truth written anew since (here only its time: a set made again in its place)
+    // would have the old estimates scored against the new poses.
+    let gt = ds.scenes[0].dir.join("scene_gt.json");
+    let gt_file = std::fs::File::options().write(true).open(&gt).unwrap();
+    let was = gt_file.metadata().unwrap().modified().unwrap();
+    gt_file
+        .set_modified(was + std::time::Duration::from_secs(60))
+        .unwrap();
+    common::fails_cleanly(
+        &run("killed", &["--resume"]),
+        "other settings (annotations)",
+    );
+    assert_eq!(std::fs::read(&journal).unwrap(), before);
+    gt_file.set_modified(was).unwrap();
 
     let resumed: serde_json::Value =
         serde_json::from_str(&common::ok(&run("killed", &["--resume"]))).unwrap();

@@ -184,8 +184,14 @@ pub fn run(a: Args, interrupt: &crate::interrupt::Interrupt) -> Result<()> {
     }
     std::fs::create_dir_all(&l.run)
         .with_context(|| format!("cannot create {}", l.run.display()))?;
-    std::fs::write(&run_stamp, &data_stamp)
-        .with_context(|| format!("cannot write {}", run_stamp.display()))?;
+    // Written only when new, and whole or not at all: a torn stamp beside a checkpoint would
+    // make the run refuse its own rerun.
+    if std::fs::read_to_string(&run_stamp).ok().as_deref() != Some(data_stamp.as_str()) {
+        let tmp = run_stamp.with_extension("tmp");
+        std::fs::write(&tmp, &data_stamp)
+            .and_then(|()| std::fs::rename(&tmp, &run_stamp))
+            .with_context(|| format!("cannot write {}", run_stamp.display()))?;
+    }
 
     let on_stop = "training stopped by a signal (rerun the same command to go on)";
     let steps = interrupt.while_training(on_stop, |stop| {
