@@ -143,6 +143,40 @@ fn keypoints_of_bad_models_are_errors_naming_the_file() {
     std::fs::remove_dir_all(&d).unwrap();
 }
 
+/// Limits that leave nothing to do, and a lambda that is no weight, are usage errors at once
+/// (exit 2), not refusals after the data are made or the model is scored.
+#[test]
+fn empty_limits_and_absurd_lambdas_are_refused_at_once() {
+    for (args, flag) in [
+        (
+            &[
+                "eval",
+                "--results",
+                "/no/r.csv",
+                "--dataset",
+                "/no/d",
+                "--max-images",
+                "0",
+            ][..],
+            "--max-images",
+        ),
+        (&["demo", "--max-steps", "0"][..], "--max-steps"),
+        (
+            &["experiment", "ablation", "--lambdas", "0,nan"][..],
+            "--lambdas",
+        ),
+        (
+            &["experiment", "ablation", "--lambdas=-1e-3"][..],
+            "--lambdas",
+        ),
+    ] {
+        let o = dpvl(args, "");
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert_eq!(o.status.code(), Some(2), "{args:?}: {err}");
+        assert!(err.contains(flag), "{args:?}: {err}");
+    }
+}
+
 #[test]
 fn eval_rejects_bad_files() {
     let d = tmp();

@@ -103,6 +103,16 @@ pub fn parse_count(s: &str) -> std::result::Result<usize, String> {
     }
 }
 
+/// A clap parser for a limit that 0 would make empty (`--max-images 0`, `--max-steps 0`):
+/// refused at once rather than after the work before it.
+pub fn parse_nonzero(s: &str) -> std::result::Result<usize, String> {
+    match s.parse::<usize>() {
+        Ok(0) => Err("must be at least 1".into()),
+        Ok(n) => Ok(n),
+        Err(e) => Err(e.to_string()),
+    }
+}
+
 /// The most repetitions a benchmark takes: far more than any timing needs, and few enough
 /// that counting them cannot overflow or allocate absurdly.
 pub const MAX_REPEATS: usize = 100_000;
@@ -538,6 +548,8 @@ mod tests {
         assert!(parse_count("100001").is_err() && parse_count("100000").is_ok());
         assert_eq!(parse_repeats("0"), Ok(0));
         assert!(parse_repeats("18446744073709551615").is_err());
+        assert_eq!(parse_nonzero("1000000"), Ok(1_000_000));
+        assert!(parse_nonzero("0").is_err() && parse_nonzero("-1").is_err());
     }
 
     #[test]

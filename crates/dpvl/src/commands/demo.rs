@@ -42,7 +42,7 @@ pub struct Args {
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
     /// Stop training after this many steps (for quick checks).
-    #[arg(long)]
+    #[arg(long, value_parser = super::common::parse_nonzero)]
     pub max_steps: Option<usize>,
     /// The PnP mode of the headline numbers (the report gives both).
     #[arg(long, value_enum, default_value_t = PnpMode::Plain)]

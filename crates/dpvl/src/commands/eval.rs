@@ -38,7 +38,7 @@ pub struct Args {
     #[arg(long, default_value_t = 12)]
     pub overlays: usize,
     /// With --checkpoint: only the first N images per object.
-    #[arg(long)]
+    #[arg(long, value_parser = super::common::parse_nonzero)]
     pub max_images: Option<usize>,
     #[command(flatten)]
     pub flags: PredictFlags,

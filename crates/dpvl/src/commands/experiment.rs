@@ -43,7 +43,7 @@ pub struct AblationArgs {
     /// Objects of --models pasted as occluders.
     #[arg(long, value_delimiter = ',')]
     pub distractors: Vec<u32>,
-    #[arg(long, value_delimiter = ',', default_value = "0,1e-4,1e-3,1e-2")]
+    #[arg(long, value_delimiter = ',', default_value = "0,1e-4,1e-3,1e-2", value_parser = super::common::parse_weight)]
     pub lambdas: Vec<f64>,
     /// The first seed trains every lambda; further seeds repeat lambda 0 and 1e-3.
     #[arg(long, value_delimiter = ',', default_value = "0,1")]
