@@ -282,6 +282,9 @@ pub fn synth(
     Ok(())
 }
 
+/// In a scene folder: its masks are render-gt's, not the dataset's own.
+const RENDER_GT_MARKER: &str = ".dpvl-render-gt";
+
 pub fn render_gt(
     dataset: &Path,
     out: Option<&Path>,
@@ -297,7 +300,22 @@ pub fn render_gt(
         .context("the dataset has no scene")?
         .to_path_buf();
     let out = out.map(Path::to_path_buf).unwrap_or(split_dir);
-    // A real dataset ships its own masks (BOP's full LM-O does), which are not ours to replace.
+    for scene in &ds.scenes {
+        let scene_out = out.join(scene.dir.file_name().unwrap_or_default());
+        let own = matches!(
+            (scene_out.canonicalize(), scene.dir.canonicalize()),
+            (Ok(a), Ok(b)) if a == b
+        );
+        if !own && scene_out.join("scene_gt.json").is_file() {
+            bail!(
+                "{} is a scene of another dataset (it has its own scene_gt.json): masks rendered for {} would not match it; choose another --out",
+                scene_out.display(),
+                scene.dir.display()
+            );
+        }
+    }
+    // A real dataset ships its own masks (BOP's full LM-O does), which are not ours to replace;
+    // masks render-gt wrote (its marker is in the scene) are, so a killed run goes on.
     if !overwrite {
         if let Some(existing) = existing_masks(&ds, &out) {
             bail!(
@@ -306,6 +324,17 @@ pub fn render_gt(
                 existing.display()
             );
         }
+    }
+    for scene in &ds.scenes {
+        let scene_out = out.join(scene.dir.file_name().unwrap_or_default());
+        std::fs::create_dir_all(&scene_out)
+            .and_then(|()| {
+                std::fs::write(
+                    scene_out.join(RENDER_GT_MARKER),
+                    "masks written by dpvl render-gt; a rerun may replace them\n",
+                )
+            })
+            .with_context(|| format!("cannot write into {}", scene_out.display()))?;
     }
     let pb = progress_bar(images, "render-gt");
     let summary = render_gt_masks(&ds, &out, |done| pb.set_position(done as u64))?;
@@ -336,6 +365,9 @@ pub fn render_gt(
 fn existing_masks(ds: &BopDataset, out: &Path) -> Option<std::path::PathBuf> {
     ds.scenes.iter().find_map(|scene| {
         let scene_out = out.join(scene.dir.file_name().unwrap_or_default());
+        if scene_out.join(RENDER_GT_MARKER).is_file() {
+            return None;
+        }
         ["mask", "mask_visib"].iter().find_map(|sub| {
             std::fs::read_dir(scene_out.join(sub))
                 .ok()?

@@ -389,7 +389,28 @@ fn render_gt_writes_masks_for_lmo() {
             b.bbox_obj
         );
     }
-    // Masks already there (a real dataset's own, here stand-ins) are not replaced unasked.
+    // Its own masks (its marker in the scene) it may write again unasked, as after a kill.
+    let o = dpvl(&["render-gt", "--dataset", bare.to_str().unwrap()]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    // Into another dataset's scene of the same name its masks would not match that scene.
+    let other = dir.join("other");
+    std::fs::create_dir_all(other.join("000002")).unwrap();
+    std::fs::write(other.join("000002/scene_gt.json"), "{}").unwrap();
+    fails_cleanly(
+        &dpvl(&[
+            "render-gt",
+            "--dataset",
+            bare.to_str().unwrap(),
+            "--out",
+            other.to_str().unwrap(),
+            "--overwrite",
+        ]),
+        "is a scene of another dataset",
+    );
+    assert!(!other.join("000002/mask").exists());
+    // Masks already there (a real dataset's own, here stand-ins without render-gt's marker)
+    // are not replaced unasked.
+    std::fs::remove_file(bare.join("test/000002/.dpvl-render-gt")).unwrap();
     let theirs = bare.join("test/000002/mask_visib/000003_000000.png");
     assert!(theirs.is_file());
     std::fs::write(&theirs, b"the dataset's own mask").unwrap();
