@@ -405,6 +405,16 @@ fn made_with(dir: &Path, job: &SynthJob, settings: &str) -> Option<bool> {
     Some(stamp == synth_stamp(job, settings))
 }
 
+/// Whether `dir` exists and holds anything: a folder a command may not take for its own.
+pub fn holds_files(dir: &Path) -> Result<bool> {
+    if !dir.exists() {
+        return Ok(false);
+    }
+    let mut entries =
+        std::fs::read_dir(dir).with_context(|| format!("cannot read {}", dir.display()))?;
+    Ok(entries.next().is_some())
+}
+
 /// Writes a synthetic set unless `dir` already holds a finished one made with the same
 /// settings (a marker written last records them).
 pub fn synth_once(dir: &Path, job: &SynthJob, what: &str, settings: &str) -> Result<()> {
@@ -415,15 +425,11 @@ pub fn synth_once(dir: &Path, job: &SynthJob, what: &str, settings: &str) -> Res
     let stamp = synth_stamp(job, settings);
     // Only a set this function began may be removed: its stamp is written before the first
     // image (and replaced once the set is finished), so a folder without one is not ours.
-    if dir.exists() && !marker.is_file() {
-        let mut entries =
-            std::fs::read_dir(dir).with_context(|| format!("cannot read {}", dir.display()))?;
-        if entries.next().is_some() {
-            bail!(
-                "{} holds files that dpvl did not write (it has no {SYNTH_STAMP}); nothing was removed: remove it yourself, or choose another --out",
-                dir.display()
-            );
-        }
+    if !marker.is_file() && holds_files(dir)? {
+        bail!(
+            "{} holds files that dpvl did not write (it has no {SYNTH_STAMP}); nothing was removed: remove it yourself, or choose another --out",
+            dir.display()
+        );
     }
     // What writing would refuse, refused before the old set is removed: an absurd count must
     // not cost the set there is. (The room is counted with the old set still on the disk.)
@@ -469,6 +475,18 @@ mod tests {
     use super::*;
     use std::time::Instant;
 
+    /// `count` images of the ape on procedural backgrounds.
+    fn ape_job(target: &dpvl_render::compose::SceneObject, count: usize) -> SynthJob<'_> {
+        SynthJob {
+            cfg: Default::default(),
+            count,
+            seed: 0,
+            target,
+            distractors: &[],
+            backgrounds: &Backgrounds::Procedural,
+        }
+    }
+
     /// A count that writing would refuse is refused before the old set is removed.
     #[test]
     fn synth_once_keeps_the_old_set_when_the_new_one_cannot_be_made() {
@@ -477,14 +495,7 @@ mod tests {
         std::fs::write(dir.join("scene_gt.json"), "the old set").unwrap();
         std::fs::write(dir.join(SYNTH_STAMP), "count 5 seed 0\n").unwrap();
         let target = dpvl_render::compose::SceneObject::new(1, crate::assets::ape_mesh()).unwrap();
-        let job = SynthJob {
-            cfg: Default::default(),
-            count: 2_000_000,
-            seed: 0,
-            target: &target,
-            distractors: &[],
-            backgrounds: &Backgrounds::Procedural,
-        };
+        let job = ape_job(&target, 2_000_000);
         let e = synth_once(&dir, &job, "test", "").unwrap_err();
         assert!(format!("{e:#}").contains("2000000 images"), "{e:#}");
         assert_eq!(
@@ -504,14 +515,7 @@ mod tests {
         std::fs::create_dir_all(&dir).unwrap();
         std::fs::write(dir.join("my_notes.txt"), "mine").unwrap();
         let target = dpvl_render::compose::SceneObject::new(1, crate::assets::ape_mesh()).unwrap();
-        let job = SynthJob {
-            cfg: Default::default(),
-            count: 1,
-            seed: 0,
-            target: &target,
-            distractors: &[],
-            backgrounds: &Backgrounds::Procedural,
-        };
+        let job = ape_job(&target, 1);
         let e = synth_once(&dir, &job, "test", "").unwrap_err();
         assert!(format!("{e:#}").contains("nothing was removed"), "{e:#}");
         assert_eq!(

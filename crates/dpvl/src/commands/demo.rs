@@ -307,11 +307,7 @@ fn last_losses(log: &Path) -> Option<(f64, f64)> {
 /// Creates `out`, or clears it when an earlier demo made it; refuses any other folder.
 fn prepare_folder(out: &Path) -> Result<()> {
     if out.exists() {
-        let empty = std::fs::read_dir(out)
-            .with_context(|| format!("cannot read {}", out.display()))?
-            .next()
-            .is_none();
-        if !empty && !out.join(MARKER).is_file() {
+        if !out.join(MARKER).is_file() && super::common::holds_files(out)? {
             bail!(
                 "{} exists and was not made by `dpvl demo`; choose another --out",
                 out.display()

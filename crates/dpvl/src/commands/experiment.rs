@@ -364,25 +364,18 @@ fn claim_folder(a: &AblationArgs) -> Result<()> {
     let out = &a.out;
     let marker = out.join(MARKER);
     let stamp = settings_stamp(a);
-    if out.exists() {
-        match std::fs::read_to_string(&marker) {
-            Ok(old) if old != stamp => bail!(
-                "{} holds an ablation made with other settings (models, distractors, batch, size, images, backgrounds, real images, validation crops, augmentation or schedule; they are in {}); rerun with those, or choose another --out",
-                out.display(),
-                marker.display()
-            ),
-            Ok(_) => {}
-            Err(_) => {
-                let mut entries = std::fs::read_dir(out)
-                    .with_context(|| format!("cannot read {}", out.display()))?;
-                if entries.next().is_some() {
-                    bail!(
-                        "{} is not empty and was not written by dpvl experiment ablation; choose another --out",
-                        out.display()
-                    );
-                }
-            }
-        }
+    match std::fs::read_to_string(&marker) {
+        Ok(old) if old != stamp => bail!(
+            "{} holds an ablation made with other settings (models, distractors, batch, size, images, backgrounds, real images, validation crops, augmentation or schedule; they are in {}); rerun with those, or choose another --out",
+            out.display(),
+            marker.display()
+        ),
+        Ok(_) => {}
+        Err(_) if super::common::holds_files(out)? => bail!(
+            "{} is not empty and was not written by dpvl experiment ablation; choose another --out",
+            out.display()
+        ),
+        Err(_) => {}
     }
     std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
     let inputs: Vec<(&str, &Path)> = [

@@ -318,15 +318,11 @@ fn check_args(a: &Args) -> Result<()> {
 /// and nothing an input needs may lie inside it (a set made again is removed first).
 fn claim_folder(a: &Args) -> Result<()> {
     let out = &a.out;
-    if out.exists() && !out.join(MARKER).is_file() {
-        let mut entries =
-            std::fs::read_dir(out).with_context(|| format!("cannot read {}", out.display()))?;
-        if entries.next().is_some() {
-            bail!(
-                "{} is not empty and was not written by dpvl fit; choose another --out",
-                out.display()
-            );
-        }
+    if !out.join(MARKER).is_file() && super::common::holds_files(out)? {
+        bail!(
+            "{} is not empty and was not written by dpvl fit; choose another --out",
+            out.display()
+        );
     }
     std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
     let inputs: Vec<(&str, &Path)> = std::iter::once(("--model", a.model.as_path()))
