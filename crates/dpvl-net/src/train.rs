@@ -708,8 +708,9 @@ impl Default for RunOptions {
     }
 }
 
-/// What differs between the object a checkpoint was trained on and the one a resume gives:
-/// switching mid-run would train the later steps towards other keypoints.
+/// What differs between the object a checkpoint was trained on and the one a resume gives
+/// (its id or keypoints): switching mid-run would train the later steps towards other
+/// keypoints.
 fn changed_object(meta: &Meta, object: &ObjectSpec, set: &TrainingSet) -> Option<String> {
     let close = |a: f64, b: f64| (a - b).abs() <= 1e-6 * a.abs().max(b.abs()).max(1.0);
     if meta.obj_id != object.obj_id {
@@ -724,18 +725,8 @@ fn changed_object(meta: &Meta, object: &ObjectSpec, set: &TrainingSet) -> Option
     if !same_keypoints {
         return Some("other keypoints: another mesh".into());
     }
-    if !close(meta.diameter, object.diameter) {
-        return Some(format!(
-            "diameter {} mm, not {} mm",
-            meta.diameter, object.diameter
-        ));
-    }
-    if meta.symmetric != object.symmetric {
-        return Some(format!(
-            "symmetric {}, not {}",
-            meta.symmetric, object.symmetric
-        ));
-    }
+    // The diameter and symmetry only score the run, and differ by where they are read
+    // (BOP rounds its models_info diameters; a set dpvl wrote holds the mesh's own).
     None
 }
 

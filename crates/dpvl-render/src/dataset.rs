@@ -22,6 +22,10 @@ const CHUNK: usize = 32;
 /// until its image is written, and the renderer's instance buffer is 16-bit.
 pub const MAX_INSTANCES_PER_IMAGE: usize = 1000;
 
+/// In a scene folder `render_gt` writes masks into: they are its own, not a dataset's, so a
+/// rerun (after a kill, say) may replace them.
+pub const RENDER_GT_MARKER: &str = ".dpvl-render-gt";
+
 /// `models_info.json`'s entry for a mesh: diameter, bounding box, no symmetry.
 pub fn model_info(mesh: &Mesh) -> ModelInfo {
     let v = mesh.vertices_f64();
@@ -261,6 +265,15 @@ pub fn render_gt(
     let mut summary = RenderGtSummary::default();
     for scene in &dataset.scenes {
         let scene_out = out.join(scene.dir.file_name().unwrap_or_default());
+        // Written once the whole dataset has passed the checks above, before any mask.
+        std::fs::create_dir_all(&scene_out)
+            .and_then(|()| {
+                std::fs::write(
+                    scene_out.join(RENDER_GT_MARKER),
+                    "masks written by dpvl render-gt; a rerun may replace them\n",
+                )
+            })
+            .map_err(|e| DataError::new(&scene_out, format!("cannot write into: {e}")))?;
         let images: Vec<_> = scene.images.values().collect();
         let mut infos: BTreeMap<String, Vec<GtInfo>> = BTreeMap::new();
         for chunk in images.chunks(CHUNK) {

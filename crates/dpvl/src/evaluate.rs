@@ -433,7 +433,10 @@ fn journal_settings(
             let scene_files = d.scenes.iter().flat_map(|s| {
                 ["scene_gt.json", "scene_camera.json", "scene_gt_info.json"].map(|f| s.dir.join(f))
             });
-            std::iter::once(d.root.join("models/models_info.json"))
+            // The reader takes the first of these that exists.
+            [d.root.as_path(), a.dataset]
+                .map(|r| r.join("models/models_info.json"))
+                .into_iter()
                 .chain(scene_files)
                 .filter_map(|p| file_identity(&p).ok())
                 .collect()

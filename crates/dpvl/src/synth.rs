@@ -282,9 +282,6 @@ pub fn synth(
     Ok(())
 }
 
-/// In a scene folder: its masks are render-gt's, not the dataset's own.
-const RENDER_GT_MARKER: &str = ".dpvl-render-gt";
-
 pub fn render_gt(
     dataset: &Path,
     out: Option<&Path>,
@@ -325,17 +322,6 @@ pub fn render_gt(
             );
         }
     }
-    for scene in &ds.scenes {
-        let scene_out = out.join(scene.dir.file_name().unwrap_or_default());
-        std::fs::create_dir_all(&scene_out)
-            .and_then(|()| {
-                std::fs::write(
-                    scene_out.join(RENDER_GT_MARKER),
-                    "masks written by dpvl render-gt; a rerun may replace them\n",
-                )
-            })
-            .with_context(|| format!("cannot write into {}", scene_out.display()))?;
-    }
     let pb = progress_bar(images, "render-gt");
     let summary = render_gt_masks(&ds, &out, |done| pb.set_position(done as u64))?;
     pb.finish_and_clear();
@@ -365,7 +351,10 @@ pub fn render_gt(
 fn existing_masks(ds: &BopDataset, out: &Path) -> Option<std::path::PathBuf> {
     ds.scenes.iter().find_map(|scene| {
         let scene_out = out.join(scene.dir.file_name().unwrap_or_default());
-        if scene_out.join(RENDER_GT_MARKER).is_file() {
+        if scene_out
+            .join(dpvl_render::dataset::RENDER_GT_MARKER)
+            .is_file()
+        {
             return None;
         }
         ["mask", "mask_visib"].iter().find_map(|sub| {

@@ -316,7 +316,10 @@ fn render_gt_refuses_an_image_with_absurdly_many_instances() {
         out.to_str().unwrap(),
     ]);
     fails_cleanly(&o, "image 0 has 1001 instances");
-    assert!(!out.join("000000/mask").exists());
+    assert!(
+        !out.join("000000").exists(),
+        "nothing written, not even the marker"
+    );
     std::fs::remove_dir_all(&dir).unwrap();
 }
 

@@ -427,7 +427,7 @@ pub fn synth_once(dir: &Path, job: &SynthJob, what: &str, settings: &str) -> Res
     // image (and replaced once the set is finished), so a folder without one is not ours.
     if !marker.is_file() && holds_files(dir)? {
         bail!(
-            "{} holds files that dpvl did not write (it has no {SYNTH_STAMP}); nothing was removed: remove it yourself, or choose another --out",
+            "{} holds files but no {SYNTH_STAMP}: dpvl did not write it (or an older dpvl was stopped while writing it); nothing was removed: remove it yourself, or choose another --out",
             dir.display()
         );
     }

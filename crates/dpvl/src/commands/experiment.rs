@@ -372,7 +372,7 @@ fn claim_folder(a: &AblationArgs) -> Result<()> {
         ),
         Ok(_) => {}
         Err(_) if super::common::holds_files(out)? => bail!(
-            "{} is not empty and was not written by dpvl experiment ablation; choose another --out",
+            "{} is not empty and was not written by dpvl experiment ablation (or by one older than its {MARKER}); choose another --out",
             out.display()
         ),
         Err(_) => {}
@@ -416,13 +416,21 @@ pub fn ablation(
     if let Some(e) = a.extras.iter().find(|e| !a.objects.contains(e)) {
         bail!("--extras {e}: object {e} is not among --objects");
     }
-    claim_folder(a)?;
+    // The inputs are checked before the folder is claimed: the claim records the settings,
+    // and a typo's would lock the folder against the corrected command.
     let (train_bg, held_bg) = split_backgrounds(a.backgrounds.as_deref())?;
     let mut distractors = vec![];
     for &d in &a.distractors {
         let o = load_object(a.models.as_deref(), d)?;
         distractors.push((d, SceneObject::new(d, o.mesh).map_err(anyhow::Error::msg)?));
     }
+    for &id in &a.objects {
+        load_object(a.models.as_deref(), id)?;
+    }
+    if let Some(real) = &a.real {
+        dpvl_data::BopDataset::open(real).with_context(|| format!("--real {}", real.display()))?;
+    }
+    claim_folder(a)?;
     let mut summaries = vec![];
     for &id in &a.objects {
         let obj = load_object(a.models.as_deref(), id)?;

@@ -570,11 +570,70 @@ fn carry_symmetries(model: &Path, obj_id: u32, sets: &[&Path]) -> Result<()> {
     for set in sets {
         let path = set.join("models/models_info.json");
         let mut info = read_models_info(&path)?;
-        if let Some(entry) = info.get_mut(&obj_id) {
-            entry.symmetries_discrete = own.symmetries_discrete.clone();
-            entry.symmetries_continuous = own.symmetries_continuous.clone();
+        let Some(entry) = info.get_mut(&obj_id) else {
+            continue;
+        };
+        // Rewritten only once: an evaluation's journal counts the file's time, so a rewrite on
+        // every rerun would make a killed evaluation start afresh.
+        // Read back, a rotation is projected onto SO(3) again, which may move its last bits.
+        let near = |a: &dpvl_geometry::Pose, b: &dpvl_geometry::Pose| {
+            (a.r - b.r).amax() < 1e-9 && (a.t - b.t).amax() < 1e-9
+        };
+        let same_discrete = entry.symmetries_discrete.len() == own.symmetries_discrete.len()
+            && entry
+                .symmetries_discrete
+                .iter()
+                .zip(&own.symmetries_discrete)
+                .all(|(a, b)| near(a, b));
+        if same_discrete && entry.symmetries_continuous == own.symmetries_continuous {
+            continue;
         }
+        entry.symmetries_discrete = own.symmetries_discrete.clone();
+        entry.symmetries_continuous = own.symmetries_continuous.clone();
         write_models_info(&path, &info)?;
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The symmetries beside the mesh reach the sets' models_info once; a rerun leaves the
+    /// file alone, so an evaluation journal that counts its time still resumes.
+    #[test]
+    fn symmetries_are_carried_once() {
+        let dir = std::env::temp_dir().join(format!("dpvl-fit-sym-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        let (mesh_dir, set) = (dir.join("mesh"), dir.join("set"));
+        std::fs::create_dir_all(&mesh_dir).unwrap();
+        std::fs::create_dir_all(set.join("models")).unwrap();
+        // A half turn about z, as BOP writes it (rounded), and a plain entry in the set.
+        let c = std::f64::consts::PI.cos();
+        std::fs::write(
+            mesh_dir.join("models_info.json"),
+            format!("{{\"10\": {{\"diameter\": 100, \"symmetries_discrete\": [[{c:.6}, 0, 0, 0, 0, {c:.6}, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1]]}}}}"),
+        )
+        .unwrap();
+        let info_path = set.join("models/models_info.json");
+        std::fs::write(&info_path, "{\"10\": {\"diameter\": 100}}").unwrap();
+        let model = mesh_dir.join("obj_000010.ply");
+        carry_symmetries(&model, 10, &[&set]).unwrap();
+        assert!(read_models_info(&info_path).unwrap()[&10].is_symmetric());
+        let written = std::fs::metadata(&info_path).unwrap().modified().unwrap();
+        let earlier = written - std::time::Duration::from_secs(60);
+        std::fs::File::options()
+            .write(true)
+            .open(&info_path)
+            .unwrap()
+            .set_modified(earlier)
+            .unwrap();
+        carry_symmetries(&model, 10, &[&set]).unwrap();
+        assert_eq!(
+            std::fs::metadata(&info_path).unwrap().modified().unwrap(),
+            earlier,
+            "rewritten on a rerun"
+        );
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
 }
