@@ -223,6 +223,9 @@ impl DiagnosticSums {
 
 pub struct EvalArgs<'a> {
     pub checkpoints: &'a [PathBuf],
+    /// More model files, each averaged with the checkpoint of its object (an ensemble:
+    /// [`Predictor::add_partner`]).
+    pub ensemble: &'a [PathBuf],
     pub dataset: &'a Path,
     pub objects: Option<&'a [u32]>,
     pub out: &'a Path,
@@ -421,6 +424,11 @@ fn journal_settings(
         .iter()
         .map(|c| file_identity(c))
         .collect::<Result<Vec<_>>>()?;
+    let ensemble = a
+        .ensemble
+        .iter()
+        .map(|c| file_identity(c))
+        .collect::<Result<Vec<_>>>()?;
     // Where the running binary cannot be found, its version alone.
     let binary = std::env::current_exe()
         .ok()
@@ -453,6 +461,7 @@ fn journal_settings(
         "dpvl": env!("CARGO_PKG_VERSION"),
         "binary": binary,
         "checkpoints": checkpoints,
+        "ensemble": ensemble,
         "dataset": canonical(a.dataset),
         "annotations": annotations,
         "objects": objects,
@@ -599,6 +608,16 @@ pub fn evaluate_checkpoints_in_modes(
         if a.objects.is_none_or(|o| o.contains(&p.meta.obj_id)) {
             predictors.push(p);
         }
+    }
+    for e in a.ensemble {
+        let id = dpvl_net::checkpoint::load_meta(e)?.obj_id;
+        let Some(p) = predictors.iter_mut().find(|p| p.meta.obj_id == id) else {
+            bail!(
+                "--ensemble {}: object {id} has no --checkpoint (among the objects asked for) to join",
+                e.display()
+            );
+        };
+        p.add_partner(e, a.device, a.precision)?;
     }
     if predictors.is_empty() {
         bail!("none of the checkpoints is for the objects asked for");
@@ -969,6 +988,7 @@ mod tests {
         let settings = |objects: Option<&[u32]>| {
             let a = EvalArgs {
                 checkpoints: &checkpoints,
+                ensemble: &[],
                 dataset: &dir,
                 objects,
                 out: &dir,

@@ -150,6 +150,9 @@ pub struct Prediction {
 /// A trained network with the object it knows, ready to predict.
 pub struct Predictor {
     model: Model,
+    /// More networks of the same object and windows whose outputs are averaged with the
+    /// first's ([`Predictor::add_partner`]): an ensemble.
+    partners: Vec<Model>,
     pub meta: Meta,
     pub keypoints_3d: Vec<Vector3<f64>>,
     /// The zoom-in rule the network was trained with, if it was, at the file's inference
@@ -196,6 +199,7 @@ impl Predictor {
         }
         Ok(Predictor {
             model,
+            partners: vec![],
             meta,
             keypoints_3d,
             zoom,
@@ -203,10 +207,57 @@ impl Predictor {
         })
     }
 
+    /// Adds the network of `path` to an ensemble: from then on [`Predictor::network`] averages
+    /// its segmentation probabilities and vectors with this one's (and any added before), at
+    /// the cost of one more network run per input. Independently trained networks err apart,
+    /// so their mean field points more truly than either. The file must be for the same
+    /// object (id and keypoints), with the same zoom-in windows and heads.
+    pub fn add_partner(&mut self, path: &Path, device: Device, precision: Precision) -> Result<()> {
+        let other = Predictor::load(path, device, precision)?;
+        let (a, b) = (&self.meta, &other.meta);
+        let same_keypoints = a.keypoints_3d.len() == b.keypoints_3d.len()
+            && a.keypoints_3d
+                .iter()
+                .zip(&b.keypoints_3d)
+                .all(|(p, q)| (0..3).all(|i| (p[i] - q[i]).abs() <= 1e-6 * p[i].abs().max(1.0)));
+        if a.obj_id != b.obj_id || !same_keypoints {
+            bail!(
+                "{}: an ensemble's networks must be of one object with the same keypoints (object {} here, {} in the first file)",
+                path.display(),
+                b.obj_id,
+                a.obj_id
+            );
+        }
+        if other.zoom != self.zoom {
+            bail!(
+                "{}: an ensemble's networks must see the same windows ({:?} here, {:?} in the first file)",
+                path.display(),
+                other.zoom,
+                self.zoom
+            );
+        }
+        if other.model.net.has_amodal() != self.model.net.has_amodal() {
+            bail!(
+                "{}: an ensemble's networks must all have the amodal head or none",
+                path.display()
+            );
+        }
+        self.partners.push(other.model);
+        Ok(())
+    }
+
+    /// How many networks [`Predictor::network`] runs per input: 1, or an ensemble's size.
+    pub fn networks(&self) -> usize {
+        1 + self.partners.len()
+    }
+
     /// Runs the network channels-last (the default) or NCHW, for benchmarks.
     pub fn set_channels_last(&mut self, channels_last: bool) {
         let p = self.model.net.precision;
         self.model.set_precision(p, channels_last);
+        for m in &mut self.partners {
+            m.set_precision(p, channels_last);
+        }
     }
 
     /// The camera the network was trained with.
@@ -258,7 +309,27 @@ impl Predictor {
         let x = Tensor::from_slice(&planar)
             .view([1, 3, ph as i64, pw as i64])
             .to_device(device);
-        let out = tch::no_grad(|| self.model.net.forward_t(&x, false))?;
+        let mut out = tch::no_grad(|| self.model.net.forward_t(&x, false))?;
+        if !self.partners.is_empty() {
+            // The mean of the class probabilities (its log, which argmax reads as it would the
+            // logits) and of the vectors.
+            let n = self.networks() as f64;
+            let probs = |t: &Tensor| t.to_kind(Kind::Float).softmax(1, Kind::Float);
+            let mut seg = probs(&out.segmentation);
+            let mut vectors = out.vectors.to_kind(Kind::Float);
+            let mut amodal = out.amodal.as_ref().map(probs);
+            for m in &self.partners {
+                let o = tch::no_grad(|| m.net.forward_t(&x, false))?;
+                seg += probs(&o.segmentation);
+                vectors += o.vectors.to_kind(Kind::Float);
+                if let (Some(sum), Some(t)) = (amodal.as_mut(), o.amodal.as_ref()) {
+                    *sum += probs(t);
+                }
+            }
+            out.segmentation = (seg / n).log();
+            out.vectors = vectors / n;
+            out.amodal = amodal.map(|a| (a / n).log());
+        }
         let crop = |t: &Tensor| t.narrow(2, 0, h as i64).narrow(3, 0, w as i64);
         let vectors = crop(&out.vectors).contiguous().flatten(0, -1);
         let argmax = |logits: &Tensor| -> Result<Vec<bool>> {

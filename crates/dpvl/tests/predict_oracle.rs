@@ -737,3 +737,68 @@ fn the_whole_silhouette_places_an_occluded_object_at_its_distance() {
         "{whole:+.2}% by the whole silhouette against {visible:+.2}% by the visible mask"
     );
 }
+
+/// An ensemble's field is the mean of its networks' fields, and its mask says "object" where
+/// both do and "background" where both do (the mean of two probabilities lies between them);
+/// a file of another object cannot join.
+#[test]
+fn an_ensemble_averages_its_networks() {
+    let path = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../models/ape.safetensors");
+    let (meta, tensors) = dpvl_net::checkpoint::load(&path).unwrap();
+    // A second network: the shipped one with its last 3x3 convolution scaled, so that it differs.
+    let named: Vec<(String, tch::Tensor)> = tensors
+        .into_iter()
+        .map(|(n, t)| {
+            let t = if n.starts_with("model.convraw.0.") {
+                &t * 1.5
+            } else {
+                t
+            };
+            (n, t)
+        })
+        .collect();
+    let dir = std::env::temp_dir().join(format!("dpvl-ensemble-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let other = dir.join("other.safetensors");
+    dpvl_net::checkpoint::save(&other, &meta, &named).unwrap();
+    let a = shipped_ape();
+    let b = Predictor::load(&other, Device::Cpu, Precision::Fp32).unwrap();
+    let mut both = shipped_ape();
+    both.add_partner(&other, Device::Cpu, Precision::Fp32)
+        .unwrap();
+    assert_eq!(both.networks(), 2);
+    let image = RgbImage::from_fn(128, 128, |x, y| {
+        image::Rgb([(x * 2) as u8, (y * 2) as u8, ((x * y) % 256) as u8])
+    });
+    let (oa, ob, oab) = (
+        a.network(&image).unwrap(),
+        b.network(&image).unwrap(),
+        both.network(&image).unwrap(),
+    );
+    let differ = oa
+        .field
+        .iter()
+        .zip(&ob.field)
+        .filter(|(x, y)| (*x - *y).abs() > 1e-3)
+        .count();
+    assert!(differ > oa.field.len() / 2, "the two networks must differ");
+    for ((x, y), m) in oa.field.iter().zip(&ob.field).zip(&oab.field) {
+        assert!(
+            (m - (x + y) / 2.0).abs() < 1e-4,
+            "{m} is not the mean of {x} and {y}"
+        );
+    }
+    for ((x, y), m) in oa.mask.iter().zip(&ob.mask).zip(&oab.mask) {
+        if x == y {
+            assert_eq!(m, x);
+        }
+    }
+    let driller =
+        PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../models/driller.safetensors");
+    let e = both
+        .add_partner(&driller, Device::Cpu, Precision::Fp32)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("of one object"), "{e}");
+    std::fs::remove_dir_all(&dir).unwrap();
+}

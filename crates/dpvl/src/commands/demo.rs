@@ -172,6 +172,7 @@ fn demo(
     let (eval, others) = evaluate_checkpoints_in_modes(
         &EvalArgs {
             checkpoints: std::slice::from_ref(&a.model),
+            ensemble: &[],
             dataset: &test_dir,
             objects: None,
             out: &a.out.join("eval"),

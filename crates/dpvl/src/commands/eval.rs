@@ -25,6 +25,10 @@ pub struct Args {
     /// Checkpoints to run (one per object).
     #[arg(long, num_args = 1..)]
     pub checkpoint: Vec<PathBuf>,
+    /// With --checkpoint: more model files, each averaged with the checkpoint of its object
+    /// (an ensemble: the same object and windows; one more network run per file).
+    #[arg(long, num_args = 1.., requires = "checkpoint")]
+    pub ensemble: Vec<PathBuf>,
     /// The BOP dataset (its root, a split folder, or a scene folder).
     #[arg(long)]
     pub dataset: PathBuf,
@@ -106,6 +110,7 @@ fn eval_checkpoints(a: &Args) -> Result<()> {
     let (e, others) = evaluate_checkpoints_in_modes(
         &EvalArgs {
             checkpoints: &a.checkpoint,
+            ensemble: &a.ensemble,
             dataset: &a.dataset,
             objects: a.objects.as_deref(),
             out: &a.out,

@@ -563,6 +563,7 @@ fn run_variant(
     let eval_on = |dataset: &Path, out: &str, max_images| {
         evaluate_checkpoints(&EvalArgs {
             checkpoints: std::slice::from_ref(&ckpt),
+            ensemble: &[],
             dataset,
             objects: Some(&[obj.id]),
             out: &dir.join(out),

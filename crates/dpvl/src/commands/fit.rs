@@ -220,6 +220,7 @@ pub fn run(a: Args, interrupt: &crate::interrupt::Interrupt) -> Result<()> {
     let (eval, others) = evaluate_checkpoints_in_modes(
         &EvalArgs {
             checkpoints: std::slice::from_ref(&l.model),
+            ensemble: &[],
             dataset: &l.held,
             objects: None,
             out: &l.eval,

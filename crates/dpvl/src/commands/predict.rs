@@ -165,6 +165,10 @@ pub struct Args {
     /// PnP gives is refined on the silhouette (see --no-silhouette-depth).
     #[arg(long)]
     pub model: Option<PathBuf>,
+    /// More model files of the same object and windows whose outputs are averaged with
+    /// --checkpoint's (an ensemble; one more network run per file).
+    #[arg(long, num_args = 1..)]
+    pub ensemble: Vec<PathBuf>,
     #[command(flatten)]
     pub flags: PredictFlags,
 }
@@ -172,6 +176,9 @@ pub struct Args {
 /// The checkpoint, with the mesh for the silhouette's depth refinement when --model gives one.
 fn load_predictor(a: &Args, device: tch::Device, precision: Precision) -> Result<Predictor> {
     let mut predictor = Predictor::load(&a.checkpoint, device, precision)?;
+    for e in &a.ensemble {
+        predictor.add_partner(e, device, precision)?;
+    }
     if let Some(path) = &a.model {
         predictor.silhouette_model = Some(SilhouetteModel::new(Mesh::read_ply(path)?));
     }
@@ -203,6 +210,7 @@ pub fn run(a: Args) -> Result<()> {
                 a.gt.as_ref(),
                 a.model.as_ref(),
             ];
+            let inputs = inputs.into_iter().chain(a.ensemble.iter().map(Some));
             let inputs: Vec<&Path> = inputs.into_iter().flatten().map(|p| p.as_path()).collect();
             refuse_to_overwrite(&overlay_path, &inputs)?;
             let predictor = load_predictor(&a, device, precision)?;
@@ -327,6 +335,7 @@ fn predict_folder(
     inputs.push(a.checkpoint.as_path());
     inputs.extend(a.camera.as_deref());
     inputs.extend(a.model.as_deref());
+    inputs.extend(a.ensemble.iter().map(|e| e.as_path()));
     for name in stems
         .iter()
         .flat_map(|s| [format!("{s}.json"), format!("{s}_overlay.png")])
