@@ -377,6 +377,12 @@ fn vote_one(
         }
     }
     let (h, c) = best?;
+    // A hypothesis that no two pixels point at is no vote (a field pointing away from every
+    // meeting point, say): a keypoint there would be an arbitrary point with an infinite
+    // spread, which weighted PnP turns into NaN.
+    if c < 2 {
+        return None;
+    }
     let location = lines
         .refine(h, cfg.inlier_cos)
         .unwrap_or(Point2::new(h[0] as f64, h[1] as f64));
@@ -618,6 +624,13 @@ mod tests {
         assert!(error(&v, &kps[0]) < 0.05);
         field.vectors = vec![[f32::NAN, f32::INFINITY]; n];
         assert_eq!(vote_keypoints(&field, &VoteConfig::default()), vec![None]);
+        // Every vector pointing away from where the lines meet (a sign-flipped field): no two
+        // pixels agree on any point, so there is no keypoint rather than an arbitrary one.
+        let mut flipped = synthetic_field(&mut rng, &kps);
+        for v in flipped.vectors.iter_mut() {
+            *v = [-v[0], -v[1]];
+        }
+        assert_eq!(vote_keypoints(&flipped, &VoteConfig::default()), vec![None]);
         // A field whose sizes do not match is rejected, not indexed out of bounds.
         let bad = VectorField {
             pixels: vec![[0.5, 0.5]; 10],

@@ -110,13 +110,14 @@ impl TrainingSet {
                 }
                 let camera = ds.camera(im)?;
                 // A keypoint behind the camera has no projection, so no vector target: it would
-                // surface only as a NaN loss at some later step, with no file named.
-                if keypoints_3d
-                    .iter()
-                    .any(|k| camera.project(&g.pose.transform(k)).is_none())
-                {
+                // surface only as a NaN loss at some later step, with no file named. One a hair
+                // in front of it projects some 1e13 px away, where the losses blow up.
+                if keypoints_3d.iter().any(|k| {
+                    let p = g.pose.transform(k);
+                    p.z < MIN_KEYPOINT_DEPTH_MM || camera.project(&p).is_none()
+                }) {
                     bail!(
-                        "{}: the ground-truth pose of instance {gt_idx} of object {obj_id} puts a keypoint behind the camera (check scene_gt.json in {})",
+                        "{}: the ground-truth pose of instance {gt_idx} of object {obj_id} puts a keypoint behind the camera or within {MIN_KEYPOINT_DEPTH_MM} mm of it (check scene_gt.json in {})",
                         rgb.display(),
                         scene.dir.display()
                     );
@@ -179,6 +180,14 @@ impl TrainingSet {
             Ok(m.into_raw().into_iter().map(|v| v > 0).collect())
         };
         let mask = read_mask(&s.mask_visib)?;
+        // A set without scene_gt_info.json (or with one that disagrees) can hold instances no
+        // pixel shows: trained on, they teach nothing but "no object", with a vector loss of 0.
+        if !mask.iter().any(|&v| v) {
+            bail!(
+                "{}: the visible mask is empty (the instance is not seen)",
+                s.mask_visib.display()
+            );
+        }
         let full_mask = match self.full_masks {
             true => Some(read_mask(&s.mask_full)?),
             false => None,
@@ -200,6 +209,9 @@ impl TrainingSet {
         })
     }
 }
+
+/// The nearest a training keypoint may be to the camera plane.
+const MIN_KEYPOINT_DEPTH_MM: f64 = 1.0;
 
 /// How many samples in a row [`TrainingSet::load_or_next`] tries before it gives up.
 const MAX_UNREADABLE: usize = 8;

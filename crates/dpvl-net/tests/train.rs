@@ -224,6 +224,19 @@ fn a_bad_image_is_skipped_and_a_failing_set_keeps_the_steps_run() {
     let bytes = std::fs::read(rgb(2)).unwrap();
     std::fs::write(rgb(2), &bytes[..bytes.len() / 3]).unwrap();
     assert!(set.load(2).is_err());
+    // A visible mask with no pixel (a set without scene_gt_info.json can hold one) would be
+    // trained on as "no object here": skipped the same way.
+    let mask4 = data.join("train/000000/mask_visib/000004_000000.png");
+    let (w, h) = image::image_dimensions(&mask4).unwrap();
+    let kept = std::fs::read(&mask4).unwrap();
+    image::GrayImage::new(w, h).save(&mask4).unwrap();
+    let e = set.load(4).unwrap_err().to_string();
+    assert!(e.contains("the visible mask is empty"), "{e}");
+    assert_eq!(
+        set.load_or_next(4).unwrap().image,
+        set.load(5).unwrap().image
+    );
+    std::fs::write(&mask4, kept).unwrap();
     let next = set.load_or_next(2).unwrap();
     assert_eq!(
         next.image,

@@ -112,6 +112,9 @@ fn value_noise<R: Rng>(rng: &mut R, width: u32, height: u32) -> Vec<f32> {
 /// A procedural background: a noise or gradient base in two random colours, with random
 /// rectangles, discs and stripes on top.
 pub fn procedural<R: Rng>(rng: &mut R, width: u32, height: u32) -> RgbImage {
+    if width == 0 || height == 0 {
+        return RgbImage::new(width, height);
+    }
     let (c0, c1) = (random_color(rng), random_color(rng));
     let t: Vec<f32> = if rng.gen_bool(0.6) {
         // Noise at a quarter of the resolution, upsampled: smooth anyway, and 16x cheaper.
@@ -142,7 +145,8 @@ pub fn procedural<R: Rng>(rng: &mut R, width: u32, height: u32) -> RgbImage {
             rng.gen_range(0..width) as f32,
             rng.gen_range(0..height) as f32,
         );
-        let size = rng.gen_range(10.0..width as f32 / 3.0);
+        // At least an empty range's worth above 10 px, for an image narrower than 30 px.
+        let size = rng.gen_range(10.0..(width as f32 / 3.0).max(11.0));
         let kind = rng.gen_range(0..3);
         let (ang, period) = (
             rng.gen_range(0.0..std::f32::consts::PI),
@@ -170,6 +174,17 @@ mod tests {
     use super::*;
     use rand::SeedableRng;
     use rand_chacha::ChaCha8Rng;
+
+    /// Sizes down to none at all are drawn, not a panic (an empty random range).
+    #[test]
+    fn procedural_backgrounds_of_any_size_are_drawn() {
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        for (w, h) in [(0, 0), (0, 5), (1, 1), (7, 300), (29, 29), (30, 2)] {
+            for _ in 0..20 {
+                assert_eq!(procedural(&mut rng, w, h).dimensions(), (w, h));
+            }
+        }
+    }
 
     #[test]
     fn procedural_backgrounds_vary_and_repeat_for_a_seed() {
