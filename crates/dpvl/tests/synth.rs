@@ -252,6 +252,17 @@ fn a_stopped_synth_is_named_unfinished_and_made_again_with_overwrite() {
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
+/// `dpvl render-gt` of the dataset `data` into `out`.
+fn render_gt_into(data: &Path, out: &Path) -> std::process::Output {
+    dpvl(&[
+        "render-gt",
+        "--dataset",
+        data.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ])
+}
+
 /// A dataset without camera.json (T-LESS ships camera_primesense.json): its images' own size,
 /// not LINEMOD's 640x480, is the size of the masks render-gt writes for them.
 #[test]
@@ -274,13 +285,7 @@ fn render_gt_takes_the_image_size_from_the_images_without_a_camera_json() {
         Some((320, 240))
     );
     let out = dir.join("gt");
-    let o = dpvl(&[
-        "render-gt",
-        "--dataset",
-        data.to_str().unwrap(),
-        "--out",
-        out.to_str().unwrap(),
-    ]);
+    let o = render_gt_into(&data, &out);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let mask = out.join("000000/mask_visib/000000_000000.png");
     assert_eq!(
@@ -308,13 +313,7 @@ fn render_gt_refuses_an_image_with_absurdly_many_instances() {
     let many = serde_json::json!({ "0": vec![first; 1001] });
     std::fs::write(scene.join("scene_gt.json"), many.to_string()).unwrap();
     let out = dir.join("gt");
-    let o = dpvl(&[
-        "render-gt",
-        "--dataset",
-        data.to_str().unwrap(),
-        "--out",
-        out.to_str().unwrap(),
-    ]);
+    let o = render_gt_into(&data, &out);
     fails_cleanly(&o, "image 0 has 1001 instances");
     assert!(
         !out.join("000000").exists(),
