@@ -210,8 +210,9 @@ pub fn write_synthetic_dataset(
     })
 }
 
-/// One image's GT info entries, and how many of its instances are invisible.
-type RenderedImage = (u32, Vec<GtInfo>, usize);
+/// One image's GT info entries, how many of its instances are invisible, and how many reach
+/// the camera.
+type RenderedImage = (u32, Vec<GtInfo>, usize, usize);
 
 /// What `render_gt` did.
 #[derive(Debug, Default)]
@@ -220,6 +221,9 @@ pub struct RenderGtSummary {
     pub instances: usize,
     /// Instances whose pose puts the object (partly) behind the camera or out of view.
     pub empty: usize,
+    /// Instances with a vertex nearer the camera than [`crate::raster::NEAR_MM`]: the
+    /// renderer drops the triangles there, so their masks miss that part of the object.
+    pub near: usize,
     pub wrote_gt_info: bool,
 }
 
@@ -289,8 +293,13 @@ pub fn render_gt(
                     let frame = render(&cam, &inst, &Light::default());
                     let mut masks = vec![];
                     let mut info = vec![];
-                    let mut empty = 0;
+                    let (mut empty, mut near) = (0, 0);
                     for (k, g) in im.instances.iter().enumerate() {
+                        let reaches = meshes[&g.obj_id].vertices.iter().any(|v| {
+                            let v = nalgebra::Vector3::new(v[0] as f64, v[1] as f64, v[2] as f64);
+                            g.pose.transform(&v).z < crate::raster::NEAR_MM
+                        });
+                        near += reaches as usize;
                         let sil = silhouette(&cam, &meshes[&g.obj_id], &g.pose);
                         let visib = frame.visible_mask(k);
                         let gi = gt_info(&sil, &visib, cam.width);
@@ -301,14 +310,15 @@ pub fn render_gt(
                         masks.push((sil.mask, visib));
                     }
                     write_masks(&scene_out, im.im_id, &masks, cam.width, cam.height)?;
-                    Ok((im.im_id, info, empty))
+                    Ok((im.im_id, info, empty, near))
                 })
                 .collect();
             for r in rendered {
-                let (im_id, info, empty) = r?;
+                let (im_id, info, empty, near) = r?;
                 summary.images += 1;
                 summary.instances += info.len();
                 summary.empty += empty;
+                summary.near += near;
                 infos.insert(im_id.to_string(), info);
             }
             progress(summary.images);

@@ -344,6 +344,13 @@ pub fn render_gt(
             String::new()
         }
     );
+    if summary.near > 0 {
+        eprintln!(
+            "warning: {} instances reach within {} mm of the camera: the triangles there are not rendered, so their masks miss that part of the object (check their poses)",
+            summary.near,
+            dpvl_render::raster::NEAR_MM
+        );
+    }
     Ok(())
 }
 

@@ -322,6 +322,30 @@ fn render_gt_refuses_an_image_with_absurdly_many_instances() {
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
+/// An object that reaches the camera loses the triangles there, so its masks are partial:
+/// written, with a warning that says how many such instances there are.
+#[test]
+fn render_gt_warns_of_objects_reaching_the_camera() {
+    let dir = tmp("gt-near");
+    let data = dir.join("data");
+    synth(&data, &[]);
+    let scene = data.join("train/000000");
+    let _ = std::fs::remove_file(scene.join("scene_gt_info.json"));
+    let path = scene.join("scene_gt.json");
+    let mut gt: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+    gt["0"][0]["cam_t_m2c"] = serde_json::json!([0.0, 0.0, 40.0]);
+    std::fs::write(&path, gt.to_string()).unwrap();
+    let o = render_gt_into(&data, &dir.join("gt"));
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(o.status.success(), "{err}");
+    assert!(
+        err.contains("1 instances reach within 10 mm of the camera"),
+        "{err}"
+    );
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
 #[test]
 fn render_gt_writes_masks_for_lmo() {
     let Some(lmo) = dpvl_data::testdata::lmo_dir() else {
