@@ -1,0 +1,133 @@
+#!/usr/bin/env bash
+# The driller from random weights over one 12,000-step cosine (docs/EXPERIMENTS.md, "The
+# driller from random weights over one 12,000-step cosine"): its data, the run, and a watcher
+# beside it that keeps and scores a snapshot every 2,000 steps and, at the end, exports the
+# run, scores it as the shipped files are and scores it as an ensemble with the shipped
+# driller. Kept in the repo because a run's folder and scripts do not outlive their machine:
+# on a new one, `start` makes everything again from the seeds.
+#
+#   scripts/long_run.sh start ROOT    make the data if missing, then start or resume the run
+#   scripts/long_run.sh stop ROOT     stop the watcher, SIGTERM the run (it saves its step)
+#   scripts/long_run.sh status ROOT   the checkpoint's step and what is running
+#
+# ROOT (for example ~/.cache/dpvl-runs/s41) gets data/ (the sets), dpvl (a copy of the binary,
+# so that builds in the repo do not change the run's code), and drill_long/ (the run, its
+# snapshots/ and their scores, snapscore/, and at the end score/ and score_ensemble/). Both
+# processes run under nohup and nice; a session's end kills them (SIGKILL), so `stop` before
+# it ends loses no steps, and `start` again goes on from the checkpoint.
+# Environment: DPVL (the binary to copy, default target/release/dpvl), SHARED.
+set -euo pipefail
+[ $# -eq 2 ] || { sed -n 2,18p "$0"; exit 2; }
+CMD=$1
+mkdir -p "$2"
+ROOT=$(cd "$2" && pwd) # absolute: the processes are found by it
+REPO=$(cd "$(dirname "$0")/.." && pwd)
+RUN=$ROOT/drill_long
+STEPS=12000 SNAP_EVERY=2000
+
+# The step stored in a checkpoint's metadata (a uint8 tensor holding JSON), without reading
+# its 150 MB of tensors.
+step_of() {
+    python3 - "$1" <<'EOF'
+import json, struct, sys
+with open(sys.argv[1], "rb") as f:
+    n = struct.unpack("<Q", f.read(8))[0]
+    header = json.loads(f.read(n))
+    for name, t in header.items():
+        if name != "__metadata__" and t.get("dtype") == "U8":
+            a, b = t["data_offsets"]
+            f.seek(8 + n + a)
+            print(json.loads(f.read(b - a))["step"])
+            break
+EOF
+}
+
+running() { pgrep -f "$1" > /dev/null; }
+
+train() {
+    local resume=()
+    [ -f "$RUN/checkpoint.safetensors" ] && resume=(--resume)
+    cd "$ROOT/data"
+    exec nice "$ROOT/dpvl" train --data drill_train_upright drill_train_proc_upright \
+        drill_train_occ_upright drill_train_occ_proc_upright --object 8 --out "$RUN" \
+        --size zoom128 --batch 16 --lr 1e-3 --warmup-steps 200 --max-steps $STEPS --seed 10 \
+        --background-crops 0.1 --checkpoint-every 200 --val drill_held_upright --val-count 50 \
+        "${resume[@]}"
+}
+
+# One set, scored as scripts/score_models.sh scores the shipped files.
+score() { # weights, out, sets, then eval flags
+    local w=$1 out=$2 sets=$3
+    shift 3
+    [ -f "$out/summary.txt" ] && return 0
+    rm -rf "$out.part" # a killed scoring's
+    if SETS=$sets DRILLER=$w DPVL=$ROOT/dpvl nice "$REPO/scripts/score_models.sh" \
+        "$ROOT/data" "$out.part" "$@"; then
+        rm -rf "$out" && mv "$out.part" "$out"
+    else
+        echo "long_run.sh: scoring $w into $out failed" >&2
+    fi
+}
+
+watch() {
+    mkdir -p "$RUN/snapshots"
+    while true; do
+        local ck=$RUN/checkpoint.safetensors step=0
+        [ -f "$ck" ] && step=$(step_of "$ck" 2> /dev/null || echo 0)
+        local due=$((step / SNAP_EVERY * SNAP_EVERY))
+        if [ "$due" -gt 0 ] && [ "$step" -lt $STEPS ] \
+            && ! ls "$RUN/snapshots/" | grep -q "^from$due-"; then
+            # cp reads one inode: the trainer's rename of a new checkpoint does not tear it.
+            cp "$ck" "$RUN/snapshots/tmp.safetensors"
+            local s
+            s=$(step_of "$RUN/snapshots/tmp.safetensors")
+            mv "$RUN/snapshots/tmp.safetensors" "$RUN/snapshots/from$due-step$s.safetensors"
+            score "$RUN/snapshots/from$due-step$s.safetensors" "$RUN/snapscore/step$s" drill_held
+        fi
+        if [ "$step" -ge $STEPS ] && ! running "$ROOT/dpvl train"; then
+            [ -f "$RUN/driller_fp16.safetensors" ] || "$ROOT/dpvl" export --checkpoint "$ck" \
+                --out "$RUN/driller_fp16.safetensors"
+            cp -n "$REPO/models/driller.safetensors" "$RUN/shipped_driller.safetensors"
+            score "$RUN/driller_fp16.safetensors" "$RUN/score" \
+                "drill_held drill_proc drill_val drill_val_proc drill_lmo"
+            score "$RUN/shipped_driller.safetensors" "$RUN/score_ensemble" \
+                "drill_held drill_proc drill_lmo" --ensemble "$RUN/driller_fp16.safetensors"
+            echo "long_run.sh: done: $RUN/score/summary.txt, $RUN/score_ensemble/summary.txt"
+            exit 0
+        fi
+        sleep 60
+    done
+}
+
+case $CMD in
+start)
+    running "$ROOT/dpvl train" && { echo "long_run.sh: the run is already running" >&2; exit 1; }
+    mkdir -p "$ROOT/data" "$RUN"
+    [ -x "$ROOT/dpvl" ] || cp "${DPVL:-$REPO/target/release/dpvl}" "$ROOT/dpvl"
+    DPVL=$ROOT/dpvl "$REPO/scripts/make_data.sh" driller "$ROOT/data" upright \
+        train train_proc train_occ train_occ_proc held
+    [ -f "$RUN/checkpoint.safetensors" ] \
+        && echo "long_run.sh: resuming from step $(step_of "$RUN/checkpoint.safetensors")"
+    nohup "$0" _train "$ROOT" >> "$RUN/train.out" 2>&1 < /dev/null &
+    if ! running "long_run.sh _watch $ROOT"; then
+        nohup "$0" _watch "$ROOT" >> "$RUN/watch.out" 2>&1 < /dev/null &
+    fi
+    echo "long_run.sh: started; logs in $RUN/train.out and $RUN/watch.out"
+    ;;
+stop)
+    pkill -f "long_run.sh _watch $ROOT" || true
+    pkill -TERM -f "$ROOT/dpvl train" || true
+    while running "$ROOT/dpvl train"; do sleep 1; done
+    [ -f "$RUN/checkpoint.safetensors" ] \
+        && echo "long_run.sh: stopped at step $(step_of "$RUN/checkpoint.safetensors")"
+    ;;
+status)
+    [ -f "$RUN/checkpoint.safetensors" ] \
+        && echo "checkpoint: step $(step_of "$RUN/checkpoint.safetensors")"
+    running "$ROOT/dpvl train" && echo "training: running" || echo "training: not running"
+    running "long_run.sh _watch $ROOT" && echo "watcher: running" || echo "watcher: not running"
+    ;;
+_train) train ;;
+_watch) watch ;;
+*) sed -n 2,18p "$0"; exit 2 ;;
+esac
