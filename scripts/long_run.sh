@@ -117,6 +117,7 @@ start)
 stop)
     pkill -f "long_run.sh _watch $ROOT" || true
     pkill -TERM -f "$ROOT/dpvl train" || true
+    pkill -CONT -f "$ROOT/dpvl train" || true # a run paused (SIGSTOP) for a measurement
     while running "$ROOT/dpvl train"; do sleep 1; done
     [ -f "$RUN/checkpoint.safetensors" ] \
         && echo "long_run.sh: stopped at step $(step_of "$RUN/checkpoint.safetensors")"
