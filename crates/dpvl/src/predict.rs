@@ -209,10 +209,11 @@ impl Predictor {
 
     /// Adds the network of `path` to an ensemble: from then on [`Predictor::network`] averages
     /// its segmentation probabilities and vectors with this one's (and any added before), at
-    /// the cost of one more network run per input. Networks trained apart err apart, so their
-    /// mean field may point more truly than either (not measured yet: docs/EXPERIMENTS.md,
-    /// "An ensemble of two drillers"). The file must be for the same
-    /// object (id and keypoints), with the same zoom-in windows and heads.
+    /// the cost of one more network run per input. Networks trained apart should err apart,
+    /// so that their mean field points more truly than either; two of one lineage (warm starts
+    /// of each other) only tied the better one (docs/EXPERIMENTS.md, "An ensemble of two
+    /// drillers"). The file must be for the same object (id and keypoints), with the same
+    /// zoom-in windows and heads.
     pub fn add_partner(&mut self, path: &Path, device: Device, precision: Precision) -> Result<()> {
         let other = Predictor::load(path, device, precision)?;
         let (a, b) = (&self.meta, &other.meta);
