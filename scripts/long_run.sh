@@ -116,6 +116,9 @@ start)
     ;;
 stop)
     pkill -f "long_run.sh _watch $ROOT" || true
+    # A snapshot being scored: scored again from the start by the next `start`.
+    pkill -f "score_models.sh $ROOT/data" || true
+    pkill -f "$ROOT/dpvl (eval|export)" || true
     pkill -TERM -f "$ROOT/dpvl train" || true
     pkill -CONT -f "$ROOT/dpvl train" || true # a run paused (SIGSTOP) for a measurement
     while running "$ROOT/dpvl train"; do sleep 1; done
