@@ -9,6 +9,14 @@
 #   scripts/long_run.sh start ROOT    make the data if missing, then start or resume the run
 #   scripts/long_run.sh stop ROOT     stop the watcher, SIGTERM the run (it saves its step)
 #   scripts/long_run.sh status ROOT   the checkpoint's step and what is running
+#   scripts/long_run.sh save ROOT     export the run's weights (fp16) and step into the repo's
+#                                     runs/drill_long/, for a commit: the resume point
+#
+# A machine may not come back, and a checkpoint with its optimiser state (150 MB) is too large
+# to commit each session, so `save` keeps the weights alone (26 MB). On a machine without the
+# run's folder, `start` goes on from that resume point: a warm start from its weights at the
+# learning rate the run had reached, along a new cosine over the steps left (Adam's moments
+# start afresh, after a 100-step warm-up): close to the run's own tail, not the same run.
 #
 # ROOT (for example ~/.cache/dpvl-runs/s41) gets data/ (the sets), dpvl (a copy of the binary,
 # so that builds in the repo do not change the run's code), and drill_long/ (the run, its
@@ -17,13 +25,18 @@
 # it ends loses no steps, and `start` again goes on from the checkpoint.
 # Environment: DPVL (the binary to copy, default target/release/dpvl), SHARED.
 set -euo pipefail
-[ $# -eq 2 ] || { sed -n 2,18p "$0"; exit 2; }
+[ $# -eq 2 ] || { sed -n 2,27p "$0"; exit 2; }
 CMD=$1
 mkdir -p "$2"
 ROOT=$(cd "$2" && pwd) # absolute: the processes are found by it
 REPO=$(cd "$(dirname "$0")/.." && pwd)
 RUN=$ROOT/drill_long
 STEPS=12000 SNAP_EVERY=2000
+SAVED=$REPO/runs/drill_long
+# A run started from the resume point counts its own steps from 0: OFFSET is the step of the
+# whole cosine it started at, LR the rate there (written by `start` into $RUN/offset).
+OFFSET=0 LR=1e-3
+[ -f "$RUN/offset" ] && read -r OFFSET LR < "$RUN/offset"
 
 # The step stored in a checkpoint's metadata (a uint8 tensor holding JSON), without reading
 # its 150 MB of tensors.
@@ -47,12 +60,15 @@ running() { pgrep -f "$1" > /dev/null; }
 train() {
     local resume=()
     [ -f "$RUN/checkpoint.safetensors" ] && resume=(--resume)
+    local schedule=(--lr 1e-3 --warmup-steps 200 --max-steps $STEPS --seed 10)
+    [ "$OFFSET" -gt 0 ] && schedule=(--init "$SAVED/resume.safetensors" --lr "$LR" \
+        --warmup-steps 100 --cosine-steps $((STEPS - OFFSET)) --max-steps $((STEPS - OFFSET)) \
+        --seed $((10 + OFFSET)))
     cd "$ROOT/data"
     exec nice "$ROOT/dpvl" train --data drill_train_upright drill_train_proc_upright \
         drill_train_occ_upright drill_train_occ_proc_upright --object 8 --out "$RUN" \
-        --size zoom128 --batch 16 --lr 1e-3 --warmup-steps 200 --max-steps $STEPS --seed 10 \
-        --background-crops 0.1 --checkpoint-every 200 --val drill_held_upright --val-count 50 \
-        "${resume[@]}"
+        --size zoom128 --batch 16 --background-crops 0.1 --checkpoint-every 200 \
+        --val drill_held_upright --val-count 50 "${schedule[@]}" "${resume[@]}"
 }
 
 # One set, scored as scripts/score_models.sh scores the shipped files.
@@ -73,14 +89,14 @@ watch() {
     mkdir -p "$RUN/snapshots"
     while true; do
         local ck=$RUN/checkpoint.safetensors step=0
-        [ -f "$ck" ] && step=$(step_of "$ck" 2> /dev/null || echo 0)
+        [ -f "$ck" ] && step=$(($(step_of "$ck" 2> /dev/null || echo 0) + OFFSET))
         local due=$((step / SNAP_EVERY * SNAP_EVERY))
         if [ "$due" -gt 0 ] && [ "$step" -lt $STEPS ] \
             && ! ls "$RUN/snapshots/" | grep -q "^from$due-"; then
             # cp reads one inode: the trainer's rename of a new checkpoint does not tear it.
             cp "$ck" "$RUN/snapshots/tmp.safetensors"
             local s
-            s=$(step_of "$RUN/snapshots/tmp.safetensors")
+            s=$(($(step_of "$RUN/snapshots/tmp.safetensors") + OFFSET))
             mv "$RUN/snapshots/tmp.safetensors" "$RUN/snapshots/from$due-step$s.safetensors"
             score "$RUN/snapshots/from$due-step$s.safetensors" "$RUN/snapscore/step$s" drill_held
         fi
@@ -106,8 +122,14 @@ start)
     [ -x "$ROOT/dpvl" ] || cp "${DPVL:-$REPO/target/release/dpvl}" "$ROOT/dpvl"
     DPVL=$ROOT/dpvl "$REPO/scripts/make_data.sh" driller "$ROOT/data" upright \
         train train_proc train_occ train_occ_proc held
-    [ -f "$RUN/checkpoint.safetensors" ] \
-        && echo "long_run.sh: resuming from step $(step_of "$RUN/checkpoint.safetensors")"
+    if [ ! -f "$RUN/checkpoint.safetensors" ] && [ ! -f "$RUN/log.csv" ] \
+        && [ -f "$SAVED/resume.txt" ]; then
+        read -r OFFSET LR < "$SAVED/resume.txt"
+        echo "$OFFSET $LR" > "$RUN/offset"
+        echo "long_run.sh: no run here; going on from the resume point at step $OFFSET (rate $LR)"
+    fi
+    [ -f "$RUN/checkpoint.safetensors" ] && echo "long_run.sh: resuming from step" \
+        "$(($(step_of "$RUN/checkpoint.safetensors") + OFFSET))"
     nohup "$0" _train "$ROOT" >> "$RUN/train.out" 2>&1 < /dev/null &
     if ! running "long_run.sh _watch $ROOT"; then
         nohup "$0" _watch "$ROOT" >> "$RUN/watch.out" 2>&1 < /dev/null &
@@ -122,16 +144,28 @@ stop)
     pkill -TERM -f "$ROOT/dpvl train" || true
     pkill -CONT -f "$ROOT/dpvl train" || true # a run paused (SIGSTOP) for a measurement
     while running "$ROOT/dpvl train"; do sleep 1; done
-    [ -f "$RUN/checkpoint.safetensors" ] \
-        && echo "long_run.sh: stopped at step $(step_of "$RUN/checkpoint.safetensors")"
+    [ -f "$RUN/checkpoint.safetensors" ] && echo "long_run.sh: stopped at step" \
+        "$(($(step_of "$RUN/checkpoint.safetensors") + OFFSET))"
     ;;
 status)
     [ -f "$RUN/checkpoint.safetensors" ] \
-        && echo "checkpoint: step $(step_of "$RUN/checkpoint.safetensors")"
+        && echo "checkpoint: step $(($(step_of "$RUN/checkpoint.safetensors") + OFFSET))"
     running "$ROOT/dpvl train" && echo "training: running" || echo "training: not running"
     running "long_run.sh _watch $ROOT" && echo "watcher: running" || echo "watcher: not running"
     ;;
+save)
+    ck=$RUN/checkpoint.safetensors
+    [ -f "$ck" ] || { echo "long_run.sh: no checkpoint in $RUN" >&2; exit 1; }
+    local_step=$(step_of "$ck")
+    # The rate of the step the checkpoint goes on with (log.csv: step, epoch, lr, ...).
+    lr=$(awk -F, -v s="$local_step" '$1 == s - 1 { l = $3 } END { print l }' "$RUN/log.csv")
+    [ -n "$lr" ] || { echo "long_run.sh: no rate for step $local_step in log.csv" >&2; exit 1; }
+    mkdir -p "$SAVED"
+    "$ROOT/dpvl" export --checkpoint "$ck" --out "$SAVED/resume.safetensors" --overwrite
+    echo "$((local_step + OFFSET)) $lr" > "$SAVED/resume.txt"
+    echo "long_run.sh: saved step $((local_step + OFFSET)) (rate $lr) in $SAVED: commit it"
+    ;;
 _train) train ;;
 _watch) watch ;;
-*) sed -n 2,18p "$0"; exit 2 ;;
+*) sed -n 2,27p "$0"; exit 2 ;;
 esac
