@@ -378,26 +378,31 @@ impl Scene {
         gt_idx: usize,
     ) -> Result<(Vec<bool>, u32, u32)> {
         let p = self.mask_path(kind, im_id, gt_idx);
-        let img = image::open(&p)
-            .map_err(|e| DataError::new(&p, format!("cannot read mask: {e}")))?
-            .to_luma8();
+        let img = read_image(&p)?.into_luma8();
         let (w, h) = img.dimensions();
         Ok((img.into_raw().into_iter().map(|v| v > 0).collect(), w, h))
     }
 }
 
-/// Loads an 8-bit RGB image. Grayscale images are an error (a colour network cannot use
-/// them); an alpha channel is dropped.
-pub fn read_rgb(path: &Path) -> Result<image::RgbImage> {
+/// Decodes an image file of any format the `image` crate reads, by its content rather than
+/// its name. The one way the pipeline opens an image (photos, masks, backgrounds): a pipe or a
+/// device is refused unread, where `image::open` would block on it forever.
+pub fn read_image(path: &Path) -> Result<image::DynamicImage> {
     crate::error::check_regular_file(path)?;
-    let img = image::ImageReader::open(path)
+    image::ImageReader::open(path)
         .map_err(|e| DataError::new(path, format!("cannot open image: {e}")))?
         .with_guessed_format()
         .map_err(|e| DataError::new(path, format!("cannot read image: {e}")))?
         .decode()
-        .map_err(|e| DataError::new(path, format!("cannot decode image: {e}")))?;
+        .map_err(|e| DataError::new(path, format!("cannot decode image: {e}")))
+}
+
+/// Loads an 8-bit RGB image. Grayscale images are an error (a colour network cannot use
+/// them); an alpha channel is dropped.
+pub fn read_rgb(path: &Path) -> Result<image::RgbImage> {
+    let img = read_image(path)?;
     match img.color() {
-        image::ColorType::Rgb8 | image::ColorType::Rgba8 => Ok(img.to_rgb8()),
+        image::ColorType::Rgb8 | image::ColorType::Rgba8 => Ok(img.into_rgb8()),
         other => Err(DataError::new(
             path,
             format!("expected an 8-bit RGB image, found {other:?}"),

@@ -9,7 +9,7 @@ use dpvl_data::augment::{
     augment, augment_zoom, random_batch_size, vector_targets, AugmentConfig, LabelledImage,
     Photometric,
 };
-use dpvl_data::bop::read_rgb;
+use dpvl_data::bop::{read_image, read_rgb};
 use dpvl_data::BopDataset;
 use dpvl_geometry::CropRule;
 use dpvl_geometry::{Camera, Keypoints3d, Pose};
@@ -171,9 +171,7 @@ impl TrainingSet {
         let s = &self.samples[i];
         let image = read_rgb(&s.rgb)?;
         let read_mask = |path: &PathBuf| -> Result<Vec<bool>> {
-            let m = image::open(path)
-                .with_context(|| format!("cannot read {}", path.display()))?
-                .to_luma8();
+            let m = read_image(path)?.into_luma8();
             if m.dimensions() != image.dimensions() {
                 bail!("{} and {} differ in size", path.display(), s.rgb.display());
             }

@@ -41,9 +41,9 @@ impl Backgrounds {
         if let Backgrounds::Photos(files) = self {
             for _ in 0..8 {
                 let path = &files[rng.gen_range(0..files.len())];
-                match image::open(path) {
-                    Ok(img) => return random_crop(rng, &img.to_rgb8(), width, height),
-                    Err(e) => eprintln!("warning: skipping background {}: {e}", path.display()),
+                match dpvl_data::bop::read_image(path) {
+                    Ok(img) => return random_crop(rng, &img.into_rgb8(), width, height),
+                    Err(e) => eprintln!("warning: skipping background {e}"),
                 }
             }
         }
@@ -214,5 +214,28 @@ mod tests {
         }
         std::fs::remove_dir_all(&dir).unwrap();
         assert!(Backgrounds::from_folder(Path::new("/no/such/dir")).is_err());
+    }
+
+    /// A pipe named like a photo is skipped, not read: opening it would block until a writer
+    /// came, so the synthesis hung. Sampled on a thread, so that a hang fails the test.
+    #[test]
+    fn a_pipe_among_the_photos_is_skipped() {
+        let dir = std::env::temp_dir().join(format!("dpvl-bg-fifo-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let fifo = dir.join("pipe.jpg");
+        assert!(std::process::Command::new("mkfifo")
+            .arg(&fifo)
+            .status()
+            .unwrap()
+            .success());
+        let bg = Backgrounds::from_folder(&dir).unwrap();
+        let (tx, rx) = std::sync::mpsc::channel();
+        std::thread::spawn(move || {
+            let img = bg.sample(&mut ChaCha8Rng::seed_from_u64(3), 32, 24);
+            tx.send(img.dimensions()).unwrap();
+        });
+        let got = rx.recv_timeout(std::time::Duration::from_secs(20));
+        std::fs::remove_dir_all(&dir).unwrap();
+        assert_eq!(got, Ok((32, 24)), "sampling a folder holding a pipe hung");
     }
 }
