@@ -397,6 +397,13 @@ pub fn read_image(path: &Path) -> Result<image::DynamicImage> {
         .map_err(|e| DataError::new(path, format!("cannot decode image: {e}")))
 }
 
+/// An image's width and height, from its header alone (a pipe or a device refused unread).
+pub fn read_image_size(path: &Path) -> Result<(u32, u32)> {
+    crate::error::check_regular_file(path)?;
+    image::image_dimensions(path)
+        .map_err(|e| DataError::new(path, format!("cannot read the image's size: {e}")))
+}
+
 /// Loads an 8-bit RGB image. Grayscale images are an error (a colour network cannot use
 /// them); an alpha channel is dropped.
 pub fn read_rgb(path: &Path) -> Result<image::RgbImage> {
@@ -590,8 +597,7 @@ fn first_image_size(scenes: &[Scene]) -> Result<Option<(u32, u32)>> {
     else {
         return Ok(None);
     };
-    let (w, h) = image::image_dimensions(&path)
-        .map_err(|e| DataError::new(&path, format!("cannot read the image's size: {e}")))?;
+    let (w, h) = read_image_size(&path)?;
     if !(1..=16_384).contains(&w) || !(1..=16_384).contains(&h) {
         return Err(DataError::new(
             &path,

@@ -4,12 +4,12 @@
 //! turned into tensors on worker threads; each batch depends only on the seed and its step,
 //! so a resumed run sees exactly the batches it would have seen.
 
-use anyhow::{bail, Context, Result};
+use anyhow::{bail, Result};
 use dpvl_data::augment::{
     augment, augment_zoom, random_batch_size, vector_targets, AugmentConfig, LabelledImage,
     Photometric,
 };
-use dpvl_data::bop::{read_image, read_rgb};
+use dpvl_data::bop::{read_image, read_image_size, read_rgb};
 use dpvl_data::BopDataset;
 use dpvl_geometry::CropRule;
 use dpvl_geometry::{Camera, Keypoints3d, Pose};
@@ -93,8 +93,7 @@ impl TrainingSet {
                 if !mask_visib.is_file() {
                     bail!("{}: missing visible mask (render masks with `dpvl render-gt --dataset {}`)", mask_visib.display(), dir.display());
                 }
-                let size = image::image_dimensions(&rgb)
-                    .with_context(|| format!("cannot read {}", rgb.display()))?;
+                let size = read_image_size(&rgb)?;
                 match &image_size {
                     None => image_size = Some((size, rgb.clone())),
                     Some((s, first)) if *s != size => bail!(

@@ -280,6 +280,52 @@ fn a_bad_image_is_skipped_and_a_failing_set_keeps_the_steps_run() {
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
+/// A pipe where an image or a mask should be is refused unread, naming it: opening one blocks
+/// until a writer comes, so the set's opening (an image's size) or a sample's load hung.
+/// Run on a thread, so that a hang fails the test.
+#[test]
+fn a_pipe_in_a_training_set_is_refused_not_read() {
+    let dir = tmp("pipe");
+    let data = dataset(&dir, 3, Mode::Paste);
+    let mkfifo = |p: &Path| {
+        std::fs::remove_file(p).unwrap();
+        assert!(std::process::Command::new("mkfifo")
+            .arg(p)
+            .status()
+            .unwrap()
+            .success());
+    };
+    let within_a_timeout = |f: Box<dyn FnOnce() -> String + Send>| {
+        let (tx, rx) = std::sync::mpsc::channel();
+        std::thread::spawn(move || tx.send(f()).unwrap());
+        rx.recv_timeout(std::time::Duration::from_secs(20))
+            .expect("reading a pipe hung")
+    };
+    // A mask made a pipe after the set was opened (opening takes only regular files).
+    let set = training_set(&data, 1).unwrap();
+    let mask = data.join("train/000000/mask_visib/000001_000000.png");
+    mkfifo(&mask);
+    let e = within_a_timeout(Box::new(move || set.load(1).unwrap_err().to_string()));
+    assert!(
+        e.contains("000001_000000.png: is not a regular file"),
+        "{e}"
+    );
+    std::fs::remove_file(&mask).unwrap();
+    std::fs::copy(
+        data.join("train/000000/mask_visib/000000_000000.png"),
+        &mask,
+    )
+    .unwrap();
+    let rgb = data.join("train/000000/rgb/000002.png");
+    mkfifo(&rgb);
+    let d = data.clone();
+    let e = within_a_timeout(Box::new(move || {
+        format!("{:#}", training_set(&d, 1).err().unwrap())
+    }));
+    assert!(e.contains("000002.png: is not a regular file"), "{e}");
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
 /// The whole-image segmentation IoU (`train --val`'s val.json) takes images whose sides are
 /// not multiples of the network's stride, as T-LESS's 720x540 are: padded, and scored on the
 /// image's own pixels only.
