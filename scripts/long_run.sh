@@ -14,9 +14,11 @@
 #
 # A machine may not come back, and a checkpoint with its optimiser state (150 MB) is too large
 # to commit each session, so `save` keeps the weights alone (26 MB). On a machine without the
-# run's folder, `start` goes on from that resume point: a warm start from its weights at the
+# run's folder, or with a run older than that point (a machine that came back: its run is
+# moved aside), `start` goes on from that resume point: a warm start from its weights at the
 # learning rate the run had reached, along a new cosine over the steps left (Adam's moments
 # start afresh, after a 100-step warm-up): close to the run's own tail, not the same run.
+# `save` refuses within a warm-up, whose logged rate is not the cosine's.
 #
 # ROOT (for example ~/.cache/dpvl-runs/s41) gets data/ (the sets), dpvl (a copy of the binary,
 # so that builds in the repo do not change the run's code), and drill_long/ (the run, its
@@ -25,7 +27,7 @@
 # it ends loses no steps, and `start` again goes on from the checkpoint.
 # Environment: DPVL (the binary to copy, default target/release/dpvl), SHARED.
 set -euo pipefail
-[ $# -eq 2 ] || { sed -n 2,27p "$0"; exit 2; }
+[ $# -eq 2 ] || { sed -n 2,28p "$0"; exit 2; }
 CMD=$1
 mkdir -p "$2"
 ROOT=$(cd "$2" && pwd) # absolute: the processes are found by it
@@ -56,54 +58,67 @@ EOF
 }
 
 running() { pgrep -f "$1" > /dev/null; }
+# The watcher of this ROOT and no other (ROOT .../s4 is a prefix of .../s41).
+WATCHER="long_run.sh _watch $ROOT\$"
 
 train() {
-    local resume=()
-    [ -f "$RUN/checkpoint.safetensors" ] && resume=(--resume)
     local schedule=(--lr 1e-3 --warmup-steps 200 --max-steps $STEPS --seed 10)
     [ "$OFFSET" -gt 0 ] && schedule=(--init "$SAVED/resume.safetensors" --lr "$LR" \
         --warmup-steps 100 --cosine-steps $((STEPS - OFFSET)) --max-steps $((STEPS - OFFSET)) \
         --seed $((10 + OFFSET)))
     cd "$ROOT/data"
+    # Always --resume: without a checkpoint it starts afresh (setting aside the log of a run
+    # killed before its first checkpoint, which a plain start refuses).
     exec nice "$ROOT/dpvl" train --data drill_train_upright drill_train_proc_upright \
         drill_train_occ_upright drill_train_occ_proc_upright --object 8 --out "$RUN" \
         --size zoom128 --batch 16 --background-crops 0.1 --checkpoint-every 200 \
-        --val drill_held_upright --val-count 50 "${schedule[@]}" "${resume[@]}"
+        --val drill_held_upright --val-count 50 "${schedule[@]}" --resume
 }
 
 # One set, scored as scripts/score_models.sh scores the shipped files.
 score() { # weights, out, sets, then eval flags
     local w=$1 out=$2 sets=$3
     shift 3
-    [ -f "$out/summary.txt" ] && return 0
+    # Scored, or failed once (its log says why; remove $out.failed to try again).
+    [ -f "$out/summary.txt" ] || [ -f "$out.failed" ] && return 0
     rm -rf "$out.part" # a killed scoring's
+    mkdir -p "$(dirname "$out")"
     if SETS=$sets DRILLER=$w DPVL=$ROOT/dpvl nice "$REPO/scripts/score_models.sh" \
         "$ROOT/data" "$out.part" "$@"; then
         rm -rf "$out" && mv "$out.part" "$out"
     else
-        echo "long_run.sh: scoring $w into $out failed" >&2
+        echo "long_run.sh: scoring $w into $out failed (logs in $out.part)" >&2
+        touch "$out.failed"
     fi
 }
 
 watch() {
+    local ck step due s snap
     mkdir -p "$RUN/snapshots"
     while true; do
-        local ck=$RUN/checkpoint.safetensors step=0
+        ck=$RUN/checkpoint.safetensors step=$OFFSET
         [ -f "$ck" ] && step=$(($(step_of "$ck" 2> /dev/null || echo 0) + OFFSET))
-        local due=$((step / SNAP_EVERY * SNAP_EVERY))
-        if [ "$due" -gt 0 ] && [ "$step" -lt $STEPS ] \
-            && ! ls "$RUN/snapshots/" | grep -q "^from$due-"; then
+        due=$((step / SNAP_EVERY * SNAP_EVERY))
+        # A run warm-started at OFFSET has no snapshot of the steps before it.
+        if [ "$due" -gt "$OFFSET" ] && [ "$step" -lt $STEPS ] \
+            && ! compgen -G "$RUN/snapshots/from$due-*" > /dev/null; then
             # cp reads one inode: the trainer's rename of a new checkpoint does not tear it.
             cp "$ck" "$RUN/snapshots/tmp.safetensors"
-            local s
             s=$(($(step_of "$RUN/snapshots/tmp.safetensors") + OFFSET))
             mv "$RUN/snapshots/tmp.safetensors" "$RUN/snapshots/from$due-step$s.safetensors"
-            score "$RUN/snapshots/from$due-step$s.safetensors" "$RUN/snapscore/step$s" drill_held
         fi
+        # Every snapshot, so that one whose scoring was stopped is scored again (score skips
+        # those with a summary).
+        for snap in "$RUN"/snapshots/from*-step*.safetensors; do
+            [ -f "$snap" ] || continue
+            s=${snap##*-step}
+            score "$snap" "$RUN/snapscore/step${s%.safetensors}" drill_held
+        done
         if [ "$step" -ge $STEPS ] && ! running "$ROOT/dpvl train"; then
             [ -f "$RUN/driller_fp16.safetensors" ] || "$ROOT/dpvl" export --checkpoint "$ck" \
                 --out "$RUN/driller_fp16.safetensors"
-            cp -n "$REPO/models/driller.safetensors" "$RUN/shipped_driller.safetensors"
+            [ -f "$RUN/shipped_driller.safetensors" ] \
+                || cp "$REPO/models/driller.safetensors" "$RUN/shipped_driller.safetensors"
             score "$RUN/driller_fp16.safetensors" "$RUN/score" \
                 "drill_held drill_proc drill_val drill_val_proc drill_lmo"
             score "$RUN/shipped_driller.safetensors" "$RUN/score_ensemble" \
@@ -122,42 +137,71 @@ start)
     [ -x "$ROOT/dpvl" ] || cp "${DPVL:-$REPO/target/release/dpvl}" "$ROOT/dpvl"
     DPVL=$ROOT/dpvl "$REPO/scripts/make_data.sh" driller "$ROOT/data" upright \
         train train_proc train_occ train_occ_proc held
-    if [ ! -f "$RUN/checkpoint.safetensors" ] && [ ! -f "$RUN/log.csv" ] \
-        && [ -f "$SAVED/resume.txt" ]; then
+    here=$OFFSET
+    [ -f "$RUN/checkpoint.safetensors" ] \
+        && here=$(($(step_of "$RUN/checkpoint.safetensors") + OFFSET))
+    saved=-1
+    [ -f "$SAVED/resume.txt" ] && read -r saved _ < "$SAVED/resume.txt"
+    if [ "$saved" -gt "$here" ]; then
+        # A machine that came back with an older run than the repo's: the repo's goes on.
+        if [ -f "$RUN/log.csv" ] || [ -f "$RUN/checkpoint.safetensors" ]; then
+            n=0
+            while [ -e "$RUN.older.$n" ]; do n=$((n + 1)); done
+            mv "$RUN" "$RUN.older.$n"
+            mkdir -p "$RUN"
+            echo "long_run.sh: this machine's run (step $here) is older than the resume point;" \
+                "kept as $RUN.older.$n"
+        fi
         read -r OFFSET LR < "$SAVED/resume.txt"
         echo "$OFFSET $LR" > "$RUN/offset"
-        echo "long_run.sh: no run here; going on from the resume point at step $OFFSET (rate $LR)"
+        echo "long_run.sh: going on from the resume point at step $OFFSET (rate $LR)"
+    elif [ -f "$RUN/checkpoint.safetensors" ]; then
+        echo "long_run.sh: resuming from step $here"
     fi
-    [ -f "$RUN/checkpoint.safetensors" ] && echo "long_run.sh: resuming from step" \
-        "$(($(step_of "$RUN/checkpoint.safetensors") + OFFSET))"
-    nohup "$0" _train "$ROOT" >> "$RUN/train.out" 2>&1 < /dev/null &
-    if ! running "long_run.sh _watch $ROOT"; then
+    if [ "$OFFSET" -ge $STEPS ]; then
+        # The whole cosine was run: its weights are the resume point; the watcher scores them.
+        [ -f "$RUN/driller_fp16.safetensors" ] \
+            || cp "$SAVED/resume.safetensors" "$RUN/driller_fp16.safetensors"
+    else
+        nohup "$0" _train "$ROOT" >> "$RUN/train.out" 2>&1 < /dev/null &
+    fi
+    if ! running "$WATCHER"; then
         nohup "$0" _watch "$ROOT" >> "$RUN/watch.out" 2>&1 < /dev/null &
     fi
     echo "long_run.sh: started; logs in $RUN/train.out and $RUN/watch.out"
     ;;
 stop)
-    pkill -f "long_run.sh _watch $ROOT" || true
+    pkill -f "$WATCHER" || true
     # A snapshot being scored: scored again from the start by the next `start`.
     pkill -f "score_models.sh $ROOT/data" || true
     pkill -f "$ROOT/dpvl (eval|export)" || true
     pkill -TERM -f "$ROOT/dpvl train" || true
     pkill -CONT -f "$ROOT/dpvl train" || true # a run paused (SIGSTOP) for a measurement
     while running "$ROOT/dpvl train"; do sleep 1; done
-    [ -f "$RUN/checkpoint.safetensors" ] && echo "long_run.sh: stopped at step" \
-        "$(($(step_of "$RUN/checkpoint.safetensors") + OFFSET))"
+    if [ -f "$RUN/checkpoint.safetensors" ]; then
+        echo "long_run.sh: stopped at step $(($(step_of "$RUN/checkpoint.safetensors") + OFFSET))"
+    fi
     ;;
 status)
     [ -f "$RUN/checkpoint.safetensors" ] \
         && echo "checkpoint: step $(($(step_of "$RUN/checkpoint.safetensors") + OFFSET))"
     running "$ROOT/dpvl train" && echo "training: running" || echo "training: not running"
-    running "long_run.sh _watch $ROOT" && echo "watcher: running" || echo "watcher: not running"
+    running "$WATCHER" && echo "watcher: running" || echo "watcher: not running"
     ;;
 save)
     ck=$RUN/checkpoint.safetensors
     [ -f "$ck" ] || { echo "long_run.sh: no checkpoint in $RUN" >&2; exit 1; }
     local_step=$(step_of "$ck")
-    # The rate of the step the checkpoint goes on with (log.csv: step, epoch, lr, ...).
+    # Within the warm-up the logged rate is a fraction of the cosine's: not one to go on at.
+    warmup=200
+    [ "$OFFSET" -gt 0 ] && warmup=100
+    [ "$local_step" -ge "$warmup" ] || {
+        echo "long_run.sh: step $local_step is within the run's $warmup-step warm-up;" \
+            "nothing saved" >&2
+        exit 1
+    }
+    # The rate of the last step run (log.csv: step, epoch, lr, ...; steps from 0, and the
+    # checkpoint's step is the next to run): one cosine step from the next one's.
     lr=$(awk -F, -v s="$local_step" '$1 == s - 1 { l = $3 } END { print l }' "$RUN/log.csv")
     [ -n "$lr" ] || { echo "long_run.sh: no rate for step $local_step in log.csv" >&2; exit 1; }
     mkdir -p "$SAVED"
@@ -167,5 +211,5 @@ save)
     ;;
 _train) train ;;
 _watch) watch ;;
-*) sed -n 2,27p "$0"; exit 2 ;;
+*) sed -n 2,28p "$0"; exit 2 ;;
 esac
