@@ -19,3 +19,13 @@ pub fn lmo_dir() -> Option<PathBuf> {
     eprintln!("skipping: no shared LM-O data at {}", dir.display());
     None
 }
+
+/// Makes a named pipe at `path`, for the tests that a reader refuses one (opening a pipe
+/// blocks until a writer comes, so a reader that took it would hang).
+pub fn make_fifo(path: &std::path::Path) {
+    let made = std::process::Command::new("mkfifo")
+        .arg(path)
+        .status()
+        .unwrap_or_else(|e| panic!("cannot run mkfifo: {e}"));
+    assert!(made.success(), "mkfifo {} failed", path.display());
+}

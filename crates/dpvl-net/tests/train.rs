@@ -289,11 +289,7 @@ fn a_pipe_in_a_training_set_is_refused_not_read() {
     let data = dataset(&dir, 3, Mode::Paste);
     let mkfifo = |p: &Path| {
         std::fs::remove_file(p).unwrap();
-        assert!(std::process::Command::new("mkfifo")
-            .arg(p)
-            .status()
-            .unwrap()
-            .success());
+        dpvl_data::testdata::make_fifo(p);
     };
     let within_a_timeout = |f: Box<dyn FnOnce() -> String + Send>| {
         let (tx, rx) = std::sync::mpsc::channel();

@@ -223,11 +223,7 @@ mod tests {
         let dir = std::env::temp_dir().join(format!("dpvl-bg-fifo-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();
         let fifo = dir.join("pipe.jpg");
-        assert!(std::process::Command::new("mkfifo")
-            .arg(&fifo)
-            .status()
-            .unwrap()
-            .success());
+        dpvl_data::testdata::make_fifo(&fifo);
         let bg = Backgrounds::from_folder(&dir).unwrap();
         let (tx, rx) = std::sync::mpsc::channel();
         std::thread::spawn(move || {

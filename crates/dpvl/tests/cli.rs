@@ -118,11 +118,7 @@ fn keypoints_of_bad_models_are_errors_naming_the_file() {
     );
     // A pipe would block the read forever and a device fill the memory: refused unread.
     let fifo = d.join("fifo.ply");
-    assert!(std::process::Command::new("mkfifo")
-        .arg(&fifo)
-        .status()
-        .unwrap()
-        .success());
+    dpvl_data::testdata::make_fifo(&fifo);
     for special in [fifo.to_str().unwrap(), "/dev/zero"] {
         fails_cleanly(
             &dpvl(&["keypoints", "--model", special], ""),
