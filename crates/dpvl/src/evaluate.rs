@@ -134,6 +134,13 @@ fn image_diagnostics(
     d
 }
 
+/// A box as BOP stores it (x, y, w, h) as corners (x0, y0, x1, y1), in f64: the file's
+/// integers may be anything, and their sum must not overflow.
+fn bop_box(b: [i64; 4]) -> dpvl_geometry::crop::BoxPx {
+    let b = b.map(|c| c as f64);
+    [b[0], b[1], b[0] + b[2], b[1] + b[3]]
+}
+
 /// The locator's box against the object's visible instances (boxes as BOP stores them:
 /// x, y, w, h).
 fn locator_check(
@@ -145,12 +152,7 @@ fn locator_check(
     let best_iou = p.located.map_or(0.0, |found| {
         visible
             .iter()
-            .map(|v| {
-                // In f64: the file's integers may be anything, and their sum must not overflow.
-                let b = v.bbox_visib.map(|c| c as f64);
-                let b = [b[0], b[1], b[0] + b[2], b[1] + b[3]];
-                dpvl_geometry::crop::box_iou(&found, &b)
-            })
+            .map(|v| dpvl_geometry::crop::box_iou(&found, &bop_box(v.bbox_visib)))
             .fold(0.0, f64::max)
     });
     LocatorCheck {
@@ -232,6 +234,11 @@ pub struct EvalArgs<'a> {
     pub device: tch::Device,
     pub precision: dpvl_net::precision::Precision,
     pub options: PredictOptions,
+    /// A zoom-in network is given the ground truth's visible box of the object's largest
+    /// instance in place of the locator's (`--oracle-box`): what the rest of the pipeline
+    /// scores when the locator is right, so the locator's cost is the difference. Images
+    /// where no instance shows use the locator.
+    pub oracle_box: bool,
     /// How many overlay images to write (spread over the images).
     pub overlays: usize,
     /// Score only the first this many images (per object) that show the object.
@@ -469,6 +476,7 @@ fn journal_settings(
         "device": format!("{:?}", a.device),
         "precision": format!("{:?}", a.precision),
         "options": format!("{:?}", a.options),
+        "oracle_box": a.oracle_box,
         "pnp": std::iter::once(a.options.pnp)
             .chain(other_modes.iter().map(|m| m.0))
             .map(|m| m.to_string())
@@ -778,8 +786,25 @@ fn score_image(
             return Ok(record);
         }
     };
+    // The visible boxes of this object's instances that show at all.
+    let visible: Vec<&dpvl_data::bop::GtInfo> = im
+        .instances
+        .iter()
+        .enumerate()
+        .filter(|(_, g)| g.obj_id == obj_id)
+        .filter_map(|(i, _)| im.info.as_ref().map(|info| &info[i]))
+        .filter(|info| info.px_count_visib > 0)
+        .collect();
+    let options = PredictOptions {
+        given_box: visible
+            .iter()
+            .max_by_key(|v| v.px_count_visib)
+            .filter(|_| a.oracle_box)
+            .map(|v| bop_box(v.bbox_visib)),
+        ..a.options.clone()
+    };
     let p = predictor
-        .predict(&img, &camera, &a.options)
+        .predict(&img, &camera, &options)
         .with_context(|| format!("scene {} image {}", scene.id, im.im_id))?;
     let gt = im
         .instances
@@ -787,15 +812,6 @@ fn score_image(
         .find(|g| g.obj_id == obj_id)
         .map(|g| g.pose);
     if predictor.zoom.is_some() && a.options.zoom {
-        // The visible boxes of this object's instances that show at all.
-        let visible: Vec<&dpvl_data::bop::GtInfo> = im
-            .instances
-            .iter()
-            .enumerate()
-            .filter(|(_, g)| g.obj_id == obj_id)
-            .filter_map(|(i, _)| im.info.as_ref().map(|info| &info[i]))
-            .filter(|info| info.px_count_visib > 0)
-            .collect();
         record.locator = Some(locator_check(&p, &visible, (scene.id, im.im_id)));
     }
     if let Some(gt) = &gt {
@@ -812,7 +828,7 @@ fn score_image(
     for (mode, _) in other_modes {
         let options = PredictOptions {
             pnp: *mode,
-            ..a.options.clone()
+            ..options.clone()
         };
         record
             .modes
@@ -995,6 +1011,7 @@ mod tests {
                 device: tch::Device::Cpu,
                 precision: Default::default(),
                 options: PredictOptions::default(),
+                oracle_box: false,
                 overlays: 0,
                 max_images: None,
                 progress: false,

@@ -80,6 +80,11 @@ pub struct PredictOptions {
     /// Zoom-in: how many more windows on the found object, at other scales and rotations,
     /// join the vote (test-time augmentation; 0: the one window).
     pub test_time_windows: usize,
+    /// Zoom-in: the object's visible box in the image (x0, y0, x1, y1 in pixels), given in
+    /// place of the locator's candidates: from a detector of one's own, or the ground truth's
+    /// box (`eval --oracle-box`, which tells what the locator costs). The window is still
+    /// redrawn on the zoomed mask's box (`zoom_refinements`).
+    pub given_box: Option<BoxPx>,
     /// After PnP, move the object along PnP's ray to where its rendered silhouette fits the
     /// predicted mask best (`silhouette_depth`; only with [`Predictor::silhouette_model`]).
     pub silhouette_depth: Option<DepthSearch>,
@@ -106,6 +111,7 @@ impl Default for PredictOptions {
             locator_scales: Vec::new(),
             zoom_input: None,
             test_time_windows: 0,
+            given_box: None,
             silhouette_depth: Some(DepthSearch::default()),
             whole_mask_below: f64::INFINITY,
         }
@@ -423,15 +429,21 @@ impl Predictor {
                 true => vec![rule.locator_scale],
                 false => opts.locator_scales.clone(),
             };
-            let mut candidates = Vec::new();
-            for s in scales {
-                candidates.extend(locate_with(
-                    image,
-                    s,
-                    &outputs,
-                    opts.locator_candidates.max(1),
-                )?);
-            }
+            let candidates = match opts.given_box {
+                Some(b) => vec![checked_box(b, (w, h))?],
+                None => {
+                    let mut found = Vec::new();
+                    for s in scales {
+                        found.extend(locate_with(
+                            image,
+                            s,
+                            &outputs,
+                            opts.locator_candidates.max(1),
+                        )?);
+                    }
+                    found
+                }
+            };
             // Each of the locator's candidates is zoomed in on and voted in, and the one whose
             // vectors agree best (the mean inlier ratio of the votes) wins: clutter that
             // fooled the half-scale view rarely gives a consistent field at full detail.
@@ -892,6 +904,18 @@ pub enum View<'a> {
     Scaled { sx: f64, sy: f64 },
     /// A zoom-in window: `crop.forward` maps image points to input points.
     Crop(&'a Crop),
+}
+
+/// A given box, if it is one that overlaps the image.
+fn checked_box(b: BoxPx, (w, h): (u32, u32)) -> Result<BoxPx> {
+    let [x0, y0, x1, y1] = b;
+    if !(b.iter().all(|v| v.is_finite()) && x0 < x1 && y0 < y1) {
+        bail!("the given box {b:?} is no box: expected finite x0 < x1 and y0 < y1");
+    }
+    if x1 <= 0.0 || y1 <= 0.0 || x0 >= w as f64 || y0 >= h as f64 {
+        bail!("the given box {b:?} lies outside the {w}x{h} image");
+    }
+    Ok(b)
 }
 
 /// The outputs, if they have the sizes a `size` input gives: a stand-in for the network may

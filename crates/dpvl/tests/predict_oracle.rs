@@ -802,3 +802,61 @@ fn an_ensemble_averages_its_networks() {
     assert!(e.contains("of one object"), "{e}");
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+/// A box given in place of the locator's (`PredictOptions::given_box`, as `eval --oracle-box`
+/// gives the ground truth's) is where the window goes: with a locator that sees nothing, the
+/// object is not found, and with its true box given it comes back at the true pose. A box
+/// that is no box, or lies off the image, is an error naming it.
+#[test]
+fn a_given_box_stands_in_for_the_locator() {
+    let predictor = shipped_ape();
+    let camera = predictor.training_camera().unwrap();
+    let image = RgbImage::new(camera.width, camera.height);
+    for gt in poses() {
+        let truth = Truth::new(&predictor, &camera, &gt);
+        // Blind at the locator's scale, perfect in the zoomed windows.
+        let blind = |input: &RgbImage, view: View| match view {
+            View::Scaled { .. } => {
+                let n = (input.width() * input.height()) as usize;
+                Ok(NetworkOutputs::visible(vec![false; n], vec![0.0; 18 * n]))
+            }
+            _ => truth.outputs(input, view),
+        };
+        let missed = predictor
+            .predict_with(&image, &camera, &PredictOptions::default(), blind)
+            .unwrap();
+        assert!(missed.estimate.is_err(), "the blind locator finds nothing");
+        let (_, truth_box) = dpvl::predict::component_boxes(
+            &truth.mask,
+            camera.width as usize,
+            camera.height as usize,
+        )[0];
+        let given = PredictOptions {
+            given_box: Some(truth_box),
+            ..Default::default()
+        };
+        let p = predictor
+            .predict_with(&image, &camera, &given, blind)
+            .unwrap();
+        let pose = p.estimate.expect("found in the given box").pose;
+        let (r, t) = (pose.rotation_error_deg(&gt), pose.translation_error(&gt));
+        assert!(r < 1e-3 && t < 1e-3, "{r} deg, {t} mm off");
+    }
+    let w = camera.width as f64;
+    for (b, want) in [
+        ([10.0, 10.0, 10.0, 50.0], "is no box"),
+        ([f64::NAN, 10.0, 40.0, 50.0], "is no box"),
+        ([w + 5.0, 10.0, w + 50.0, 50.0], "outside the"),
+        ([-90.0, -90.0, -10.0, -10.0], "outside the"),
+    ] {
+        let opts = PredictOptions {
+            given_box: Some(b),
+            ..Default::default()
+        };
+        let e = predictor
+            .predict_with(&image, &camera, &opts, |_, _| unreachable!("never run"))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains(want), "{b:?}: {e}");
+    }
+}

@@ -182,6 +182,7 @@ fn demo(
                 pnp: modes[0],
                 ..Default::default()
             },
+            oracle_box: false,
             overlays: 6,
             max_images: None,
             progress: true,

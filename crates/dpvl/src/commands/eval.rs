@@ -50,6 +50,11 @@ pub struct Args {
     /// once per image), into OUT/pnp_MODE/.
     #[arg(long)]
     pub both_pnp: bool,
+    /// With --checkpoint, a zoom-in model: give it the ground truth's visible box of the
+    /// object in place of its locator's (a diagnostic: the difference from a plain run is
+    /// what the locator costs).
+    #[arg(long, requires = "checkpoint")]
+    pub oracle_box: bool,
     /// With --checkpoint: go on from where a stopped run into --out left off (its
     /// progress.jsonl), when it ran with the same checkpoints, dataset and flags; the images it
     /// scored are not run again.
@@ -117,6 +122,7 @@ fn eval_checkpoints(a: &Args) -> Result<()> {
             device,
             precision,
             options,
+            oracle_box: a.oracle_box,
             overlays: a.overlays,
             max_images: a.max_images,
             progress: !a.json,

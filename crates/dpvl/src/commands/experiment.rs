@@ -570,6 +570,7 @@ fn run_variant(
             device: a.device,
             precision,
             options: options.clone(),
+            oracle_box: false,
             overlays: 4,
             max_images,
             progress: true,

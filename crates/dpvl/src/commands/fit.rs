@@ -227,6 +227,7 @@ pub fn run(a: Args, interrupt: &crate::interrupt::Interrupt) -> Result<()> {
             device,
             precision,
             options: PredictOptions::default(),
+            oracle_box: false,
             overlays: 6,
             max_images: None,
             progress: true,
