@@ -75,6 +75,53 @@ fn dpvl_predict_runs_on_the_shipped_model() {
     assert_eq!(j["obj_id"], 1);
     assert!(j["found"].is_boolean(), "{j}");
     assert!(overlay.is_file());
+    // --box, a detector's box: the true one gives the ape, and the window goes there (the
+    // located box is the zoomed mask's, near the given one); an empty corner finds nothing.
+    let info = &ds.scenes[0].images[&0].info.as_ref().unwrap()[0];
+    let [x, y, w, h] = info.bbox_visib.map(|v| v as f64);
+    let truth = [x, y, x + w, y + h];
+    let with_box = |b: &str| {
+        std::process::Command::new(env!("CARGO_BIN_EXE_dpvl"))
+            .args([
+                "predict",
+                "--checkpoint",
+                dpvl::assets::SHIPPED_APE,
+                "--image",
+            ])
+            .arg(&image)
+            .arg("--out")
+            .arg(&overlay)
+            .args(["--box", b])
+            .output()
+            .unwrap()
+    };
+    let out = with_box(&format!(
+        "{},{},{},{}",
+        truth[0], truth[1], truth[2], truth[3]
+    ));
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let j: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(j["found"], true, "{j}");
+    let located: [f64; 4] = serde_json::from_value(j["located"].clone()).unwrap();
+    let iou = dpvl_geometry::crop::box_iou(&located, &truth);
+    assert!(iou > 0.7, "located {located:?}, truth {truth:?}");
+    let out = with_box("0,0,24,24");
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let j: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(j["found"], false, "{j}");
+    // Not a box, or not in the image: a clear error before anything runs (or after loading).
+    let out = with_box("1,2,3");
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("expected 4 numbers"));
+    common::fails_cleanly(&with_box("700,10,800,60"), "outside the 640x480 image");
     std::fs::remove_dir_all(&dir).unwrap();
 }
 

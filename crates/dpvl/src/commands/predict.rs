@@ -3,7 +3,7 @@
 
 use super::common::{bar, refuse_to_overwrite, PredictFlags};
 use crate::overlay::write_overlay;
-use crate::predict::{read_camera, read_pose, Prediction, Predictor};
+use crate::predict::{read_camera, read_pose, PredictOptions, Prediction, Predictor};
 use crate::silhouette_depth::SilhouetteModel;
 use anyhow::{bail, Context, Result};
 use dpvl_data::bop::read_rgb;
@@ -47,6 +47,10 @@ pub struct PredictionJson {
     pub score: Option<f64>,
     pub keypoints: Vec<KeypointJson>,
     pub foreground_pixels: usize,
+    /// A zoom-in model's box of the object (x0, y0, x1, y1 px): the locator's, or `--box`
+    /// as the zoomed mask redrew it.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub located: Option<[f64; 4]>,
     pub timings_ms: crate::predict::Timings,
     #[serde(skip_serializing_if = "Option::is_none")]
     pub gt_errors: Option<GtErrorsJson>,
@@ -107,6 +111,7 @@ pub fn to_json(
             })
             .unwrap_or_default(),
         foreground_pixels: p.foreground_pixels,
+        located: p.located,
         timings_ms: p.timings,
         gt_errors,
         overlay: None,
@@ -169,8 +174,24 @@ pub struct Args {
     /// --checkpoint's (an ensemble; one more network run per file).
     #[arg(long, num_args = 1..)]
     pub ensemble: Vec<PathBuf>,
+    /// With --image: the object's box in the image, `X0,Y0,X1,Y1` in pixels (from a detector
+    /// of your own): a zoom-in model looks there instead of locating the object itself.
+    #[arg(long = "box", value_parser = parse_box, conflicts_with_all = ["images", "no_zoom"])]
+    pub object_box: Option<[f64; 4]>,
     #[command(flatten)]
     pub flags: PredictFlags,
+}
+
+/// `--box`'s four comma-separated numbers (whether they make a box in the image is checked
+/// against the image).
+fn parse_box(s: &str) -> Result<[f64; 4], String> {
+    let v: Vec<f64> = s
+        .split(',')
+        .map(|x| x.trim().parse::<f64>())
+        .collect::<Result<_, _>>()
+        .map_err(|e| format!("'{s}': {e}"))?;
+    v.try_into()
+        .map_err(|v: Vec<f64>| format!("'{s}': expected 4 numbers (x0,y0,x1,y1), got {}", v.len()))
 }
 
 /// The checkpoint, with the mesh for the silhouette's depth refinement when --model gives one.
@@ -214,10 +235,20 @@ pub fn run(a: Args) -> Result<()> {
             let inputs: Vec<&Path> = inputs.into_iter().flatten().map(|p| p.as_path()).collect();
             refuse_to_overwrite(&overlay_path, &inputs)?;
             let predictor = load_predictor(&a, device, precision)?;
+            if a.object_box.is_some() && predictor.zoom.is_none() {
+                bail!(
+                    "--box is for a zoom-in model; {} sees the whole image",
+                    a.checkpoint.display()
+                );
+            }
             let gt = a.gt.as_deref().map(read_pose).transpose()?;
             let img = read_rgb(image)?;
             let camera = camera_for(&predictor, a.camera.as_deref(), image, img.dimensions())?;
-            let p = predictor.predict(&img, &camera, &a.flags.options())?;
+            let options = PredictOptions {
+                given_box: a.object_box,
+                ..a.flags.options()
+            };
+            let p = predictor.predict(&img, &camera, &options)?;
             write_overlay(&predictor, &img, &camera, &p, gt.as_ref(), &overlay_path)?;
             let mut j = to_json(&predictor, image, &p, &camera, gt.as_ref());
             j.overlay = Some(overlay_path.display().to_string());
