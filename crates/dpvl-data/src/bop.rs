@@ -397,10 +397,15 @@ pub fn read_image(path: &Path) -> Result<image::DynamicImage> {
         .map_err(|e| DataError::new(path, format!("cannot decode image: {e}")))
 }
 
-/// An image's width and height, from its header alone (a pipe or a device refused unread).
+/// An image's width and height, from its header alone, its format guessed from its content
+/// as [`read_image`] guesses it (a pipe or a device refused unread).
 pub fn read_image_size(path: &Path) -> Result<(u32, u32)> {
     crate::error::check_regular_file(path)?;
-    image::image_dimensions(path)
+    image::ImageReader::open(path)
+        .map_err(|e| DataError::new(path, format!("cannot open image: {e}")))?
+        .with_guessed_format()
+        .map_err(|e| DataError::new(path, format!("cannot read image: {e}")))?
+        .into_dimensions()
         .map_err(|e| DataError::new(path, format!("cannot read the image's size: {e}")))
 }
 

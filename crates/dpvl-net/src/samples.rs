@@ -90,6 +90,8 @@ impl TrainingSet {
                 let rgb = scene.rgb_path(im.im_id)?;
                 let mask_visib = scene.mask_path("mask_visib", im.im_id, gt_idx);
                 let mask_full = scene.mask_path("mask", im.im_id, gt_idx);
+                // A pipe there would block the load: refused by name, not called missing.
+                dpvl_data::error::check_regular_file(&mask_visib)?;
                 if !mask_visib.is_file() {
                     bail!("{}: missing visible mask (render masks with `dpvl render-gt --dataset {}`)", mask_visib.display(), dir.display());
                 }

@@ -134,11 +134,13 @@ fn image_diagnostics(
     d
 }
 
-/// A box as BOP stores it (x, y, w, h) as corners (x0, y0, x1, y1), in f64: the file's
-/// integers may be anything, and their sum must not overflow.
+/// A box as BOP stores it (x, y, w, h, where w and h are the last pixel's index less the
+/// first's, as bop_toolkit's `calc_2d_bbox` and `dpvl synth` write them) as the pixel edges
+/// (x0, y0, x1, y1) the pipeline's boxes are, in f64: the file's integers may be anything,
+/// and their sum must not overflow.
 fn bop_box(b: [i64; 4]) -> dpvl_geometry::crop::BoxPx {
     let b = b.map(|c| c as f64);
-    [b[0], b[1], b[0] + b[2], b[1] + b[3]]
+    [b[0], b[1], b[0] + b[2] + 1.0, b[1] + b[3] + 1.0]
 }
 
 /// The locator's box against the object's visible instances (boxes as BOP stores them:
@@ -235,9 +237,11 @@ pub struct EvalArgs<'a> {
     pub precision: dpvl_net::precision::Precision,
     pub options: PredictOptions,
     /// A zoom-in network is given the ground truth's visible box of the object's largest
-    /// instance in place of the locator's (`--oracle-box`): what the rest of the pipeline
-    /// scores when the locator is right, so the locator's cost is the difference. Images
-    /// where no instance shows use the locator.
+    /// instance in place of the locator's (`--oracle-box`; it replaces `options.given_box`):
+    /// what the rest of the pipeline scores when the locator is right, so the locator's cost
+    /// is the difference. The locator check then scores the window's last box. Images with no
+    /// visible instance, no scene_gt_info.json, or a box that is none in the image (a
+    /// corrupt file) use the locator, with a warning for the last.
     pub oracle_box: bool,
     /// How many overlay images to write (spread over the images).
     pub overlays: usize,
@@ -630,6 +634,15 @@ pub fn evaluate_checkpoints_in_modes(
     if predictors.is_empty() {
         bail!("none of the checkpoints is for the objects asked for");
     }
+    if let Some(p) = predictors
+        .iter()
+        .find(|p| a.oracle_box && (p.zoom.is_none() || !a.options.zoom))
+    {
+        bail!(
+            "--oracle-box replaces a zoom-in model's locator, and the model of object {} runs on the whole image",
+            p.meta.obj_id
+        );
+    }
     let obj_ids: Vec<u32> = predictors.iter().map(|p| p.meta.obj_id).collect();
     for out in std::iter::once(a.out).chain(other_modes.iter().map(|m| m.1)) {
         claim_output(out)?;
@@ -774,7 +787,7 @@ fn score_image(
     // A missing image is scored like an undecodable one, and so is one that does not fit
     // its camera (another size than camera.json gives, or an unusable cam_K): one bad file
     // costs one miss, not the run and every prediction made before it.
-    let (img, camera) = match read_image(ds, scene, im) {
+    let (img, camera) = match read_scene_image(ds, scene, im) {
         Ok(read) => read,
         Err(e) => {
             record.unreadable = Some(format!("{e:#}"));
@@ -795,14 +808,20 @@ fn score_image(
         .filter_map(|(i, _)| im.info.as_ref().map(|info| &info[i]))
         .filter(|info| info.px_count_visib > 0)
         .collect();
-    let options = PredictOptions {
-        given_box: visible
-            .iter()
-            .max_by_key(|v| v.px_count_visib)
-            .filter(|_| a.oracle_box)
-            .map(|v| bop_box(v.bbox_visib)),
-        ..a.options.clone()
-    };
+    let mut options = a.options.clone();
+    if a.oracle_box {
+        let truth = visible.iter().max_by_key(|v| v.px_count_visib);
+        options.given_box = truth.map(|v| bop_box(v.bbox_visib)).filter(|b| {
+            let ok = crate::predict::checked_box(*b, img.dimensions()).is_ok();
+            if !ok {
+                eprintln!(
+                    "warning: scene {} image {}: scene_gt_info.json's bbox_visib {b:?} is no box in the image; the locator looks instead",
+                    scene.id, im.im_id
+                );
+            }
+            ok
+        });
+    }
     let p = predictor
         .predict(&img, &camera, &options)
         .with_context(|| format!("scene {} image {}", scene.id, im.im_id))?;
@@ -842,7 +861,7 @@ fn score_image(
 
 /// An image of `ds` and its camera, or why it cannot be scored: missing, undecodable, or
 /// another size than the dataset's camera (its camera.json, or 640x480 without one).
-fn read_image(
+fn read_scene_image(
     ds: &BopDataset,
     scene: &dpvl_data::bop::Scene,
     im: &dpvl_data::bop::SceneImage,
@@ -1105,11 +1124,16 @@ mod tests {
             sums.count_location(&c);
             c
         };
-        // On the large instance, shifted by a quarter of its width: IoU 30/50.
+        // On the large instance (pixels 100-140 by 100-120: edges 100-141 by 100-121),
+        // shifted by 10 px: IoU 651/1071.
         let mut p = prediction(&truth, None);
-        p.located = Some([110.0, 100.0, 150.0, 120.0]);
+        p.located = Some([110.0, 100.0, 151.0, 121.0]);
         let c = add_location(&p, (3, 7));
-        assert!((c.best_iou - 0.6).abs() < 1e-12, "{}", c.best_iou);
+        assert!(
+            (c.best_iou - 31.0 * 21.0 / (2.0 * 41.0 * 21.0 - 31.0 * 21.0)).abs() < 1e-12,
+            "{}",
+            c.best_iou
+        );
         assert_eq!((c.scene_id, c.im_id, c.px_count_visib), (3, 7, 700));
         assert!((c.visib_fract - 0.9).abs() < 1e-12);
         // On clutter: no overlap, a false positive.

@@ -411,6 +411,9 @@ impl Predictor {
             }
             check_input(side).map_err(|e| anyhow::anyhow!("zoom input {e}"))?;
         }
+        if opts.given_box.is_some() && !(self.zoom.is_some() && opts.zoom) {
+            bail!("a given box is for a zoom-in model run with its zoom (this run sees the whole image)");
+        }
         let mut timings = Timings::default();
         let t0 = Instant::now();
         if let (Some(rule), true) = (&self.zoom, opts.zoom) {
@@ -907,7 +910,7 @@ pub enum View<'a> {
 }
 
 /// A given box, if it is one that overlaps the image.
-fn checked_box(b: BoxPx, (w, h): (u32, u32)) -> Result<BoxPx> {
+pub(crate) fn checked_box(b: BoxPx, (w, h): (u32, u32)) -> Result<BoxPx> {
     let [x0, y0, x1, y1] = b;
     if !(b.iter().all(|v| v.is_finite()) && x0 < x1 && y0 < y1) {
         bail!("the given box {b:?} is no box: expected finite x0 < x1 and y0 < y1");

@@ -76,7 +76,9 @@ fn dpvl_predict_runs_on_the_shipped_model() {
     assert!(j["found"].is_boolean(), "{j}");
     assert!(overlay.is_file());
     // --box, a detector's box: the true one gives the ape, and the window goes there (the
-    // located box is the zoomed mask's, near the given one); an empty corner finds nothing.
+    // located box is the zoomed mask's, near the given one); an empty corner finds nothing
+    // (the half that fails if --box is ignored: the locator alone finds this ape). A box
+    // reaching off the image's edge is still a box (and not read as a flag).
     let info = &ds.scenes[0].images[&0].info.as_ref().unwrap()[0];
     let [x, y, w, h] = info.bbox_visib.map(|v| v as f64);
     let truth = [x, y, x + w, y + h];
@@ -118,6 +120,12 @@ fn dpvl_predict_runs_on_the_shipped_model() {
     let j: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     assert_eq!(j["found"], false, "{j}");
     // Not a box, or not in the image: a clear error before anything runs (or after loading).
+    let out = with_box("-5,-5,24,24");
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     let out = with_box("1,2,3");
     assert_eq!(out.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&out.stderr).contains("expected 4 numbers"));
@@ -366,4 +374,65 @@ fn the_shipped_driller_is_an_fp16_zoom_in_model_at_128() {
     assert_eq!(meta.zoom_input, None, "it predicts at its training side");
     let p = Predictor::load(std::path::Path::new(path), Device::Cpu, Precision::Fp32).unwrap();
     assert_eq!(p.zoom.map(|r| r.input), Some(128));
+}
+
+/// `eval --oracle-box --zoom-refinements 0`: each image's window is the ground truth's visible
+/// box, so the box the locator check reports is that box exactly (IoU 1 with the truth, which
+/// the locator's own box is not); a corrupt box is a warning and the locator, not an abort;
+/// and the flag with --no-zoom is a usage error.
+#[test]
+fn eval_with_the_oracle_box_looks_where_the_truth_is() {
+    let dir = std::env::temp_dir().join(format!("dpvl-oracle-box-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let data = dir.join("data");
+    let ds = common::procedural_ape_images(&data, 3, 4_000_117);
+    let eval = |out: &str, extra: &[&str]| {
+        let out = dir.join(out);
+        let mut args = vec![
+            "eval",
+            "--checkpoint",
+            dpvl::assets::SHIPPED_APE,
+            "--json",
+            "--dataset",
+            data.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+        ];
+        args.extend_from_slice(extra);
+        common::dpvl(&args)
+    };
+    let ious = |j: &serde_json::Value| -> Vec<f64> {
+        j["locator_checks"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|c| c["best_iou"].as_f64().unwrap())
+            .collect()
+    };
+    let own: serde_json::Value = serde_json::from_str(&common::ok(&eval("own", &[]))).unwrap();
+    let oracle: serde_json::Value = serde_json::from_str(&common::ok(&eval(
+        "oracle",
+        &["--oracle-box", "--zoom-refinements", "0"],
+    )))
+    .unwrap();
+    assert_eq!(ious(&oracle), vec![1.0; 3], "{oracle}");
+    assert!(ious(&own).iter().any(|&i| i < 1.0), "{own}");
+    // A corrupt visible box in one image: that image falls back on the locator.
+    let info_path = ds.scenes[0].dir.join("scene_gt_info.json");
+    let mut info: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&info_path).unwrap()).unwrap();
+    info["1"][0]["bbox_visib"] = serde_json::json!([5000, 5000, 10, 10]);
+    std::fs::write(&info_path, info.to_string()).unwrap();
+    let o = eval("corrupt", &["--oracle-box"]);
+    let j: serde_json::Value = serde_json::from_str(&common::ok(&o)).unwrap();
+    assert_eq!(j["images"], 3, "{j}");
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        err.contains("image 1: scene_gt_info.json's bbox_visib"),
+        "{err}"
+    );
+    let o = eval("whole", &["--oracle-box", "--no-zoom"]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("cannot be used with"));
+    std::fs::remove_dir_all(&dir).unwrap();
 }

@@ -51,9 +51,10 @@ pub struct Args {
     #[arg(long)]
     pub both_pnp: bool,
     /// With --checkpoint, a zoom-in model: give it the ground truth's visible box of the
-    /// object in place of its locator's (a diagnostic: the difference from a plain run is
-    /// what the locator costs).
-    #[arg(long, requires = "checkpoint")]
+    /// object (scene_gt_info.json) in place of its locator's (a diagnostic: the difference
+    /// from a plain run is what the locator costs; the locator line then scores the window's
+    /// last box, see --zoom-refinements).
+    #[arg(long, requires = "checkpoint", conflicts_with = "no_zoom")]
     pub oracle_box: bool,
     /// With --checkpoint: go on from where a stopped run into --out left off (its
     /// progress.jsonl), when it ran with the same checkpoints, dataset and flags; the images it

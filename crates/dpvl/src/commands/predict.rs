@@ -176,7 +176,8 @@ pub struct Args {
     pub ensemble: Vec<PathBuf>,
     /// With --image: the object's box in the image, `X0,Y0,X1,Y1` in pixels (from a detector
     /// of your own): a zoom-in model looks there instead of locating the object itself.
-    #[arg(long = "box", value_parser = parse_box, conflicts_with_all = ["images", "no_zoom"])]
+    #[arg(long = "box", value_parser = parse_box, allow_hyphen_values = true,
+          conflicts_with_all = ["images", "no_zoom"])]
     pub object_box: Option<[f64; 4]>,
     #[command(flatten)]
     pub flags: PredictFlags,
