@@ -388,11 +388,7 @@ impl Scene {
 /// its name. The one way the pipeline opens an image (photos, masks, backgrounds): a pipe or a
 /// device is refused unread, where `image::open` would block on it forever.
 pub fn read_image(path: &Path) -> Result<image::DynamicImage> {
-    crate::error::check_regular_file(path)?;
-    image::ImageReader::open(path)
-        .map_err(|e| DataError::new(path, format!("cannot open image: {e}")))?
-        .with_guessed_format()
-        .map_err(|e| DataError::new(path, format!("cannot read image: {e}")))?
+    image_reader(path)?
         .decode()
         .map_err(|e| DataError::new(path, format!("cannot decode image: {e}")))
 }
@@ -400,13 +396,18 @@ pub fn read_image(path: &Path) -> Result<image::DynamicImage> {
 /// An image's width and height, from its header alone, its format guessed from its content
 /// as [`read_image`] guesses it (a pipe or a device refused unread).
 pub fn read_image_size(path: &Path) -> Result<(u32, u32)> {
+    image_reader(path)?
+        .into_dimensions()
+        .map_err(|e| DataError::new(path, format!("cannot read the image's size: {e}")))
+}
+
+/// A reader of a regular file, its format guessed from its first bytes.
+fn image_reader(path: &Path) -> Result<image::ImageReader<std::io::BufReader<std::fs::File>>> {
     crate::error::check_regular_file(path)?;
     image::ImageReader::open(path)
         .map_err(|e| DataError::new(path, format!("cannot open image: {e}")))?
         .with_guessed_format()
-        .map_err(|e| DataError::new(path, format!("cannot read image: {e}")))?
-        .into_dimensions()
-        .map_err(|e| DataError::new(path, format!("cannot read the image's size: {e}")))
+        .map_err(|e| DataError::new(path, format!("cannot read image: {e}")))
 }
 
 /// Loads an 8-bit RGB image. Grayscale images are an error (a colour network cannot use

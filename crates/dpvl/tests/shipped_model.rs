@@ -54,18 +54,22 @@ fn dpvl_predict_runs_on_the_shipped_model() {
     let ds = common::procedural_ape_images(&dir, 1, 4_000_091);
     let image = ds.scenes[0].rgb_path(0).unwrap();
     let overlay = dir.join("overlay.png");
-    let out = std::process::Command::new(env!("CARGO_BIN_EXE_dpvl"))
-        .args([
-            "predict",
-            "--checkpoint",
-            dpvl::assets::SHIPPED_APE,
-            "--image",
-        ])
-        .arg(&image)
-        .arg("--out")
-        .arg(&overlay)
-        .output()
-        .unwrap();
+    let predict = |extra: &[&str]| {
+        std::process::Command::new(env!("CARGO_BIN_EXE_dpvl"))
+            .args([
+                "predict",
+                "--checkpoint",
+                dpvl::assets::SHIPPED_APE,
+                "--image",
+            ])
+            .arg(&image)
+            .arg("--out")
+            .arg(&overlay)
+            .args(extra)
+            .output()
+            .unwrap()
+    };
+    let out = predict(&[]);
     assert!(
         out.status.success(),
         "{}",
@@ -81,22 +85,8 @@ fn dpvl_predict_runs_on_the_shipped_model() {
     // reaching off the image's edge is still a box (and not read as a flag).
     let info = &ds.scenes[0].images[&0].info.as_ref().unwrap()[0];
     let [x, y, w, h] = info.bbox_visib.map(|v| v as f64);
-    let truth = [x, y, x + w, y + h];
-    let with_box = |b: &str| {
-        std::process::Command::new(env!("CARGO_BIN_EXE_dpvl"))
-            .args([
-                "predict",
-                "--checkpoint",
-                dpvl::assets::SHIPPED_APE,
-                "--image",
-            ])
-            .arg(&image)
-            .arg("--out")
-            .arg(&overlay)
-            .args(["--box", b])
-            .output()
-            .unwrap()
-    };
+    let truth = [x, y, x + w + 1.0, y + h + 1.0]; // BOP's w: the last pixel less the first
+    let with_box = |b: &str| predict(&["--box", b]);
     let out = with_box(&format!(
         "{},{},{},{}",
         truth[0], truth[1], truth[2], truth[3]

@@ -113,6 +113,25 @@ pub fn parse_nonzero(s: &str) -> std::result::Result<usize, String> {
     }
 }
 
+/// A clap parser's core for `N` comma-separated numbers (`--jitter`, `--box`); `names` says
+/// what they are in the message when the count is wrong.
+pub fn parse_numbers<T: std::str::FromStr, const N: usize>(
+    s: &str,
+    names: &str,
+) -> std::result::Result<[T; N], String>
+where
+    T::Err: std::fmt::Display,
+{
+    let v: Vec<T> = s
+        .split(',')
+        .map(|x| x.trim().parse::<T>())
+        .collect::<std::result::Result<_, _>>()
+        .map_err(|e| format!("'{s}': {e}"))?;
+    let n = v.len();
+    v.try_into()
+        .map_err(|_| format!("'{s}': expected {N} numbers ({names}), got {n}"))
+}
+
 /// The most repetitions a benchmark takes: far more than any timing needs, and few enough
 /// that counting them cannot overflow or allocate absurdly.
 pub const MAX_REPEATS: usize = 100_000;

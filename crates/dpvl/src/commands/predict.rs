@@ -186,13 +186,7 @@ pub struct Args {
 /// `--box`'s four comma-separated numbers (whether they make a box in the image is checked
 /// against the image).
 fn parse_box(s: &str) -> Result<[f64; 4], String> {
-    let v: Vec<f64> = s
-        .split(',')
-        .map(|x| x.trim().parse::<f64>())
-        .collect::<Result<_, _>>()
-        .map_err(|e| format!("'{s}': {e}"))?;
-    v.try_into()
-        .map_err(|v: Vec<f64>| format!("'{s}': expected 4 numbers (x0,y0,x1,y1), got {}", v.len()))
+    super::common::parse_numbers(s, "x0,y0,x1,y1")
 }
 
 /// The checkpoint, with the mesh for the silhouette's depth refinement when --model gives one.

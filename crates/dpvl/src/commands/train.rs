@@ -169,17 +169,7 @@ fn cosine_to_budget(a: &Args) -> Result<bool> {
 /// `--jitter`'s four comma-separated numbers (their ranges are checked with the rest of the
 /// run's settings).
 fn parse_jitter(s: &str) -> Result<[f32; 4], String> {
-    let v: Vec<f32> = s
-        .split(',')
-        .map(|x| x.trim().parse::<f32>())
-        .collect::<Result<_, _>>()
-        .map_err(|e| format!("'{s}': {e}"))?;
-    v.try_into().map_err(|v: Vec<f32>| {
-        format!(
-            "'{s}': expected 4 numbers (brightness,contrast,saturation,hue), got {}",
-            v.len()
-        )
-    })
+    super::common::parse_numbers(s, "brightness,contrast,saturation,hue")
 }
 
 pub fn run(a: Args, interrupt: &crate::interrupt::Interrupt) -> Result<()> {
