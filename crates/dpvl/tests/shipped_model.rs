@@ -123,6 +123,26 @@ fn dpvl_predict_runs_on_the_shipped_model() {
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
+/// `dpvl eval --json` of the shipped ape on `data` into `out`, with `extra` flags.
+fn eval_shipped_ape(
+    data: &std::path::Path,
+    out: &std::path::Path,
+    extra: &[&str],
+) -> std::process::Output {
+    let mut args = vec![
+        "eval",
+        "--checkpoint",
+        dpvl::assets::SHIPPED_APE,
+        "--json",
+        "--dataset",
+        data.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ];
+    args.extend_from_slice(extra);
+    common::dpvl(&args)
+}
+
 /// `dpvl eval --checkpoint` over a dataset with a corrupt image, a missing one and one of another
 /// size than its camera: the run goes on, each counts as a miss (so it does not flatter the score) and is named in the report; when no
 /// image can be read, the run fails with a clear error instead of printing a 0% table.
@@ -140,19 +160,7 @@ fn eval_scores_an_unreadable_image_as_a_miss() {
     // And one that decodes but is not the 640x480 that the dataset's camera.json says.
     let small = ds.scenes[0].rgb_path(3).unwrap();
     image::RgbImage::new(320, 240).save(&small).unwrap();
-    let eval = |out: &str| {
-        let out = dir.join(out);
-        common::dpvl(&[
-            "eval",
-            "--checkpoint",
-            dpvl::assets::SHIPPED_APE,
-            "--json",
-            "--dataset",
-            data.to_str().unwrap(),
-            "--out",
-            out.to_str().unwrap(),
-        ])
-    };
+    let eval = |out: &str| eval_shipped_ape(&data, &dir.join(out), &[]);
     let stdout = common::ok(&eval("eval"));
     let j: serde_json::Value = serde_json::from_str(&stdout).unwrap();
     assert_eq!(j["images"], 4, "{j}");
@@ -376,21 +384,7 @@ fn eval_with_the_oracle_box_looks_where_the_truth_is() {
     let _ = std::fs::remove_dir_all(&dir);
     let data = dir.join("data");
     let ds = common::procedural_ape_images(&data, 3, 4_000_117);
-    let eval = |out: &str, extra: &[&str]| {
-        let out = dir.join(out);
-        let mut args = vec![
-            "eval",
-            "--checkpoint",
-            dpvl::assets::SHIPPED_APE,
-            "--json",
-            "--dataset",
-            data.to_str().unwrap(),
-            "--out",
-            out.to_str().unwrap(),
-        ];
-        args.extend_from_slice(extra);
-        common::dpvl(&args)
-    };
+    let eval = |out: &str, extra: &[&str]| eval_shipped_ape(&data, &dir.join(out), extra);
     let ious = |j: &serde_json::Value| -> Vec<f64> {
         j["locator_checks"]
             .as_array()
