@@ -69,13 +69,10 @@ fn dpvl_predict_runs_on_the_shipped_model() {
             .output()
             .unwrap()
     };
-    let out = predict(&[]);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let j: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let json = |out: &std::process::Output| -> serde_json::Value {
+        serde_json::from_str(&common::ok(out)).unwrap()
+    };
+    let j = json(&predict(&[]));
     assert_eq!(j["obj_id"], 1);
     assert!(j["found"].is_boolean(), "{j}");
     assert!(overlay.is_file());
@@ -87,35 +84,18 @@ fn dpvl_predict_runs_on_the_shipped_model() {
     let [x, y, w, h] = info.bbox_visib.map(|v| v as f64);
     let truth = [x, y, x + w + 1.0, y + h + 1.0]; // BOP's w: the last pixel less the first
     let with_box = |b: &str| predict(&["--box", b]);
-    let out = with_box(&format!(
+    let j = json(&with_box(&format!(
         "{},{},{},{}",
         truth[0], truth[1], truth[2], truth[3]
-    ));
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let j: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    )));
     assert_eq!(j["found"], true, "{j}");
     let located: [f64; 4] = serde_json::from_value(j["located"].clone()).unwrap();
     let iou = dpvl_geometry::crop::box_iou(&located, &truth);
     assert!(iou > 0.7, "located {located:?}, truth {truth:?}");
-    let out = with_box("0,0,24,24");
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let j: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let j = json(&with_box("0,0,24,24"));
     assert_eq!(j["found"], false, "{j}");
-    // Not a box, or not in the image: a clear error before anything runs (or after loading).
-    let out = with_box("-5,-5,24,24");
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    common::ok(&with_box("-5,-5,24,24"));
+    // Not a box, or not in the image: a clear error (a usage error before anything runs).
     let out = with_box("1,2,3");
     assert_eq!(out.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&out.stderr).contains("expected 4 numbers"));
