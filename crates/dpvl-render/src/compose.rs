@@ -83,6 +83,21 @@ impl Default for SynthConfig {
     }
 }
 
+impl SynthConfig {
+    /// Why these settings cannot make an image, if they cannot (see [`PoseSampling::check`]):
+    /// [`synthesize`] would panic in a random draw instead.
+    pub fn check(&self) -> Result<(), String> {
+        self.poses.check()?;
+        if !(0.0..=1.0).contains(&self.occlude_probability) {
+            return Err(format!(
+                "occlusion chance {}: expected a share between 0 and 1",
+                self.occlude_probability
+            ));
+        }
+        Ok(())
+    }
+}
+
 /// The least share of the target that occluders may leave visible.
 pub const MIN_VISIBLE: f64 = 0.3;
 

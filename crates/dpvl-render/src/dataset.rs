@@ -122,11 +122,13 @@ fn fits(count: usize, camera: &Camera, photos: bool, free: u64) -> Result<(), St
     ))
 }
 
-/// What [`write_synthetic_dataset`] refuses before it writes anything: a count out of range, or
-/// more images than the disk under `out` can hold. A caller about to remove an old set checks
-/// this first, so that a bad job does not cost it the set there is.
+/// What [`write_synthetic_dataset`] refuses before it writes anything: a count out of range,
+/// settings the sampler cannot draw from ([`SynthConfig::check`]), or more images than the
+/// disk under `out` can hold. A caller about to remove an old set checks this first, so that a
+/// bad job does not cost it the set there is.
 pub fn check_job(out: &Path, job: &SynthJob) -> Result<(), DataError> {
     check_count(job.count).map_err(|e| DataError::new(out, e))?;
+    job.cfg.check().map_err(|e| DataError::new(out, e))?;
     check_room(
         out,
         job.count,
@@ -351,5 +353,117 @@ mod tests {
         assert!(e.contains("1 to 1000000"), "{e}");
         assert!(check_count(0).is_err());
         assert!(check_count(MAX_IMAGES).is_ok());
+    }
+
+    /// Settings whose random draws would panic are an error before anything is written; the
+    /// defaults, and the edges of each range, are not.
+    #[test]
+    fn settings_the_sampler_cannot_draw_from_are_refused() {
+        use crate::poses::PoseSampling;
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        let target = SceneObject::new(1, crate::compose::random_primitive(&mut rng)).unwrap();
+        let out = std::env::temp_dir().join(format!("dpvl-bad-synth-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&out);
+        let job = |cfg| SynthJob {
+            cfg,
+            count: 1,
+            seed: 0,
+            target: &target,
+            distractors: &[],
+            backgrounds: &Backgrounds::Procedural,
+        };
+        let poses = |p: PoseSampling| SynthConfig {
+            poses: p,
+            ..Default::default()
+        };
+        let d = PoseSampling::default;
+        let bad = [
+            (
+                poses(PoseSampling {
+                    upright_deg: Some(f64::NAN),
+                    ..d()
+                }),
+                "upright",
+            ),
+            (
+                poses(PoseSampling {
+                    upright_deg: Some(-1.0),
+                    ..d()
+                }),
+                "upright",
+            ),
+            (
+                poses(PoseSampling {
+                    distance_mm: (900.0, 400.0),
+                    ..d()
+                }),
+                "distances",
+            ),
+            (
+                poses(PoseSampling {
+                    distance_mm: (0.0, 400.0),
+                    ..d()
+                }),
+                "distances",
+            ),
+            (
+                poses(PoseSampling {
+                    distance_mm: (400.0, f64::INFINITY),
+                    ..d()
+                }),
+                "distances",
+            ),
+            (
+                poses(PoseSampling {
+                    in_plane_deg: -5.0,
+                    ..d()
+                }),
+                "in-plane",
+            ),
+            (
+                poses(PoseSampling {
+                    truncation: f64::NAN,
+                    ..d()
+                }),
+                "truncation",
+            ),
+            (
+                SynthConfig {
+                    occlude_probability: 1.5,
+                    ..Default::default()
+                },
+                "occlusion",
+            ),
+        ];
+        for (cfg, what) in bad {
+            let e = write_synthetic_dataset(&out, &job(cfg), |_| {}).unwrap_err();
+            assert!(e.to_string().contains(what), "{what}: {e}");
+            assert!(!out.exists(), "{what}: written before the check");
+        }
+        let edges = [
+            poses(PoseSampling {
+                upright_deg: Some(0.0),
+                ..d()
+            }),
+            poses(PoseSampling {
+                upright_deg: Some(180.0),
+                distance_mm: (700.0, 700.0),
+                ..d()
+            }),
+            poses(PoseSampling {
+                in_plane_deg: 0.0,
+                truncation: 1.0,
+                ..d()
+            }),
+            SynthConfig {
+                occlude_probability: 1.0,
+                ..Default::default()
+            },
+        ];
+        for cfg in edges {
+            assert_eq!(cfg.check(), Ok(()));
+        }
+        write_synthetic_dataset(&out, &job(SynthConfig::default()), |_| {}).unwrap();
+        std::fs::remove_dir_all(&out).unwrap();
     }
 }

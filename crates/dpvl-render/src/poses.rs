@@ -37,6 +37,40 @@ impl Default for PoseSampling {
     }
 }
 
+impl PoseSampling {
+    /// Why these settings cannot be sampled, if they cannot. [`sample_pose`] draws from the
+    /// ranges they give, and a random draw panics on an empty or NaN range, so a library
+    /// caller is told here instead (the dataset writer checks before it draws).
+    pub fn check(&self) -> Result<(), String> {
+        let (lo, hi) = self.distance_mm;
+        if !(lo.is_finite() && hi.is_finite() && lo > 0.0 && hi >= lo) {
+            return Err(format!(
+                "distances {lo} to {hi} mm: expected 0 < near <= far, both finite"
+            ));
+        }
+        if !(self.in_plane_deg.is_finite() && self.in_plane_deg >= 0.0) {
+            return Err(format!(
+                "in-plane rotation {} degrees: expected a finite angle of at least 0",
+                self.in_plane_deg
+            ));
+        }
+        if let Some(d) = self.upright_deg {
+            if !(d.is_finite() && (0.0..=180.0).contains(&d)) {
+                return Err(format!(
+                    "upright within {d} degrees: expected degrees between 0 and 180"
+                ));
+            }
+        }
+        if !(0.0..=1.0).contains(&self.truncation) {
+            return Err(format!(
+                "truncation {}: expected a share between 0 and 1",
+                self.truncation
+            ));
+        }
+        Ok(())
+    }
+}
+
 fn unit_vector<R: Rng>(rng: &mut R) -> Vector3<f64> {
     loop {
         let v = Vector3::new(
@@ -52,7 +86,7 @@ fn unit_vector<R: Rng>(rng: &mut R) -> Vector3<f64> {
 }
 
 /// Samples a pose for an object whose bounding sphere has `centre` and `radius` (model
-/// frame, mm).
+/// frame, mm). Settings that fail [`PoseSampling::check`] panic in the random draw.
 pub fn sample_pose<R: Rng>(
     rng: &mut R,
     cfg: &PoseSampling,
