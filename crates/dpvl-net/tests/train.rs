@@ -846,6 +846,31 @@ fn bad_training_input_is_a_clear_error() {
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
+/// A keypoint in front of the camera but within a millimetre of its plane projects far off
+/// the image, where the losses blow up: refused when the set is opened, as one behind the
+/// camera is. Two millimetres in front, on the optical axis, is a keypoint like any other.
+#[test]
+fn a_keypoint_at_the_camera_plane_is_refused() {
+    let dir = tmp("near-plane");
+    let data = dataset(&dir, 1, Mode::Render);
+    let ds = dpvl_data::BopDataset::open(&data).unwrap();
+    let (_, _, _, gt) = ds.instances().next().unwrap();
+    let mesh = Mesh::parse_ply(APE, "ape").unwrap();
+    let mut keypoints = object_keypoints(&mesh.vertices_f64()).unwrap();
+    // The model point that the pose puts at this depth on the optical axis.
+    let at_depth =
+        |z: f64| gt.pose.r.transpose() * (nalgebra::Vector3::new(0.0, 0.0, z) - gt.pose.t);
+    let last = keypoints.len() - 1;
+    keypoints[last] = at_depth(0.5);
+    let e = TrainingSet::open(std::slice::from_ref(&data), 1, keypoints.clone())
+        .err()
+        .expect("a keypoint 0.5 mm from the camera was accepted");
+    assert!(e.to_string().contains("within 1 mm"), "{e}");
+    keypoints[last] = at_depth(2.0);
+    TrainingSet::open(std::slice::from_ref(&data), 1, keypoints).unwrap();
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
 /// The run's log has one row per step, with these learning rates.
 fn assert_logged_rates(run: &Path, want: &[f64]) {
     let log = std::fs::read_to_string(run.join("log.csv")).unwrap();

@@ -27,9 +27,9 @@ fn run(args: Vec<String>) -> Result<()> {
     let est = Estimator::load(&model, Device::Cpu)?;
     let (image, camera, truth) = match args.next() {
         Some(path) => {
-            let image = dpvl::image::open(&path)
-                .with_context(|| format!("cannot read {path}"))?
-                .to_rgb8();
+            // dpvl's reader, as `dpvl predict` reads an image: a pipe or device is refused
+            // unread (`image::open` would wait on it), and a grayscale file is named as such.
+            let image = dpvl_data::bop::read_rgb(std::path::Path::new(&path))?;
             (image, Camera::LINEMOD, None)
         }
         None => synthetic_image()?,

@@ -6,7 +6,7 @@
 //! use dpvl::{Camera, Device, Estimator};
 //!
 //! let est = Estimator::load("models/ape.safetensors", Device::Cpu)?;
-//! let image = image::open("photo.png")?.to_rgb8();
+//! let image = dpvl_data::bop::read_rgb("photo.png".as_ref())?;
 //! let camera = Camera::LINEMOD;
 //! match est.estimate(&image, &camera)? {
 //!     Some(found) => println!("R = {}, t = {} mm", found.pose.r, found.pose.t),
