@@ -49,11 +49,8 @@ impl Journal {
         let Some(line) = bytes.split_inclusive(|b| *b == b'\n').next() else {
             return false;
         };
-        serde_json::from_slice::<Value>(line).is_ok_and(|h| {
-            line.ends_with(b"\n")
-                && h[FORMAT_KEY] == FORMAT_VERSION
-                && differing_keys(&h["settings"], settings).is_empty()
-        })
+        std::str::from_utf8(line)
+            .is_ok_and(|line| header_differs(line, settings).is_ok_and(|d| d.is_empty()))
     }
 
     /// The records of the journal at `path`, and the journal open to append more. Fails when
@@ -80,14 +77,7 @@ impl Journal {
                 Err(e) => return Err(corrupt(format!("not UTF-8 ({e})"))),
             };
             if n == 0 {
-                let header: Value = serde_json::from_str(line)
-                    .map_err(|e| corrupt(format!("not a journal header ({e})")))?;
-                if header[FORMAT_KEY] != FORMAT_VERSION {
-                    return Err(corrupt(format!(
-                        "not a journal header of version {FORMAT_VERSION}"
-                    )));
-                }
-                let differ = differing_keys(&header["settings"], settings);
+                let differ = header_differs(line, settings).map_err(corrupt)?;
                 if !differ.is_empty() {
                     bail!(
                         "{} was written by a run with other settings ({}); remove it to start over, or choose another --out",
@@ -140,6 +130,19 @@ impl Journal {
 }
 
 /// The top-level keys whose values differ between two settings objects (all of them, sorted).
+/// The settings that a journal's first line records otherwise than `settings`, or why the line
+/// is no journal header (of this version). One reading for [`Journal::resume`] and
+/// [`Journal::written_with`], so that the question a runner asks first is the one resume
+/// answers.
+fn header_differs(line: &str, settings: &Value) -> Result<Vec<String>, String> {
+    let header: Value =
+        serde_json::from_str(line).map_err(|e| format!("not a journal header ({e})"))?;
+    if header[FORMAT_KEY] != FORMAT_VERSION {
+        return Err(format!("not a journal header of version {FORMAT_VERSION}"));
+    }
+    Ok(differing_keys(&header["settings"], settings))
+}
+
 fn differing_keys(old: &Value, new: &Value) -> Vec<String> {
     let (empty_old, empty_new) = (Default::default(), Default::default());
     let old = old.as_object().unwrap_or(&empty_old);
@@ -237,8 +240,14 @@ mod tests {
         // What a runner that owns the folder asks before resuming.
         assert!(Journal::written_with(&path, &settings));
         assert!(!Journal::written_with(&path, &other));
-        std::fs::write(&path, &before[..before.find('\n').unwrap()]).unwrap();
+        // A header cut inside its JSON is torn; one cut at its newline is whole, and resume
+        // takes it (adding the newline), so it counts as written with these settings.
+        let header_end = before.find('\n').unwrap();
+        std::fs::write(&path, &before[..header_end - 3]).unwrap();
         assert!(!Journal::written_with(&path, &settings), "a torn header");
+        std::fs::write(&path, &before[..header_end]).unwrap();
+        assert!(Journal::written_with(&path, &settings));
+        assert!(Journal::resume::<Value>(&path, &settings).is_ok());
         assert!(!Journal::written_with(
             &path.with_extension("absent"),
             &settings

@@ -398,5 +398,35 @@ fn eval_with_the_oracle_box_looks_where_the_truth_is() {
     let o = eval("whole", &["--oracle-box", "--no-zoom"]);
     assert_eq!(o.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&o.stderr).contains("cannot be used with"));
+    // A model that runs on the whole image has no locator for the box to replace: the shipped
+    // weights marked as trained on fixed 128x128 inputs are refused, not run without the box.
+    let (mut meta, tensors) =
+        dpvl_net::checkpoint::load(dpvl::assets::SHIPPED_APE.as_ref()).unwrap();
+    meta.config["size"] =
+        serde_json::to_value(dpvl_net::samples::BatchSize::Fixed(128, 128)).unwrap();
+    let mut named: Vec<(String, tch::Tensor)> = tensors.into_iter().collect();
+    named.sort_by(|a, b| a.0.cmp(&b.0));
+    let fixed = dir.join("fixed.safetensors");
+    dpvl_net::checkpoint::save(&fixed, &meta, &named).unwrap();
+    let fixed = fixed.to_str().unwrap();
+    let o = common::dpvl(&[
+        "eval",
+        "--checkpoint",
+        fixed,
+        "--dataset",
+        data.to_str().unwrap(),
+        "--out",
+        dir.join("fixed_out").to_str().unwrap(),
+        "--oracle-box",
+    ]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        !o.status.success() && err.contains("runs on the whole image"),
+        "{err}"
+    );
+    assert!(
+        !dir.join("fixed_out").exists(),
+        "written before the refusal"
+    );
     std::fs::remove_dir_all(&dir).unwrap();
 }
