@@ -385,6 +385,14 @@ pub fn resolve_object(object: &str, data: &[PathBuf]) -> Result<(Mesh, ObjectSpe
         }
     };
     let mesh = Mesh::read_ply(&path)?;
+    let spec = object_spec(&mesh, &path, id)?;
+    Ok((mesh, spec))
+}
+
+/// The id, diameter and symmetry of object `id` whose mesh, read from `path`, is `mesh`: the
+/// diameter and symmetries from a `models_info.json` beside the file when it lists the id (BOP
+/// gives them there), else the mesh's own diameter and no symmetry.
+pub fn object_spec(mesh: &Mesh, path: &Path, id: u32) -> Result<ObjectSpec> {
     let info = path
         .parent()
         .map(|d| d.join("models_info.json"))
@@ -397,16 +405,12 @@ pub fn resolve_object(object: &str, data: &[PathBuf]) -> Result<(Mesh, ObjectSpe
         Some(i) => (i.diameter, i.is_symmetric()),
         None => (mesh.diameter(), false),
     };
-    let model_box = mesh_box(&mesh);
-    Ok((
-        mesh,
-        ObjectSpec {
-            obj_id: id,
-            diameter,
-            symmetric,
-            model_box,
-        },
-    ))
+    Ok(ObjectSpec {
+        obj_id: id,
+        diameter,
+        symmetric,
+        model_box: mesh_box(mesh),
+    })
 }
 
 /// The marker [`synth_once`] writes last into a finished set, holding its settings.

@@ -8,7 +8,7 @@
 //! checkpoint.
 
 use super::common::{
-    bar, minutes_budget, parse_size, resolve_object, split_backgrounds, synth_once, synth_stamp,
+    bar, minutes_budget, object_spec, parse_size, split_backgrounds, synth_once, synth_stamp,
     RunFlags,
 };
 use crate::evaluate::{evaluate_checkpoints_in_modes, EvalArgs, Resume};
@@ -175,10 +175,11 @@ pub fn run(a: Args, interrupt: &crate::interrupt::Interrupt) -> Result<()> {
     }
     synth_once(&l.train, &train_job, "synth train   ", &settings)?;
     synth_once(&l.held, &held_job, "synth held-out", &settings)?;
-    let (mesh, object) = resolve_object(
-        a.model.to_str().context("--model: the path is not UTF-8")?,
-        &[],
-    )?;
+    // The mesh as the sets were drawn from it, not read again.
+    let (mesh, object) = (
+        &target.mesh,
+        object_spec(&target.mesh, &a.model, target.obj_id)?,
+    );
     if object.symmetric {
         carry_symmetries(&a.model, object.obj_id, &[&l.train, &l.held])?;
     }
@@ -202,7 +203,7 @@ pub fn run(a: Args, interrupt: &crate::interrupt::Interrupt) -> Result<()> {
             precision,
             stop,
         };
-        fit_network(&a, &l, (&mesh, &object), setup)
+        fit_network(&a, &l, (mesh, &object), setup)
     })?;
     let curves = crate::plot::plot_training_log(&log_path(&l.run), &l.run.join("curves.png"))?;
     let ckpt = checkpoint_path(&l.run);
