@@ -159,9 +159,10 @@ pub fn export_weights(
 
 /// Reads a checkpoint. A missing, truncated or foreign file is an error naming it.
 pub fn load(path: &Path) -> Result<(Meta, HashMap<String, Tensor>)> {
-    if !path.is_file() {
-        bail!("{}: no such checkpoint", path.display());
-    }
+    // The header first: tch's reader takes the whole file into memory before it looks at it,
+    // so a large file given by mistake (an archive, another program's 14 GB model) would be
+    // read whole to be refused afterwards, or refused for want of memory.
+    load_meta(path)?;
     let tensors = Tensor::read_safetensors(path)
         .map_err(|e| anyhow::anyhow!("{}: not a readable checkpoint ({e})", path.display()))?;
     let mut map: HashMap<String, Tensor> = tensors.into_iter().collect();
@@ -452,6 +453,31 @@ mod tests {
             "{e}"
         );
         assert!(!refused.exists());
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    /// A large file of another program's is refused from its header, unread: another
+    /// safetensors header, then 64 GiB (sparse: no disk is used).
+    #[test]
+    fn a_huge_foreign_file_is_refused_from_its_header() {
+        use std::io::Write;
+        let dir = std::env::temp_dir().join(format!("dpvl-huge-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("huge.safetensors");
+        let header = br#"{"w":{"dtype":"F32","shape":[1],"data_offsets":[0,4]}}"#;
+        let mut f = std::fs::File::create(&path).unwrap();
+        f.write_all(&(header.len() as u64).to_le_bytes()).unwrap();
+        f.write_all(header).unwrap();
+        f.set_len(64 << 30).unwrap();
+        drop(f);
+        let e = load(&path)
+            .err()
+            .expect("a foreign file loaded")
+            .to_string();
+        assert!(
+            e.contains("huge.safetensors") && e.contains("no metadata"),
+            "{e}"
+        );
         std::fs::remove_dir_all(&dir).unwrap();
     }
 

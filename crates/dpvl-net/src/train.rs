@@ -807,7 +807,8 @@ pub fn train(
     // fail when memory runs out: refuse what cannot fit before allocating it. (Random
     // windows are at most 480x640.)
     let (h, w) = cfg.size.fixed().unwrap_or((480, 640));
-    let pixels = cfg.batch as u64 * h as u64 * w as u64;
+    // Saturating: a batch of 2^50 would wrap to 0 px and pass.
+    let pixels = (cfg.batch as u64).saturating_mul(h as u64 * w as u64);
     if pixels > MAX_BATCH_PIXELS {
         bail!(
             "a batch of {} windows of {h}x{w} is {:.0} Mpx, more than the {:.0} Mpx one step may hold: use a smaller --batch or --size",

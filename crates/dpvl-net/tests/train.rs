@@ -837,6 +837,14 @@ fn bad_training_input_is_a_clear_error() {
             },
             "Mpx, more than",
         ),
+        (
+            // 2^52 windows of 64x64 are 2^64 px, which a plain product wraps to 0.
+            TrainConfig {
+                batch: 1 << 52,
+                ..small_config()
+            },
+            "Mpx, more than",
+        ),
     ] {
         let e = run_steps(&set, &cfg, &dir.join("bad-config"), false, 1)
             .err()

@@ -78,6 +78,16 @@ pub fn smooth(points: &[(f64, f64)], window: usize) -> Vec<(f64, f64)> {
         .collect()
 }
 
+/// Beyond any step, loss or distance a run logs: a larger value is a corrupt or edited log.
+/// Plotters' tick search never ends on an axis whose span overflows (a linear one from 0 to
+/// 1.7e308, a log one over 300 decades), so such points are left out of the plot.
+const LARGEST_PLOTTED: f64 = 1e12;
+
+/// Whether a point is drawn: finite, and within [`LARGEST_PLOTTED`].
+fn plotted(p: &(f64, f64)) -> bool {
+    p.0.abs() <= LARGEST_PLOTTED && p.1.abs() <= LARGEST_PLOTTED
+}
+
 /// Draws line series into one panel.
 fn panel<DB: DrawingBackend>(
     area: &DrawingArea<DB, plotters::coord::Shift>,
@@ -91,7 +101,7 @@ where
 {
     let all: Vec<(f64, f64)> = series
         .iter()
-        .flat_map(|s| s.points.iter().copied())
+        .flat_map(|s| s.points.iter().copied().filter(plotted))
         .collect();
     if all.is_empty() {
         bail!("nothing to plot");
@@ -122,7 +132,10 @@ where
                 .map_err(|e| anyhow::anyhow!("{e:?}"))?;
             for (s, c) in series.iter().zip(colors.iter().cycle()) {
                 chart
-                    .draw_series(LineSeries::new(s.points.iter().copied(), c.stroke_width(2)))
+                    .draw_series(LineSeries::new(
+                        s.points.iter().copied().filter(plotted),
+                        c.stroke_width(2),
+                    ))
                     .map_err(|e| anyhow::anyhow!("{e:?}"))?
                     .label(s.name.clone())
                     .legend(move |(x, y)| {
@@ -202,4 +215,63 @@ pub fn plot_panels(png: &Path, panels: &[(String, Vec<Series>)], x_desc: &str) -
     root.present()
         .map_err(|e| anyhow::anyhow!("cannot write {}: {e:?}", png.display()))?;
     Ok(png.to_path_buf())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// `f` on a thread, failing the test if it has not returned within 60 s (a hang).
+    fn within_a_minute<T: Send + 'static>(f: impl FnOnce() -> T + Send + 'static) -> T {
+        let (send, receive) = std::sync::mpsc::channel();
+        std::thread::spawn(move || send.send(f()));
+        receive
+            .recv_timeout(std::time::Duration::from_secs(60))
+            .expect("plotting hung")
+    }
+
+    /// A log holding values no run logs (an edited or corrupt file) is plotted without them,
+    /// where plotters' tick search never ended on an axis from 0 to 1.7e308, or over 300
+    /// decades; a panel of nothing but such values is an error, not a hang.
+    #[test]
+    fn a_log_with_absurd_values_is_plotted_without_them() {
+        let dir = std::env::temp_dir().join(format!("dpvl-plot-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let log = dir.join("log.csv");
+        let mut text = "step,seg,vector,proxy_voting,proxy_distance_px\n".to_string();
+        for step in 1..=60 {
+            let (seg, dist) = match step {
+                7 => ("1e303", "1.7e308"),
+                8 => ("1e-300", "-1.7e308"),
+                _ => ("0.5", "12.0"),
+            };
+            text += &format!("{step},{seg},0.1,0.01,{dist}\n");
+        }
+        std::fs::write(&log, text).unwrap();
+        let png = dir.join("curves.png");
+        let (l, p) = (log.clone(), png.clone());
+        within_a_minute(move || plot_training_log(&l, &p)).unwrap();
+        assert!(image::open(&png).unwrap().width() == 1000);
+        let only_absurd = vec![(
+            "absurd".to_string(),
+            vec![Series {
+                name: "d".into(),
+                points: vec![(0.0, 1.7e308), (1.0, 0.0), (f64::INFINITY, 2.0)],
+            }],
+        )];
+        let p = png.clone();
+        // One point is left: a flat line, drawn.
+        within_a_minute(move || plot_panels(&p, &only_absurd, "epoch")).unwrap();
+        let nothing = vec![(
+            "nothing".to_string(),
+            vec![Series {
+                name: "d".into(),
+                points: vec![(0.0, f64::NAN), (1.0, 1e300)],
+            }],
+        )];
+        let p = png.clone();
+        let e = within_a_minute(move || plot_panels(&p, &nothing, "epoch")).unwrap_err();
+        assert!(e.to_string().contains("nothing to plot"), "{e}");
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
 }

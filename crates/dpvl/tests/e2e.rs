@@ -413,6 +413,20 @@ fn the_demo_runs_end_to_end_and_writes_its_report() {
         &dpvl(&["demo", "--out", s(&out), "--model", s(&gone)]),
         "no-such-model.safetensors is missing",
     );
+    // A folder of the user's own where the demo had one is refused, not cleared, and nothing
+    // else is cleared either.
+    std::fs::remove_dir_all(out.join("eval_other")).unwrap();
+    std::fs::create_dir(out.join("eval_other")).unwrap();
+    std::fs::write(out.join("eval_other/mine.txt"), "mine").unwrap();
+    fails_cleanly(
+        &dpvl(&["demo", "--out", s(&out), "--train-minutes", "3"]),
+        "eval_other was not made by `dpvl demo`",
+    );
+    assert!(out.join("eval_other/mine.txt").is_file());
+    assert!(
+        out.join("run/curves.png").is_file(),
+        "cleared before the refusal"
+    );
 }
 
 /// Ctrl-C while an ablation variant trains: the variant saves its last step and the process

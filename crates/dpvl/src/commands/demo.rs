@@ -306,7 +306,12 @@ fn last_losses(log: &Path) -> Option<(f64, f64)> {
     Some((col("seg")?, col("vector")?))
 }
 
-/// Creates `out`, or clears it when an earlier demo made it; refuses any other folder.
+/// The folders the demo writes inside `out`, each cleared by a rerun.
+const SUBFOLDERS: [&str; 4] = ["data", "run", "eval", "eval_other"];
+
+/// Creates `out`, or clears it when an earlier demo made it; refuses any other folder. Each
+/// subfolder holds the marker too, and only a subfolder with it (or an empty one) is cleared:
+/// a folder the user put in a demo's folder since is not the demo's to delete.
 fn prepare_folder(out: &Path) -> Result<()> {
     if out.exists() {
         if !out.join(MARKER).is_file() && super::common::holds_files(out)? {
@@ -315,20 +320,26 @@ fn prepare_folder(out: &Path) -> Result<()> {
                 out.display()
             );
         }
-        for sub in ["data", "run", "eval", "eval_other"] {
-            let p = out.join(sub);
-            if p.exists() {
-                std::fs::remove_dir_all(&p)
-                    .with_context(|| format!("cannot clear {}", p.display()))?;
+        // All checked before any is removed, so that a refusal leaves the folder whole.
+        let subs: Vec<PathBuf> = SUBFOLDERS.iter().map(|s| out.join(s)).collect();
+        for p in &subs {
+            if !p.join(MARKER).is_file() && super::common::holds_files(p)? {
+                bail!(
+                    "{} was not made by `dpvl demo` (it has no {MARKER}), and a rerun would clear it; move it, or choose another --out",
+                    p.display()
+                );
             }
         }
+        for p in subs.iter().filter(|p| p.exists()) {
+            std::fs::remove_dir_all(p).with_context(|| format!("cannot clear {}", p.display()))?;
+        }
     }
-    std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
-    std::fs::write(
-        out.join(MARKER),
-        "made by dpvl demo; rerunning the demo clears this folder\n",
-    )
-    .with_context(|| format!("cannot write in {}", out.display()))?;
+    let note = "made by dpvl demo; rerunning the demo clears this folder\n";
+    for dir in std::iter::once(out.to_path_buf()).chain(SUBFOLDERS.iter().map(|s| out.join(s))) {
+        std::fs::create_dir_all(&dir)
+            .and_then(|()| std::fs::write(dir.join(MARKER), note))
+            .with_context(|| format!("cannot write in {}", dir.display()))?;
+    }
     Ok(())
 }
 

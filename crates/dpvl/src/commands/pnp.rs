@@ -37,13 +37,30 @@ struct PnpOut {
     reprojection_error_px: f64,
 }
 
+/// The most stdin `dpvl pnp` reads: a million correspondences take some 60 MB of JSON.
+const MAX_INPUT_BYTES: u64 = 256 << 20;
+
 fn pnp(refine: bool) -> Result<()> {
-    let mut text = String::new();
-    std::io::stdin()
-        .read_to_string(&mut text)
-        .context("cannot read stdin")?;
+    let text = read_request(std::io::stdin().lock(), MAX_INPUT_BYTES)?;
     println!("{}", pnp_json(&text, refine)?);
     Ok(())
+}
+
+/// Stdin up to its end, refused past `limit` bytes: a stream that never ends (`yes |`, a
+/// tracker writing a request per frame) would otherwise fill memory with no answer.
+fn read_request(input: impl Read, limit: u64) -> Result<String> {
+    let mut bytes = vec![];
+    input
+        .take(limit + 1)
+        .read_to_end(&mut bytes)
+        .context("cannot read stdin")?;
+    if bytes.len() as u64 > limit {
+        anyhow::bail!(
+            "stdin holds more than {} MiB; dpvl pnp reads one JSON request and answers it at its end",
+            limit >> 20
+        );
+    }
+    String::from_utf8(bytes).context("stdin is not UTF-8 text")
 }
 
 /// `dpvl pnp` on a JSON text: the pose and reprojection error as JSON.
@@ -67,4 +84,19 @@ pub fn pnp_json(text: &str, refine: bool) -> Result<String> {
         reprojection_error_px: dpvl_geometry::pnp::reprojection_error(&pose, &p3, &p2, &cam),
     };
     Ok(serde_json::to_string(&out)?)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A request is read whole up to the limit and refused past it, without reading on.
+    #[test]
+    fn stdin_past_the_limit_is_refused() {
+        assert_eq!(read_request(&b"{}"[..], 2).unwrap(), "{}");
+        let e = read_request(std::io::repeat(b'y'), 4 << 20).unwrap_err();
+        assert!(e.to_string().contains("more than 4 MiB"), "{e}");
+        let e = read_request(&[0xffu8, 0xfe][..], 16).unwrap_err();
+        assert!(e.to_string().contains("not UTF-8"), "{e}");
+    }
 }
