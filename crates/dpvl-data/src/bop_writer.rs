@@ -215,27 +215,28 @@ impl BopWriter {
     }
 }
 
-/// Writes `mask/` and `mask_visib/` PNGs (and nothing else) for one image of an existing scene.
-pub fn write_masks(
+/// Writes the `mask/` and `mask_visib/` PNGs (and nothing else) of instance `k` of one image
+/// of an existing scene. One instance at a time, so that a caller need not hold every
+/// instance's masks of an image at once.
+pub fn write_instance_masks(
     scene_dir: &Path,
     im_id: u32,
-    masks: &[(Vec<bool>, Vec<bool>)],
+    k: usize,
+    (mask, visib): (&[bool], &[bool]),
     width: u32,
     height: u32,
 ) -> Result<()> {
-    for (k, (mask, visib)) in masks.iter().enumerate() {
-        for (dir, m) in [("mask", mask), ("mask_visib", visib)] {
-            let d = scene_dir.join(dir);
-            std::fs::create_dir_all(&d)
-                .map_err(|e| DataError::new(&d, format!("cannot create: {e}")))?;
-            let raw: Vec<u8> = m.iter().map(|&v| if v { 255 } else { 0 }).collect();
-            let p = d.join(format!("{im_id:06}_{k:06}.png"));
-            // Through a temporary file and a rename, so that a killed run leaves no torn mask.
-            let tmp = d.join(format!("{im_id:06}_{k:06}.png.tmp"));
-            std::fs::write(&tmp, png(&raw, width, height, ExtendedColorType::L8)?)
-                .and_then(|()| std::fs::rename(&tmp, &p))
-                .map_err(|e| DataError::new(&p, format!("cannot write: {e}")))?;
-        }
+    for (dir, m) in [("mask", mask), ("mask_visib", visib)] {
+        let d = scene_dir.join(dir);
+        std::fs::create_dir_all(&d)
+            .map_err(|e| DataError::new(&d, format!("cannot create: {e}")))?;
+        let raw: Vec<u8> = m.iter().map(|&v| if v { 255 } else { 0 }).collect();
+        let p = d.join(format!("{im_id:06}_{k:06}.png"));
+        // Through a temporary file and a rename, so that a killed run leaves no torn mask.
+        let tmp = d.join(format!("{im_id:06}_{k:06}.png.tmp"));
+        std::fs::write(&tmp, png(&raw, width, height, ExtendedColorType::L8)?)
+            .and_then(|()| std::fs::rename(&tmp, &p))
+            .map_err(|e| DataError::new(&p, format!("cannot write: {e}")))?;
     }
     Ok(())
 }

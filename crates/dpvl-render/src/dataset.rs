@@ -5,7 +5,7 @@ use crate::background::Backgrounds;
 use crate::compose::{gt_info, synthesize, SceneObject, SynthConfig};
 use crate::raster::{render, silhouette, Light, RenderInstance};
 use dpvl_data::bop::{write_json, ModelInfo, ModelsInfo};
-use dpvl_data::bop_writer::{encode_image, write_masks, BopWriter, InstanceRecord};
+use dpvl_data::bop_writer::{encode_image, write_instance_masks, BopWriter, InstanceRecord};
 use dpvl_data::{BopDataset, DataError, GtInfo, Mesh};
 use dpvl_geometry::Camera;
 use rand::SeedableRng;
@@ -293,7 +293,6 @@ pub fn render_gt(
                         .map(|g| RenderInstance::new(&meshes[&g.obj_id], g.pose))
                         .collect();
                     let frame = render(&cam, &inst, &Light::default());
-                    let mut masks = vec![];
                     let mut info = vec![];
                     let (mut empty, mut near) = (0, 0);
                     for (k, g) in im.instances.iter().enumerate() {
@@ -309,9 +308,13 @@ pub fn render_gt(
                             empty += 1;
                         }
                         info.push(gi);
-                        masks.push((sil.mask, visib));
+                        // Written at once: an image's masks held together took 2 bytes a
+                        // pixel for each of up to 1,000 instances, on every thread.
+                        let masks = (sil.mask.as_slice(), visib.as_slice());
+                        write_instance_masks(
+                            &scene_out, im.im_id, k, masks, cam.width, cam.height,
+                        )?;
                     }
-                    write_masks(&scene_out, im.im_id, &masks, cam.width, cam.height)?;
                     Ok((im.im_id, info, empty, near))
                 })
                 .collect();
