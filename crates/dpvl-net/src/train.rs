@@ -735,6 +735,23 @@ fn changed_object(meta: &Meta, object: &ObjectSpec, set: &TrainingSet) -> Option
 /// always with a final checkpoint; asked to stop before that (`opts.stop`), it checkpoints the
 /// step it was in and fails with [`Interrupted`]. `on_step(record, total_steps)` reports
 /// progress.
+/// Refuses a batch that cannot fit in memory, before it is allocated: the batch's images and
+/// vector targets are Rust allocations, which abort rather than fail when memory runs out.
+/// (Random windows are at most 480x640.)
+pub fn check_batch_size(batch: usize, size: &BatchSize) -> Result<()> {
+    let (h, w) = size.fixed().unwrap_or((480, 640));
+    // Saturating: a batch of 2^52 64x64 windows would wrap to 0 px and pass.
+    let pixels = (batch as u64).saturating_mul(h as u64 * w as u64);
+    if pixels > MAX_BATCH_PIXELS {
+        bail!(
+            "a batch of {batch} windows of {h}x{w} is {:.0} Mpx, more than the {:.0} Mpx one step may hold: use a smaller --batch or --size",
+            pixels as f64 / 1e6,
+            MAX_BATCH_PIXELS as f64 / 1e6
+        );
+    }
+    Ok(())
+}
+
 pub fn train(
     set: &TrainingSet,
     object: &ObjectSpec,
@@ -803,20 +820,7 @@ pub fn train(
     if let BatchSize::Zoom(rule) = &cfg.size {
         rule.validate().map_err(anyhow::Error::msg)?;
     }
-    // The batch's images and vector targets are Rust allocations, which abort rather than
-    // fail when memory runs out: refuse what cannot fit before allocating it. (Random
-    // windows are at most 480x640.)
-    let (h, w) = cfg.size.fixed().unwrap_or((480, 640));
-    // Saturating: a batch of 2^50 would wrap to 0 px and pass.
-    let pixels = (cfg.batch as u64).saturating_mul(h as u64 * w as u64);
-    if pixels > MAX_BATCH_PIXELS {
-        bail!(
-            "a batch of {} windows of {h}x{w} is {:.0} Mpx, more than the {:.0} Mpx one step may hold: use a smaller --batch or --size",
-            cfg.batch,
-            pixels as f64 / 1e6,
-            MAX_BATCH_PIXELS as f64 / 1e6
-        );
-    }
+    check_batch_size(cfg.batch, &cfg.size)?;
     // Checked before anything is written: a batch without its target would fail only at the
     // first step, a validation set without it only after the first epoch.
     let mut sets = std::iter::once(set).chain(opts.validation.as_ref().map(|v| &*v.set));

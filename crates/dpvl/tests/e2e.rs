@@ -521,6 +521,23 @@ fn the_ablation_runs_resumes_and_compares_fairly() {
         "not written by dpvl experiment ablation",
     );
     assert_eq!(std::fs::read_to_string(&notes).unwrap(), "mine");
+    // Settings that cannot run are refused before the folder is claimed, so the corrected
+    // command is not refused as "other settings" (it runs just below, into the same folder).
+    let with = |flag: &str, value: &'static str| {
+        let mut v = args.to_vec();
+        let i = v.iter().position(|a| *a == flag).unwrap();
+        v[i + 1] = value;
+        v
+    };
+    fails_cleanly(&dpvl(&with("--train-images", "2000000")), "1 to 1000000");
+    fails_cleanly(&dpvl(&with("--batch", "100000")), "Mpx, more than");
+    let mut no_real = args.to_vec();
+    no_real.extend(["--max-real-images", "0"]);
+    assert_eq!(dpvl(&no_real).status.code(), Some(2));
+    assert!(
+        !out.join(".dpvl-ablation").exists(),
+        "claimed by a refused run"
+    );
     let o = dpvl(&args);
     let stdout = ok(&o);
     assert!(stdout.contains("4 runs"), "{stdout}");

@@ -71,7 +71,7 @@ pub struct AblationArgs {
     /// A real BOP test set to score every run on as well.
     #[arg(long)]
     pub real: Option<PathBuf>,
-    #[arg(long)]
+    #[arg(long, value_parser = super::common::parse_nonzero)]
     pub max_real_images: Option<usize>,
     /// Held-out crops scored after every epoch.
     #[arg(long, default_value_t = 32)]
@@ -418,6 +418,19 @@ pub fn ablation(
     }
     // The inputs are checked before the folder is claimed: the claim records the settings,
     // and a typo's would lock the folder against the corrected command.
+    for (flag, count) in [
+        ("--train-images", a.train_images),
+        ("--test-images", a.test_images),
+    ] {
+        dpvl_render::dataset::check_count(count).map_err(|e| anyhow::anyhow!("{flag}: {e}"))?;
+    }
+    dpvl_net::train::check_batch_size(a.batch, &a.size)?;
+    // A new ablation's sets, all of them, on the disk (one that has begun may hold some).
+    if !a.out.join(MARKER).is_file() {
+        let all = a.objects.len() * (a.train_images + a.test_images);
+        let camera = SynthConfig::default().camera;
+        dpvl_render::dataset::check_room(&a.out, all, &camera, a.backgrounds.is_some())?;
+    }
     let (train_bg, held_bg) = split_backgrounds(a.backgrounds.as_deref())?;
     let mut distractors = vec![];
     for &d in &a.distractors {
