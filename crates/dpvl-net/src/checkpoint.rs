@@ -470,10 +470,10 @@ mod tests {
         f.write_all(header).unwrap();
         f.set_len(64 << 30).unwrap();
         drop(f);
-        let e = load(&path)
-            .err()
-            .expect("a foreign file loaded")
-            .to_string();
+        let Err(e) = load(&path) else {
+            panic!("a foreign file loaded");
+        };
+        let e = e.to_string();
         assert!(
             e.contains("huge.safetensors") && e.contains("no metadata"),
             "{e}"
