@@ -644,10 +644,6 @@ pub fn evaluate_checkpoints_in_modes(
         );
     }
     let obj_ids: Vec<u32> = predictors.iter().map(|p| p.meta.obj_id).collect();
-    for out in std::iter::once(a.out).chain(other_modes.iter().map(|m| m.1)) {
-        claim_output(out)?;
-    }
-
     // The images that show each object, as BOP's test targets do.
     let mut jobs = vec![];
     for (pi, p) in predictors.iter().enumerate() {
@@ -669,6 +665,30 @@ pub fn evaluate_checkpoints_in_modes(
             a.dataset.display()
         );
     }
+    // What scoring needs of the annotations, checked before any image is predicted: a camera
+    // or model that only the final scoring reads would end the run there, after every image,
+    // and its rerun with --resume the same way.
+    for (_, scene, im) in &jobs {
+        ds.camera(im).with_context(|| {
+            format!(
+                "scene {} image {}: scoring needs its cam_K (scene_camera.json)",
+                scene.id, im.im_id
+            )
+        })?;
+    }
+    for &id in &obj_ids {
+        if !ds.models_info.contains_key(&id) {
+            bail!(
+                "{}: object {id} is not in models/models_info.json, which scoring needs (its diameter)",
+                a.dataset.display()
+            );
+        }
+        ds.model_path(id, true)?;
+    }
+    for out in std::iter::once(a.out).chain(other_modes.iter().map(|m| m.1)) {
+        claim_output(out)?;
+    }
+
     let every = (jobs.len() / a.overlays.max(1)).max(1);
     let pb = if a.progress {
         ProgressBar::new(jobs.len() as u64)

@@ -310,7 +310,14 @@ pub fn refine_depth(
     let step = (hi / lo).ln() / (search.coarse - 1) as f64;
     let coarse = (0..search.coarse).map(|i| lo * (step * i as f64).exp());
     // PnP's own distance is a candidate too, so the search never makes the fit worse.
-    let best = best_of(coarse.chain([1.0]).collect(), &score)?;
+    let coarse = scored(coarse.chain([1.0]).collect(), &score);
+    // A silhouette that scores the same at every distance says nothing of it (a mesh that
+    // draws no pixel there: a point cloud, a model in metres, another object's); the first of
+    // the equals would move the pose to the nearest distance tried.
+    if coarse.iter().all(|c| c.1 == coarse[0].1) {
+        return None;
+    }
+    let best = highest(coarse)?;
     let fine = (0..search.fine).map(|i| {
         let u = -1.0 + 2.0 * (i as f64 + 0.5) / search.fine as f64;
         best.0 * (step * u).exp()
@@ -579,10 +586,19 @@ fn working_resolution(cam: &Camera, mask: &[bool], max_side: u32) -> (Camera, Ve
 /// The candidate with the highest score (the first of equals). The renders run in parallel:
 /// this runs after the network, whose threads are idle by then.
 fn best_of<T: Sync>(candidates: Vec<T>, score: &(impl Fn(&T) -> f64 + Sync)) -> Option<(T, f64)> {
+    highest(scored(candidates, score))
+}
+
+/// Each candidate with its score, scored in parallel.
+fn scored<T: Sync>(candidates: Vec<T>, score: &(impl Fn(&T) -> f64 + Sync)) -> Vec<(T, f64)> {
     let scores: Vec<f64> = candidates.par_iter().map(score).collect();
-    candidates
+    candidates.into_iter().zip(scores).collect()
+}
+
+/// The candidate with the highest score, the first of equals.
+fn highest<T>(scored: Vec<(T, f64)>) -> Option<(T, f64)> {
+    scored
         .into_iter()
-        .zip(scores)
         .fold(None, |best: Option<(T, f64)>, c| match best {
             Some(b) if b.1 >= c.1 => Some(b),
             _ => Some(c),
@@ -890,5 +906,49 @@ mod tests {
         };
         let full = vec![true; mask.len()];
         assert!(refine_depth(&cam, &model, &behind, &full, &s).is_none());
+    }
+
+    /// A mesh whose silhouette scores the same at every distance tried says nothing of the
+    /// distance: PnP's stands, where the first of the equal scores moved the pose to 0.68 of
+    /// it. The ape in metres (a thousandth of its size: no pixel at any distance), and the ape
+    /// far from the mask.
+    #[test]
+    fn a_silhouette_that_cannot_tell_distances_apart_leaves_pnp_s() {
+        let cam = Camera::LINEMOD;
+        let truth = pose(800.0);
+        let mask = silhouette(&cam, &ape(), &truth).mask;
+        let s = DepthSearch {
+            pose: None,
+            ..DepthSearch::default()
+        };
+        let mut metres = ape();
+        for v in &mut metres.vertices {
+            for c in v.iter_mut() {
+                *c *= 1e-3;
+            }
+        }
+        let metres = SilhouetteModel::new(metres);
+        assert_eq!(refine_depth(&cam, &metres, &truth, &mask, &s), None);
+        // The mask in the image's top-left corner, the ape at the bottom right.
+        let mut corner = vec![false; mask.len()];
+        for y in 0..30 {
+            for x in 0..30 {
+                corner[y * cam.width as usize + x] = true;
+            }
+        }
+        let far_off = Pose {
+            r: truth.r,
+            t: Vector3::new(250.0, 180.0, 800.0),
+        };
+        assert_eq!(
+            refine_depth(&cam, &ape_model(), &far_off, &corner, &s),
+            None
+        );
+        // The real ape at its mask still moves a pose that is off.
+        let off = Pose {
+            r: truth.r,
+            t: truth.t * 1.1,
+        };
+        assert!(refine_depth(&cam, &ape_model(), &off, &mask, &s).is_some());
     }
 }

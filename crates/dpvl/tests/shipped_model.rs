@@ -100,6 +100,23 @@ fn dpvl_predict_runs_on_the_shipped_model() {
     assert_eq!(out.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&out.stderr).contains("expected 4 numbers"));
     common::fails_cleanly(&with_box("700,10,800,60"), "outside the 640x480 image");
+    // The ape's mesh in metres as --model: a warning names it (the ape's own mesh gives none).
+    let mut metres = dpvl::assets::ape_mesh();
+    for v in &mut metres.vertices {
+        for c in v.iter_mut() {
+            *c *= 1e-3;
+        }
+    }
+    let (in_metres, in_mm) = (dir.join("ape_m.ply"), dir.join("ape_mm.ply"));
+    metres.write_ply(&in_metres).unwrap();
+    dpvl::assets::ape_mesh().write_ply(&in_mm).unwrap();
+    let warned = |model: &std::path::Path| {
+        let o = predict(&["--model", model.to_str().unwrap()]);
+        common::ok(&o);
+        String::from_utf8_lossy(&o.stderr).contains("not in millimetres")
+    };
+    assert!(warned(&in_metres));
+    assert!(!warned(&in_mm));
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
@@ -170,6 +187,31 @@ fn eval_scores_an_unreadable_image_as_a_miss() {
         std::fs::read_to_string(theirs.join("report.json")).unwrap(),
         "{\"my\": \"report\"}"
     );
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+/// A camera that scoring cannot use (cam_K with zero focal lengths) is refused before any image
+/// is predicted and before `--out` is claimed: the final scoring needs it, and found it only
+/// after every image (and again on every `--resume`).
+#[test]
+fn eval_refuses_a_bad_camera_before_predicting() {
+    let dir = common::tmp("eval-bad-camera");
+    let data = dir.join("data");
+    let ds = common::procedural_ape_images(&data, 2, 4_000_121);
+    let cams_path = ds.scenes[0].dir.join("scene_camera.json");
+    let mut cams: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&cams_path).unwrap()).unwrap();
+    cams["1"]["cam_K"] = serde_json::json!([0, 0, 320, 0, 0, 240, 0, 0, 1]);
+    std::fs::write(&cams_path, cams.to_string()).unwrap();
+    let out = dir.join("eval");
+    let o = eval_shipped_ape(&data, &out, &[]);
+    common::fails_cleanly(&o, "scene 0 image 1: scoring needs its cam_K");
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        !err.contains("scored as not found"),
+        "predicted first: {err}"
+    );
+    assert!(!out.exists(), "--out claimed before the refusal");
     std::fs::remove_dir_all(&dir).unwrap();
 }
 

@@ -196,7 +196,19 @@ fn load_predictor(a: &Args, device: tch::Device, precision: Precision) -> Result
         predictor.add_partner(e, device, precision)?;
     }
     if let Some(path) = &a.model {
-        predictor.silhouette_model = Some(SilhouetteModel::new(Mesh::read_ply(path)?));
+        let mesh = Mesh::read_ply(path)?;
+        let (theirs, trained) = (mesh.diameter(), predictor.meta.diameter);
+        // Another object's mesh, or one in other units, moves every pose to where its
+        // silhouette fits the mask, with nothing to say it is wrong.
+        if !(0.5..=2.0).contains(&(theirs / trained)) {
+            eprintln!(
+                "warning: --model {} is {theirs:.4} units across, but {} was trained on object {} of {trained:.1} mm: another object's mesh, or one not in millimetres? Its silhouette places the object.",
+                path.display(),
+                a.checkpoint.display(),
+                predictor.meta.obj_id
+            );
+        }
+        predictor.silhouette_model = Some(SilhouetteModel::new(mesh));
     }
     Ok(predictor)
 }
