@@ -368,6 +368,22 @@ fn silhouette_settings_with_the_search_off_are_refused() {
     }
 }
 
+/// A locator scale the predictor would refuse at every image is a usage error at once (exit
+/// 2), among good ones too; the bounds themselves are scales.
+#[test]
+fn a_locator_scale_out_of_range_is_a_usage_error() {
+    for bad in ["NaN", "0", "-1", "3", "0.5,2.5"] {
+        let o = predict_nothing(&[&format!("--locator-scales={bad}")]);
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert_eq!(o.status.code(), Some(2), "{bad}: {err}");
+        assert!(err.contains("--locator-scales"), "{bad}: {err}");
+    }
+    assert_eq!(
+        predict_nothing(&["--locator-scales=0.25,2"]).status.code(),
+        Some(1)
+    );
+}
+
 /// A zoom window's side must be a whole number of pixels, a multiple of the network's stride
 /// (8), at most 1024: predict, eval, export and bench predict refuse any other at once (exit
 /// 2), before a file is read.

@@ -58,6 +58,16 @@ pub fn parse_share(s: &str) -> std::result::Result<f64, String> {
     }
 }
 
+/// A clap parser for a locator scale: above 0 and at most 2, as the predictor takes it (checked
+/// here too, so that a bad one is a usage error, not one per image).
+pub fn parse_locator_scale(s: &str) -> std::result::Result<f64, String> {
+    match s.parse::<f64>() {
+        Ok(v) if v > 0.0 && v <= 2.0 => Ok(v),
+        Ok(v) => Err(format!("{v}: expected a number above 0 and at most 2")),
+        Err(e) => Err(e.to_string()),
+    }
+}
+
 /// A clap parser for a band: a number above 0, `inf` included.
 pub fn parse_band(s: &str) -> std::result::Result<f64, String> {
     match s.parse::<f64>() {
@@ -251,7 +261,7 @@ pub struct PredictFlags {
     pub zoom_refinements: u16,
     /// Zoom-in: the image scales the locator looks at, comma-separated (default: the one the
     /// checkpoint was trained with).
-    #[arg(long, value_delimiter = ',')]
+    #[arg(long, value_delimiter = ',', value_parser = parse_locator_scale)]
     pub locator_scales: Vec<f64>,
     /// Zoom-in: the window's side in pixels (default: the one the model file gives, else its
     /// training input). A larger side shows the object at more detail than the network was
