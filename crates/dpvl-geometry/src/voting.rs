@@ -40,6 +40,35 @@ impl Default for VoteConfig {
     }
 }
 
+impl VoteConfig {
+    /// Why these settings cannot vote, if they cannot: no hypothesis to draw, more than the
+    /// vote can count (the confidence's exponent is an `i32`), or thresholds that are no
+    /// cosine or probability. The command line exposes none of them; a library caller's
+    /// `max_rounds: usize::MAX` with a confidence of 1 would draw until memory ran out.
+    pub fn check(&self) -> Result<(), String> {
+        const MOST: usize = 1 << 24;
+        let (h, r) = (self.hypotheses_per_round, self.max_rounds);
+        if h == 0 || r == 0 || h.saturating_mul(r) > MOST {
+            return Err(format!(
+                "{h} hypotheses a round for {r} rounds: expected at least 1 of each, at most {MOST} in all"
+            ));
+        }
+        if !(-1.0..=1.0).contains(&self.inlier_cos) {
+            return Err(format!(
+                "inlier cosine {}: expected a cosine, from -1 to 1",
+                self.inlier_cos
+            ));
+        }
+        if !(0.0..=1.0).contains(&self.confidence) {
+            return Err(format!(
+                "confidence {}: expected a probability, from 0 to 1",
+                self.confidence
+            ));
+        }
+        Ok(())
+    }
+}
+
 /// One voted keypoint.
 #[derive(Clone, Debug, PartialEq)]
 pub struct VotedKeypoint {
@@ -149,7 +178,8 @@ impl VectorField {
 /// Votes every keypoint of `field`. `None` marks a keypoint that could not be found: too few
 /// valid foreground pixels, or no pair of non-parallel lines.
 pub fn vote_keypoints(field: &VectorField, cfg: &VoteConfig) -> Vec<Option<VotedKeypoint>> {
-    if field.vectors.len() != field.pixels.len() * field.keypoints {
+    // Settings that fail the check vote for nothing rather than without end.
+    if field.vectors.len() != field.pixels.len() * field.keypoints || cfg.check().is_err() {
         return vec![None; field.keypoints];
     }
     (0..field.keypoints)
@@ -414,6 +444,45 @@ fn hypothesis_covariance(hyps: &[([f32; 2], usize)], mean: &Point2<f64>, n: usiz
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Settings that could not vote, or could vote without end, are refused by the check and
+    /// vote for nothing; the defaults vote.
+    #[test]
+    fn settings_that_cannot_vote_vote_for_nothing() {
+        let mut rng = ChaCha8Rng::seed_from_u64(5);
+        let field = synthetic_field(&mut rng, &[[320.0, 240.0]]);
+        let d = VoteConfig::default;
+        assert_eq!(d().check(), Ok(()));
+        assert!(vote_keypoints(&field, &d())[0].is_some());
+        let bad = [
+            // First: without the check it votes (to max_rounds), the failure to see.
+            VoteConfig {
+                confidence: 1.5,
+                ..d()
+            },
+            VoteConfig {
+                max_rounds: usize::MAX,
+                confidence: 1.0,
+                ..d()
+            },
+            VoteConfig {
+                hypotheses_per_round: usize::MAX / 2,
+                ..d()
+            },
+            VoteConfig {
+                hypotheses_per_round: 0,
+                ..d()
+            },
+            VoteConfig {
+                inlier_cos: f32::NAN,
+                ..d()
+            },
+        ];
+        for cfg in bad {
+            assert!(cfg.check().is_err(), "{cfg:?}");
+            assert_eq!(vote_keypoints(&field, &cfg), vec![None]);
+        }
+    }
 
     /// A random elliptical mask and exact unit vectors towards `kps`.
     fn synthetic_field(rng: &mut ChaCha8Rng, kps: &[[f32; 2]]) -> VectorField {

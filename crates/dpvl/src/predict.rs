@@ -378,6 +378,9 @@ impl Predictor {
     where
         F: Fn(&RgbImage, View) -> Result<NetworkOutputs>,
     {
+        opts.vote
+            .check()
+            .map_err(|e| anyhow::anyhow!("voting settings: {e}"))?;
         // The silhouette refines the pose that wins, once, not every candidate's: it changes
         // no candidate's score, so not which one wins.
         let mut p = self.vote_and_solve_image(image, camera, opts, outputs)?;
