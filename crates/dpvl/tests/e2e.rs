@@ -746,6 +746,17 @@ fn careless_use_loses_no_file_and_makes_up_no_number() {
         &predict_one(&f.dir.join("o.png"), &["--gt", s(&flat)]),
         "is not a rotation matrix",
     );
+    // A true pose behind the camera has no keypoint error to give (it was written as null).
+    let behind = f.dir.join("behind_gt.json");
+    std::fs::write(
+        &behind,
+        r#"{"cam_R_m2c": [1,0,0,0,1,0,0,0,1], "cam_t_m2c": [0,0,-800]}"#,
+    )
+    .unwrap();
+    fails_cleanly(
+        &predict_one(&f.dir.join("o.png"), &["--gt", s(&behind)]),
+        "behind the camera",
+    );
     // a.png and a.jpg in one folder: both get their own JSON.
     let dir = f.dir.join("same-stem");
     std::fs::create_dir_all(&dir).unwrap();

@@ -251,6 +251,20 @@ pub fn run(a: Args) -> Result<()> {
             let gt = a.gt.as_deref().map(read_pose).transpose()?;
             let img = read_rgb(image)?;
             let camera = camera_for(&predictor, a.camera.as_deref(), image, img.dimensions())?;
+            // A true pose no keypoint projects under gives no keypoint error (it was written as
+            // null, like a missing one): a pose in another frame or unit, not an image's truth.
+            if let (Some(g), Some(path)) = (&gt, &a.gt) {
+                if let Some(k) = predictor
+                    .keypoints_3d
+                    .iter()
+                    .position(|k| camera.project(&g.transform(k)).is_none())
+                {
+                    bail!(
+                        "--gt {}: the pose puts keypoint {k} behind the camera (t in mm, model to camera?)",
+                        path.display()
+                    );
+                }
+            }
             let options = PredictOptions {
                 given_box: a.object_box,
                 ..a.flags.options()
