@@ -730,11 +730,6 @@ fn changed_object(meta: &Meta, object: &ObjectSpec, set: &TrainingSet) -> Option
     None
 }
 
-/// Trains, or continues a run when `opts.resume` is set and the run has a checkpoint. Stops
-/// after the configured epochs, at `max_steps`, or at the deadline, whichever comes first,
-/// always with a final checkpoint; asked to stop before that (`opts.stop`), it checkpoints the
-/// step it was in and fails with [`Interrupted`]. `on_step(record, total_steps)` reports
-/// progress.
 /// Refuses a batch that cannot fit in memory, before it is allocated: the batch's images and
 /// vector targets are Rust allocations, which abort rather than fail when memory runs out.
 /// (Random windows are at most 480x640.)
@@ -752,6 +747,11 @@ pub fn check_batch_size(batch: usize, size: &BatchSize) -> Result<()> {
     Ok(())
 }
 
+/// Trains, or continues a run when `opts.resume` is set and the run has a checkpoint. Stops
+/// after the configured epochs, at `max_steps`, or at the deadline, whichever comes first,
+/// always with a final checkpoint; asked to stop before that (`opts.stop`), it checkpoints the
+/// step it was in and fails with [`Interrupted`]. `on_step(record, total_steps)` reports
+/// progress.
 pub fn train(
     set: &TrainingSet,
     object: &ObjectSpec,

@@ -129,7 +129,6 @@ impl Journal {
     }
 }
 
-/// The top-level keys whose values differ between two settings objects (all of them, sorted).
 /// The settings that a journal's first line records otherwise than `settings`, or why the line
 /// is no journal header (of this version). One reading for [`Journal::resume`] and
 /// [`Journal::written_with`], so that the question a runner asks first is the one resume
@@ -143,6 +142,7 @@ fn header_differs(line: &str, settings: &Value) -> Result<Vec<String>, String> {
     Ok(differing_keys(&header["settings"], settings))
 }
 
+/// The top-level keys whose values differ between two settings objects (all of them, sorted).
 fn differing_keys(old: &Value, new: &Value) -> Vec<String> {
     let (empty_old, empty_new) = (Default::default(), Default::default());
     let old = old.as_object().unwrap_or(&empty_old);

@@ -288,7 +288,8 @@ fn outline_at_working_resolution(
 }
 
 /// PnP's `pose` moved along its own ray to the distance whose silhouette best explains `mask`;
-/// `None` when the mask is too small to say, or `mask` is not the camera's size.
+/// `None` when the mask is too small to say, `mask` is not the camera's size, or every
+/// distance tried scores the same (the silhouette cannot tell them apart).
 pub fn refine_depth(
     cam: &Camera,
     model: &SilhouetteModel,

@@ -427,6 +427,36 @@ fn the_demo_runs_end_to_end_and_writes_its_report() {
         out.join("run/curves.png").is_file(),
         "cleared before the refusal"
     );
+    // A folder of a dpvl from before the subfolders were marked (only its top marker, with
+    // that version's words) is still the demo's to clear: the rerun is not refused.
+    std::fs::remove_file(out.join("eval_other/mine.txt")).unwrap();
+    for sub in ["data", "run", "eval", "eval_other"] {
+        let _ = std::fs::remove_file(out.join(sub).join(".dpvl-demo"));
+    }
+    std::fs::write(
+        out.join(".dpvl-demo"),
+        "made by dpvl demo; rerunning the demo clears this folder\n",
+    )
+    .unwrap();
+    std::fs::write(out.join("eval/old.txt"), "an older demo's").unwrap();
+    ok(&dpvl(&[
+        "demo",
+        "--out",
+        s(&out),
+        "--train-minutes",
+        "60",
+        "--train-images",
+        "2",
+        "--test-images",
+        "1",
+        "--max-steps",
+        "1",
+    ]));
+    assert!(
+        !out.join("eval/old.txt").exists(),
+        "the older demo's folder was not cleared"
+    );
+    assert!(out.join("eval/.dpvl-demo").is_file());
 }
 
 /// Ctrl-C while an ablation variant trains: the variant saves its last step and the process

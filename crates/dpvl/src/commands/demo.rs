@@ -309,20 +309,28 @@ fn last_losses(log: &Path) -> Option<(f64, f64)> {
 /// The folders the demo writes inside `out`, each cleared by a rerun.
 const SUBFOLDERS: [&str; 4] = ["data", "run", "eval", "eval_other"];
 
+/// What the marker says, here and in each subfolder.
+const MARKER_NOTE: &str =
+    "made by dpvl demo; rerunning the demo clears this folder (its marked subfolders)\n";
+
 /// Creates `out`, or clears it when an earlier demo made it; refuses any other folder. Each
 /// subfolder holds the marker too, and only a subfolder with it (or an empty one) is cleared:
-/// a folder the user put in a demo's folder since is not the demo's to delete.
+/// a folder the user put in a demo's folder since is not the demo's to delete. A folder of a
+/// dpvl from before the subfolders were marked (its top marker says otherwise) is cleared as it
+/// was then.
 fn prepare_folder(out: &Path) -> Result<()> {
     if out.exists() {
-        if !out.join(MARKER).is_file() && super::common::holds_files(out)? {
+        let top = std::fs::read_to_string(out.join(MARKER)).ok();
+        if top.is_none() && super::common::holds_files(out)? {
             bail!(
                 "{} exists and was not made by `dpvl demo`; choose another --out",
                 out.display()
             );
         }
+        let older = top.is_some_and(|t| t != MARKER_NOTE);
         // All checked before any is removed, so that a refusal leaves the folder whole.
         let subs: Vec<PathBuf> = SUBFOLDERS.iter().map(|s| out.join(s)).collect();
-        for p in &subs {
+        for p in subs.iter().filter(|_| !older) {
             if !p.join(MARKER).is_file() && super::common::holds_files(p)? {
                 bail!(
                     "{} was not made by `dpvl demo` (it has no {MARKER}), and a rerun would clear it; move it, or choose another --out",
@@ -334,10 +342,9 @@ fn prepare_folder(out: &Path) -> Result<()> {
             std::fs::remove_dir_all(p).with_context(|| format!("cannot clear {}", p.display()))?;
         }
     }
-    let note = "made by dpvl demo; rerunning the demo clears this folder\n";
     for dir in std::iter::once(out.to_path_buf()).chain(SUBFOLDERS.iter().map(|s| out.join(s))) {
         std::fs::create_dir_all(&dir)
-            .and_then(|()| std::fs::write(dir.join(MARKER), note))
+            .and_then(|()| std::fs::write(dir.join(MARKER), MARKER_NOTE))
             .with_context(|| format!("cannot write in {}", dir.display()))?;
     }
     Ok(())

@@ -202,7 +202,7 @@ fn load_predictor(a: &Args, device: tch::Device, precision: Precision) -> Result
         // silhouette fits the mask, with nothing to say it is wrong.
         if !(0.5..=2.0).contains(&(theirs / trained)) {
             eprintln!(
-                "warning: --model {} is {theirs:.4} units across, but {} was trained on object {} of {trained:.1} mm: another object's mesh, or one not in millimetres? Its silhouette places the object.",
+                "warning: --model {} is {theirs:.4} units across, but {} was trained on object {} of {trained:.1} mm: another object's mesh, or one not in millimetres? The silhouette's refinement (on by default) places the object by this mesh.",
                 path.display(),
                 a.checkpoint.display(),
                 predictor.meta.obj_id
@@ -251,8 +251,8 @@ pub fn run(a: Args) -> Result<()> {
             let gt = a.gt.as_deref().map(read_pose).transpose()?;
             let img = read_rgb(image)?;
             let camera = camera_for(&predictor, a.camera.as_deref(), image, img.dimensions())?;
-            // A true pose no keypoint projects under gives no keypoint error (it was written as
-            // null, like a missing one): a pose in another frame or unit, not an image's truth.
+            // A true pose under which a keypoint does not project gives no keypoint error (it was
+            // written as null, like a missing one): a pose in another frame or unit, not the truth.
             if let (Some(g), Some(path)) = (&gt, &a.gt) {
                 if let Some(k) = predictor
                     .keypoints_3d
