@@ -43,8 +43,9 @@ impl Default for VoteConfig {
 impl VoteConfig {
     /// Why these settings cannot vote, if they cannot: no hypothesis to draw, more than 2^24
     /// in all (6,500 times the defaults' 2,560, and well within the `i32` exponent of the
-    /// stopping rule), or thresholds that are no cosine or probability. The command line exposes none of them; a library caller's
-    /// `max_rounds: usize::MAX` with a confidence of 1 would draw until memory ran out.
+    /// stopping rule), or thresholds that are no cosine or probability. The command line
+    /// exposes none of them; a library caller's `max_rounds: usize::MAX` with a confidence of
+    /// 1 would draw until memory ran out.
     pub fn check(&self) -> Result<(), String> {
         const MOST: usize = 1 << 24;
         let (h, r) = (self.hypotheses_per_round, self.max_rounds);

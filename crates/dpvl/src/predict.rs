@@ -168,6 +168,12 @@ pub struct Predictor {
     pub silhouette_model: Option<SilhouetteModel>,
 }
 
+/// Whether `s` is a scale the locator takes: above 0 and at most 2 (the CLI parses its
+/// `--locator-scales` with the same rule).
+pub fn is_locator_scale(s: f64) -> bool {
+    s.is_finite() && s > 0.0 && s <= 2.0
+}
+
 impl Predictor {
     /// Loads a checkpoint to run in `precision` (whatever precision it was trained in: the
     /// weights are stored in fp32).
@@ -424,11 +430,7 @@ impl Predictor {
                 input: opts.zoom_input.unwrap_or(rule.input),
                 ..*rule
             };
-            if let Some(bad) = opts
-                .locator_scales
-                .iter()
-                .find(|s| !(s.is_finite() && **s > 0.0 && **s <= 2.0))
-            {
+            if let Some(bad) = opts.locator_scales.iter().find(|s| !is_locator_scale(**s)) {
                 bail!("locator scale {bad}: expected a number above 0 and at most 2");
             }
             let scales = match opts.locator_scales.is_empty() {

@@ -375,23 +375,23 @@ fn the_demo_runs_end_to_end_and_writes_its_report() {
         "the way to one's own object"
     );
     assert!(out.join("eval/results.csv").is_file());
+    // A rerun of the smallest demo into `out`, with `extra` flags.
+    let small_rerun = |extra: &[&str]| {
+        let mut args = vec!["demo", "--out", s(&out), "--train-minutes", "60"];
+        args.extend([
+            "--train-images",
+            "2",
+            "--test-images",
+            "1",
+            "--max-steps",
+            "1",
+        ]);
+        args.extend_from_slice(extra);
+        dpvl(&args)
+    };
     // A rerun clears its own folder; a foreign folder is refused. The largest seed guards
     // the held-out set's seed, which is derived from it (an overflow panics in this build).
-    ok(&dpvl(&[
-        "demo",
-        "--out",
-        s(&out),
-        "--train-minutes",
-        "60",
-        "--train-images",
-        "2",
-        "--test-images",
-        "1",
-        "--max-steps",
-        "1",
-        "--seed",
-        "18446744073709551615",
-    ]));
+    ok(&small_rerun(&["--seed", "18446744073709551615"]));
     let foreign = tmp("foreign");
     std::fs::write(foreign.join("keep.txt"), "mine").unwrap();
     fails_cleanly(
@@ -439,19 +439,7 @@ fn the_demo_runs_end_to_end_and_writes_its_report() {
     )
     .unwrap();
     std::fs::write(out.join("eval/old.txt"), "an older demo's").unwrap();
-    ok(&dpvl(&[
-        "demo",
-        "--out",
-        s(&out),
-        "--train-minutes",
-        "60",
-        "--train-images",
-        "2",
-        "--test-images",
-        "1",
-        "--max-steps",
-        "1",
-    ]));
+    ok(&small_rerun(&[]));
     assert!(
         !out.join("eval/old.txt").exists(),
         "the older demo's folder was not cleared"

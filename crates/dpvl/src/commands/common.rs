@@ -62,7 +62,7 @@ pub fn parse_share(s: &str) -> std::result::Result<f64, String> {
 /// here too, so that a bad one is a usage error, not one per image).
 pub fn parse_locator_scale(s: &str) -> std::result::Result<f64, String> {
     match s.parse::<f64>() {
-        Ok(v) if v > 0.0 && v <= 2.0 => Ok(v),
+        Ok(v) if crate::predict::is_locator_scale(v) => Ok(v),
         Ok(v) => Err(format!("{v}: expected a number above 0 and at most 2")),
         Err(e) => Err(e.to_string()),
     }
@@ -140,6 +140,17 @@ where
     let n = v.len();
     v.try_into()
         .map_err(|_| format!("'{s}': expected {N} numbers ({names}), got {n}"))
+}
+
+/// Refuses a training or held-out set size that no dataset can hold, naming its flag.
+pub fn check_image_counts(train_images: usize, test_images: usize) -> Result<()> {
+    for (flag, count) in [
+        ("--train-images", train_images),
+        ("--test-images", test_images),
+    ] {
+        dpvl_render::dataset::check_count(count).map_err(|e| anyhow::anyhow!("{flag}: {e}"))?;
+    }
+    Ok(())
 }
 
 /// The most repetitions a benchmark takes: far more than any timing needs, and few enough

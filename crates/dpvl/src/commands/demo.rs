@@ -105,12 +105,7 @@ fn demo(
     // Before the shipped model's evaluation spends minutes: each set within BOP's names, and
     // both on the disk at once.
     let camera = SynthConfig::default().camera;
-    for (flag, count) in [
-        ("--train-images", a.train_images),
-        ("--test-images", a.test_images),
-    ] {
-        dpvl_render::dataset::check_count(count).map_err(|e| anyhow::anyhow!("{flag}: {e}"))?;
-    }
+    super::common::check_image_counts(a.train_images, a.test_images)?;
     dpvl_render::dataset::check_room(&a.out, a.train_images + a.test_images, &camera, false)?;
     let budget = minutes_budget("--train-minutes", a.train_minutes)?;
     if !a.model.is_file() {
@@ -330,12 +325,14 @@ fn prepare_folder(out: &Path) -> Result<()> {
         let older = top.is_some_and(|t| t != MARKER_NOTE);
         // All checked before any is removed, so that a refusal leaves the folder whole.
         let subs: Vec<PathBuf> = SUBFOLDERS.iter().map(|s| out.join(s)).collect();
-        for p in subs.iter().filter(|_| !older) {
-            if !p.join(MARKER).is_file() && super::common::holds_files(p)? {
-                bail!(
-                    "{} was not made by `dpvl demo` (it has no {MARKER}), and a rerun would clear it; move it, or choose another --out",
-                    p.display()
-                );
+        if !older {
+            for p in &subs {
+                if !p.join(MARKER).is_file() && super::common::holds_files(p)? {
+                    bail!(
+                        "{} was not made by `dpvl demo` (it has no {MARKER}), and a rerun would clear it; move it, or choose another --out",
+                        p.display()
+                    );
+                }
             }
         }
         for p in subs.iter().filter(|p| p.exists()) {

@@ -418,12 +418,7 @@ pub fn ablation(
     }
     // The inputs are checked before the folder is claimed: the claim records the settings,
     // and a typo's would lock the folder against the corrected command.
-    for (flag, count) in [
-        ("--train-images", a.train_images),
-        ("--test-images", a.test_images),
-    ] {
-        dpvl_render::dataset::check_count(count).map_err(|e| anyhow::anyhow!("{flag}: {e}"))?;
-    }
+    super::common::check_image_counts(a.train_images, a.test_images)?;
     dpvl_net::train::check_batch_size(a.batch, &a.size)?;
     // A new ablation's sets, all of them, on the disk (one that has begun may hold some).
     if !a.out.join(MARKER).is_file() {

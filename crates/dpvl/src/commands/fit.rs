@@ -285,12 +285,7 @@ fn check_args(a: &Args) -> Result<()> {
     if !a.model.is_file() {
         bail!("--model {}: no such file", a.model.display());
     }
-    for (flag, count) in [
-        ("--train-images", a.train_images),
-        ("--test-images", a.test_images),
-    ] {
-        dpvl_render::dataset::check_count(count).map_err(|e| anyhow::anyhow!("{flag}: {e}"))?;
-    }
+    super::common::check_image_counts(a.train_images, a.test_images)?;
     if !(a.upright.is_finite() && (0.0..=180.0).contains(&a.upright)) {
         bail!(
             "--upright {}: expected degrees between 0 and 180",
