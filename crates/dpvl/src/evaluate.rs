@@ -14,6 +14,7 @@ use anyhow::{bail, Context, Result};
 use dpvl_data::bop::read_rgb;
 use dpvl_data::{BopDataset, BopResult};
 use dpvl_geometry::metrics::Thresholds;
+use dpvl_geometry::ModelPoints;
 use indicatif::{ProgressBar, ProgressStyle};
 use serde::{Deserialize, Serialize};
 use std::collections::HashMap;
@@ -659,9 +660,15 @@ pub fn evaluate_checkpoints_in_modes(
             }
         }
     }
-    if jobs.is_empty() {
+    // A checkpoint with no image to score would end the run at the final scoring (its object
+    // has no ground truth), after every other image had been predicted.
+    let unseen: Vec<u32> = (0..predictors.len())
+        .filter(|&pi| !jobs.iter().any(|j| j.0 == pi))
+        .map(|pi| predictors[pi].meta.obj_id)
+        .collect();
+    if !unseen.is_empty() {
         bail!(
-            "{}: no image shows object(s) {obj_ids:?}",
+            "{}: no image shows object(s) {unseen:?}, which a --checkpoint is for",
             a.dataset.display()
         );
     }
@@ -683,7 +690,12 @@ pub fn evaluate_checkpoints_in_modes(
                 a.dataset.display()
             );
         }
-        ds.model_path(id, true)?;
+        // Parsed, not only found: a mesh that does not parse would end the run at the end too.
+        let path = ds.model_path(id, true)?;
+        let mesh = dpvl_data::Mesh::read_ply(&path)
+            .with_context(|| format!("{}: scoring needs this mesh", path.display()))?;
+        ModelPoints::new(mesh.vertices_f64())
+            .map_err(|e| anyhow::anyhow!("{}: scoring needs this mesh: {e}", path.display()))?;
     }
     for out in std::iter::once(a.out).chain(other_modes.iter().map(|m| m.1)) {
         claim_output(out)?;

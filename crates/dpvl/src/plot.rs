@@ -57,7 +57,9 @@ pub fn read_columns(log: &Path, columns: &[&str]) -> Result<Vec<Series>> {
             if let Some(v) = f
                 .get(i)
                 .and_then(|s| s.parse::<f64>().ok())
-                .filter(|v| v.is_finite())
+                // Left out here rather than at drawing: smoothed first, one absurd value
+                // would take its whole window's points off the curve with it.
+                .filter(|&v| plotted(&(step, v)))
             {
                 out[k].points.push((step, v));
             }
@@ -248,6 +250,15 @@ mod tests {
             text += &format!("{step},{seg},0.1,0.01,{dist}\n");
         }
         std::fs::write(&log, text).unwrap();
+        // Dropped as the log is read, so that smoothing never averages them into their
+        // neighbours (which would leave those off the curve too).
+        let cols = read_columns(&log, &["seg", "proxy_distance_px"]).unwrap();
+        // seg loses step 7's 1e303 (its 1e-300 is drawn, the log axis clamped at 1e-6);
+        // the distance loses both of its.
+        for (c, n) in cols.iter().zip([59, 58]) {
+            assert_eq!(c.points.len(), n, "{}", c.name);
+            assert!(smooth(&c.points, 5).iter().all(plotted), "{}", c.name);
+        }
         let png = dir.join("curves.png");
         let (l, p) = (log.clone(), png.clone());
         within_a_minute(move || plot_training_log(&l, &p)).unwrap();

@@ -215,6 +215,51 @@ fn eval_refuses_a_bad_camera_before_predicting() {
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
+/// What else only the final scoring read is checked before any image is predicted and before
+/// `--out` is claimed: a scoring mesh (`models_eval/`, which BOP scores with) that does not
+/// parse, and a second checkpoint for an object that no image of the dataset shows.
+#[test]
+fn eval_refuses_a_bad_mesh_or_an_unseen_object_before_predicting() {
+    let dir = common::tmp("eval-bad-mesh");
+    let data = dir.join("data");
+    common::procedural_ape_images(&data, 2, 4_000_131);
+    // The dataset knows object 8 (its models_info entry and mesh, as LM-O's do) but no image
+    // shows it, so only the final scoring would have found it wanting.
+    let info_path = data.join("models/models_info.json");
+    let mut info: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&info_path).unwrap()).unwrap();
+    info["8"] = info["1"].clone();
+    std::fs::write(&info_path, info.to_string()).unwrap();
+    std::fs::copy(
+        data.join("models/obj_000001.ply"),
+        data.join("models/obj_000008.ply"),
+    )
+    .unwrap();
+    let out = dir.join("eval");
+    let refused = |extra: &[&str], why: &str| {
+        let o = eval_shipped_ape(&data, &out, extra);
+        common::fails_cleanly(&o, why);
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(
+            !err.contains("scored as not found"),
+            "predicted first: {err}"
+        );
+        assert!(!out.exists(), "--out claimed before the refusal");
+    };
+    refused(
+        &["--checkpoint", dpvl::assets::SHIPPED_DRILLER],
+        "no image shows object(s) [8]",
+    );
+    std::fs::create_dir_all(data.join("models_eval")).unwrap();
+    std::fs::write(
+        data.join("models_eval/obj_000001.ply"),
+        b"ply\nnot a mesh\n",
+    )
+    .unwrap();
+    refused(&[], "scoring needs this mesh");
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
 /// `dpvl eval --resume` after a SIGKILL: the images scored before the kill are not run again
 /// (they are made unreadable on disk first, so running them again would score them as
 /// misses), a record the kill cut short is dropped, and the scores, diagnostics and poses are
