@@ -12,7 +12,7 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 use std::collections::{BTreeMap, HashMap};
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 /// Images rendered in parallel before they are written; memory is bounded by this, not by
 /// the dataset's size.
@@ -25,6 +25,74 @@ pub const MAX_INSTANCES_PER_IMAGE: usize = 1000;
 /// In a scene folder `render_gt` writes masks into: they are its own, not a dataset's, so a
 /// rerun (after a kill, say) may replace them.
 pub const RENDER_GT_MARKER: &str = ".dpvl-render-gt";
+
+/// The first thing in `out` that [`write_synthetic_dataset`] does not write there, besides
+/// the caller's `marker` (a scene, a run or a note a user put beside or inside a synthetic
+/// set): replacing a set removes its folders whole, so it must first know they hold only its
+/// own files. A `.tmp` file is a write a kill cut short.
+pub fn first_foreign_file(out: &Path, marker: &str) -> Result<Option<PathBuf>, DataError> {
+    let entries = |dir: &Path| -> Result<Vec<(PathBuf, String)>, DataError> {
+        if !dir.exists() {
+            return Ok(vec![]);
+        }
+        let rd = std::fs::read_dir(dir).map_err(|e| DataError::new(dir, e.to_string()))?;
+        rd.map(|e| {
+            let e = e.map_err(|e| DataError::new(dir, e.to_string()))?;
+            let name = e.file_name().to_string_lossy().into_owned();
+            let name = name.strip_suffix(".tmp").unwrap_or(&name).to_string();
+            Ok((e.path(), name))
+        })
+        .collect()
+    };
+    let file = |p: &Path, ours: bool| (ours && p.is_file()).then_some(());
+    let dir = |p: &Path, ours: bool| (ours && p.is_dir()).then_some(());
+    for (p, n) in entries(out)? {
+        let ours = match n.as_str() {
+            "train" | "models" => dir(&p, true),
+            "camera.json" => file(&p, true),
+            _ => file(&p, n == marker),
+        };
+        if ours.is_none() {
+            return Ok(Some(p));
+        }
+    }
+    for (p, n) in entries(&out.join("models"))? {
+        let ours = n == "models_info.json" || (n.starts_with("obj_") && n.ends_with(".ply"));
+        if file(&p, ours).is_none() {
+            return Ok(Some(p));
+        }
+    }
+    // BOP's numbered images and masks: digits and underscores, then .png.
+    let numbered = |n: &str| {
+        n.strip_suffix(".png")
+            .is_some_and(|s| !s.is_empty() && s.chars().all(|c| c.is_ascii_digit() || c == '_'))
+    };
+    for (scene, n) in entries(&out.join("train"))? {
+        if dir(&scene, n == "000000").is_none() {
+            return Ok(Some(scene));
+        }
+        for (p, n) in entries(&scene)? {
+            let ours = match n.as_str() {
+                "rgb" | "depth" | "mask" | "mask_visib" if p.is_dir() => {
+                    let inside = entries(&p)?;
+                    if let Some((f, _)) = inside
+                        .into_iter()
+                        .find(|(f, n)| file(f, numbered(n)).is_none())
+                    {
+                        return Ok(Some(f));
+                    }
+                    Some(())
+                }
+                "scene_gt.json" | "scene_camera.json" | "scene_gt_info.json" => file(&p, true),
+                _ => None,
+            };
+            if ours.is_none() {
+                return Ok(Some(p));
+            }
+        }
+    }
+    Ok(None)
+}
 
 /// `models_info.json`'s entry for a mesh: diameter, bounding box, no symmetry.
 pub fn model_info(mesh: &Mesh) -> ModelInfo {

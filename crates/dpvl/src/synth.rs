@@ -37,12 +37,9 @@ pub struct SynthOptions {
 /// `camera.json` is never taken for ours.
 pub const SYNTH_MARKER: &str = ".dpvl-synth";
 
-/// What `dpvl synth` writes in its output folder.
-const SYNTH_OUTPUTS: [&str; 4] = ["train", "models", "camera.json", SYNTH_MARKER];
-
 /// Makes sure writing a dataset into `out` destroys nothing it should not: a new or empty
 /// folder is used as it is; a non-empty one only with `overwrite`, and only when synth wrote it
-/// (its marker is there) and everything at its top is what synth writes, which is then removed
+/// (its marker is there) and everything in it is what synth writes, which is then removed
 /// (so that no old annotation outlives the images it described). The marker is then written
 /// anew, before any image, so that a run stopped halfway is still ours to replace.
 pub fn prepare_output(out: &Path, overwrite: bool) -> Result<()> {
@@ -73,15 +70,12 @@ fn clear_output(out: &Path, overwrite: bool) -> Result<()> {
             out.display()
         );
     }
-    let foreign: Vec<&String> = entries
-        .iter()
-        .filter(|e| !SYNTH_OUTPUTS.contains(&e.as_str()))
-        .collect();
-    if !foreign.is_empty() {
+    // Removed below folder by folder whole, so nothing else may be in them.
+    if let Some(f) = dpvl_render::dataset::first_foreign_file(out, SYNTH_MARKER)? {
         bail!(
-            "--overwrite: {} also holds {} that dpvl synth did not write; nothing was removed. Choose another --out",
+            "--overwrite: {} holds {} that dpvl synth did not write; nothing was removed. Move it out, or choose another --out",
             out.display(),
-            foreign.iter().map(|s| s.as_str()).collect::<Vec<_>>().join(", ")
+            f.display()
         );
     }
     if !out.join(SYNTH_MARKER).is_file() {

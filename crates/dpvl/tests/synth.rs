@@ -523,9 +523,38 @@ fn synth_into_an_existing_folder_destroys_nothing_it_did_not_write() {
     std::fs::write(out.join("notes.txt"), "mine").unwrap();
     fails_cleanly(&args(&["--overwrite"]), "notes.txt");
     assert!(out.join("camera.json").is_file() && out.join("notes.txt").is_file());
+    // Nor inside its folders, which --overwrite removes whole: a real scene put beside the
+    // synthetic one, a run beside its meshes, a file beside its images.
+    std::fs::remove_file(out.join("notes.txt")).unwrap();
+    for (theirs, named) in [
+        ("train/000001/scene_gt.json", "000001"),
+        ("models/run1/log.csv", "run1"),
+        ("train/000000/rgb/notes.txt", "notes.txt"),
+        ("train/000000/mask/000000_000000.jpg", "000000_000000.jpg"),
+    ] {
+        let theirs = out.join(theirs);
+        std::fs::create_dir_all(theirs.parent().unwrap()).unwrap();
+        std::fs::write(&theirs, "mine").unwrap();
+        let before = tree_bytes(&out);
+        fails_cleanly(&args(&["--overwrite"]), named);
+        assert!(
+            tree_bytes(&out) == before,
+            "{named}: the dataset was touched"
+        );
+        std::fs::remove_file(&theirs).unwrap();
+        if theirs
+            .parent()
+            .unwrap()
+            .read_dir()
+            .unwrap()
+            .next()
+            .is_none()
+        {
+            std::fs::remove_dir(theirs.parent().unwrap()).unwrap();
+        }
+    }
     // Backgrounds inside --out (here the earlier dataset's own images): --overwrite would
     // clear them halfway through, so it is refused and they are kept.
-    std::fs::remove_file(out.join("notes.txt")).unwrap();
     let rgb = out.join("train/000000/rgb");
     let before = tree_bytes(&rgb);
     fails_cleanly(

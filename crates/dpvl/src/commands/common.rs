@@ -475,6 +475,14 @@ pub fn synth_once(dir: &Path, job: &SynthJob, what: &str, settings: &str) -> Res
             dir.display()
         );
     }
+    // A set of ours with something of the user's put inside it later is not ours to remove.
+    if let Some(f) = dpvl_render::dataset::first_foreign_file(dir, SYNTH_STAMP)? {
+        bail!(
+            "{} holds {}, which dpvl did not write; nothing was removed: move it out, or choose another folder",
+            dir.display(),
+            f.display()
+        );
+    }
     // What writing would refuse, refused before the old set is removed: an absurd count must
     // not cost the set there is. (The room is counted with the old set still on the disk.)
     dpvl_render::dataset::check_job(dir, job)?;
@@ -535,23 +543,22 @@ mod tests {
     #[test]
     fn synth_once_keeps_the_old_set_when_the_new_one_cannot_be_made() {
         let dir = std::env::temp_dir().join(format!("dpvl-synth-once-{}", std::process::id()));
-        std::fs::create_dir_all(&dir).unwrap();
-        std::fs::write(dir.join("scene_gt.json"), "the old set").unwrap();
+        let old = dir.join("train/000000/scene_gt.json");
+        std::fs::create_dir_all(old.parent().unwrap()).unwrap();
+        std::fs::write(&old, "the old set").unwrap();
         std::fs::write(dir.join(SYNTH_STAMP), "count 5 seed 0\n").unwrap();
         let target = dpvl_render::compose::SceneObject::new(1, crate::assets::ape_mesh()).unwrap();
         let job = ape_job(&target, 2_000_000);
         let e = synth_once(&dir, &job, "test", "").unwrap_err();
         assert!(format!("{e:#}").contains("2000000 images"), "{e:#}");
-        assert_eq!(
-            std::fs::read_to_string(dir.join("scene_gt.json")).unwrap(),
-            "the old set"
-        );
+        assert_eq!(std::fs::read_to_string(&old).unwrap(), "the old set");
         std::fs::remove_dir_all(&dir).unwrap();
     }
 
     /// A folder that holds files but no stamp of this function's was not written by it (a
-    /// user's folder given as an --out, or photos inside it): nothing is removed. An empty
-    /// one, or one with a stamp (a set begun or finished with other settings), is made again.
+    /// user's folder given as an --out, or photos inside it): nothing is removed. Nor is a set
+    /// with a stamp that holds a file of the user's besides its own. An empty one, or one with
+    /// a stamp and nothing else (a set begun or finished with other settings), is made again.
     #[test]
     fn synth_once_removes_only_a_set_it_began() {
         let dir = std::env::temp_dir().join(format!("dpvl-synth-own-{}", std::process::id()));
@@ -566,10 +573,29 @@ mod tests {
             std::fs::read_to_string(dir.join("my_notes.txt")).unwrap(),
             "mine"
         );
-        // A set killed while it was written holds the "unfinished" stamp: made again.
+        // A set killed while it was written holds the "unfinished" stamp; with the note
+        // beside it, still refused.
         std::fs::write(dir.join(SYNTH_STAMP), "unfinished\n").unwrap();
+        let e = synth_once(&dir, &job, "test", "").unwrap_err();
+        assert!(
+            format!("{e:#}").contains("my_notes.txt, which dpvl did not write"),
+            "{e:#}"
+        );
+        assert!(dir.join("my_notes.txt").is_file());
+        // And a scene of the user's inside its train/.
+        std::fs::remove_file(dir.join("my_notes.txt")).unwrap();
+        let theirs = dir.join("train/000001/scene_gt.json");
+        std::fs::create_dir_all(theirs.parent().unwrap()).unwrap();
+        std::fs::write(&theirs, "{}").unwrap();
+        let e = synth_once(&dir, &job, "test", "").unwrap_err();
+        assert!(
+            format!("{e:#}").contains("000001, which dpvl did not write"),
+            "{e:#}"
+        );
+        assert!(theirs.is_file());
+        // The set alone: made again.
+        std::fs::remove_dir_all(dir.join("train/000001")).unwrap();
         synth_once(&dir, &job, "test", "").unwrap();
-        assert!(!dir.join("my_notes.txt").exists());
         assert_eq!(made_with(&dir, &job, ""), Some(true));
         std::fs::remove_dir_all(&dir).unwrap();
     }
