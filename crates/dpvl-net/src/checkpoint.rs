@@ -49,7 +49,9 @@ pub struct Meta {
 }
 
 /// Writes `path` atomically: `named` tensors plus the meta. Refuses a meta that [`load`]
-/// would refuse, so that no file is written that cannot be read back.
+/// would refuse, and tensors that are not finite (a step that diverged, which a resume, a
+/// warm start and predict all refuse), so that no file is written that cannot be read back
+/// and the one there, the last good one, is kept.
 pub fn save(path: &Path, meta: &Meta, named: &[(String, Tensor)]) -> Result<()> {
     meta.check().map_err(|e| {
         anyhow::anyhow!(
@@ -57,6 +59,15 @@ pub fn save(path: &Path, meta: &Meta, named: &[(String, Tensor)]) -> Result<()> 
             path.display()
         )
     })?;
+    if let Some((name, _)) = named
+        .iter()
+        .find(|(_, t)| !bool::try_from(t.isfinite().all()).unwrap_or(false))
+    {
+        bail!(
+            "{}: not written, {name} holds NaN or infinite values (the run diverged); the file there is kept",
+            path.display()
+        );
+    }
     let json = serde_json::to_vec(meta)?;
     let meta_t = Tensor::from_slice(&json);
     let mut all: Vec<(String, Tensor)> = named
@@ -378,7 +389,13 @@ mod tests {
         let _ = std::fs::remove_file(&out);
         let nan = w.copy();
         let _ = nan.get(5).fill_(f64::NAN);
-        save(&ckpt, &meta(), &[("model.w".to_string(), nan)]).unwrap();
+        // Written as a dpvl before this one's save check would have (save now refuses it).
+        let json = serde_json::to_vec(&meta()).unwrap();
+        let named = [
+            ("model.w".to_string(), nan),
+            (META.to_string(), Tensor::from_slice(&json)),
+        ];
+        Tensor::write_safetensors(&named, &ckpt).unwrap();
         for kind in [Kind::Half, Kind::BFloat16, Kind::Float] {
             let e = export_weights(&ckpt, &out, kind, None)
                 .unwrap_err()
@@ -403,6 +420,18 @@ mod tests {
         save(&ckpt, &m, &[("model.w".to_string(), w)]).unwrap();
         assert_eq!(load_meta(&ckpt).unwrap(), load(&ckpt).unwrap().0);
         assert_eq!(load_meta(&ckpt).unwrap().step, 1234);
+        // Diverged weights are not written over the good ones.
+        let good = std::fs::read(&ckpt).unwrap();
+        for bad in [f64::NAN, f64::INFINITY] {
+            let w = Tensor::randn([4000], (Kind::Float, tch::Device::Cpu));
+            let _ = w.get(17).fill_(bad);
+            let e = save(&ckpt, &m, &[("model.w".to_string(), w)]).unwrap_err();
+            assert!(
+                e.to_string().contains("model.w holds NaN or infinite"),
+                "{e}"
+            );
+            assert_eq!(std::fs::read(&ckpt).unwrap(), good);
+        }
 
         let bytes = std::fs::read(&ckpt).unwrap();
         let torn = dir.join("torn.safetensors");

@@ -109,6 +109,20 @@ impl TrainingSet {
                     ),
                     _ => {}
                 }
+                // Checked here as well as at each load: a bad mask found by a batch hours in
+                // fails the run at the same step on every resume (the picks are the seed's).
+                let mask_size = read_image_size(&mask_visib)?;
+                if mask_size != size {
+                    bail!(
+                        "{} is {}x{} but its image {} is {}x{} (images resized after their masks were made?)",
+                        mask_visib.display(),
+                        mask_size.0,
+                        mask_size.1,
+                        rgb.display(),
+                        size.0,
+                        size.1
+                    );
+                }
                 let camera = ds.camera(im)?;
                 // A keypoint behind the camera has no projection, so no vector target: it would
                 // surface only as a NaN loss at some later step, with no file named. One a hair

@@ -1076,9 +1076,15 @@ pub fn train(
             };
             let total_v = total.double_value(&[]);
             if !total_v.is_finite() {
+                let kept = match ckpt.is_file() {
+                    true => format!(
+                        "The last good checkpoint, {}, is from step {last_saved}",
+                        ckpt.display()
+                    ),
+                    false => "No checkpoint had been written yet".to_string(),
+                };
                 bail!(
-                    "the loss is {total_v} at step {step} (seg {seg}, vector {vector}, proxy voting {pv}); training stopped. The last good checkpoint, {}, is from step {last_saved}",
-                    ckpt.display()
+                    "the loss is {total_v} at step {step} (seg {seg}, vector {vector}, proxy voting {pv}); training stopped. {kept}"
                 );
             }
             crate::network::guard_memory("the backward pass", || {

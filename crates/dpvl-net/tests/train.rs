@@ -322,6 +322,24 @@ fn a_pipe_in_a_training_set_is_refused_not_read() {
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
+/// A visible mask of another size than its image (photos resized after `render-gt` made the
+/// masks) is refused as the set opens, naming both, where it failed the run only at the first
+/// batch that drew it, hours in and at that step on every resume.
+#[test]
+fn a_mask_of_another_size_than_its_image_is_refused_as_the_set_opens() {
+    let dir = tmp("mask-size");
+    let data = dataset(&dir, 3, Mode::Paste);
+    let mask = data.join("train/000000/mask_visib/000002_000000.png");
+    image::GrayImage::new(320, 240).save(&mask).unwrap();
+    let e = format!("{:#}", training_set(&data, 1).err().unwrap());
+    assert!(
+        e.contains("000002_000000.png is 320x240 but its image")
+            && e.contains("000002.png is 640x480"),
+        "{e}"
+    );
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
 /// The whole-image segmentation IoU (`train --val`'s val.json) takes images whose sides are
 /// not multiples of the network's stride, as T-LESS's 720x540 are: padded, and scored on the
 /// image's own pixels only.
@@ -798,6 +816,17 @@ fn bad_training_input_is_a_clear_error() {
     );
     let (meta, _) = dpvl_net::checkpoint::load(&checkpoint_path(&run)).unwrap();
     assert!(msg.contains(&format!("from step {}", meta.step)), "{msg}");
+    // A rate beyond f32 makes the first step's weights infinite while its loss was finite: the
+    // checkpoint after it is not written (nothing that would not load), and the run says so.
+    let run = dir.join("inf");
+    let cfg = TrainConfig {
+        lr: 1e39,
+        lr_min: 1e39,
+        ..small_config()
+    };
+    let e = run_steps(&set, &cfg, &run, false, 6).err().unwrap();
+    assert!(format!("{e:#}").contains("not written, model."), "{e:#}");
+    assert!(!checkpoint_path(&run).exists(), "a diverged checkpoint");
     // Settings that cannot train.
     for (cfg, want) in [
         (

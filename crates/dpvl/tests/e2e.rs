@@ -888,6 +888,34 @@ fn careless_use_loses_no_file_and_makes_up_no_number() {
         std::fs::read_to_string(theirs.join("log.csv")).unwrap(),
         "my notes"
     );
+    // The same for the report and curves a run writes at its end, which it wrote over, with
+    // --resume (which starts afresh without a checkpoint) or without.
+    std::fs::remove_file(theirs.join("log.csv")).unwrap();
+    let train_data = f.dir.join("train");
+    for file in ["val.json", "curves.png"] {
+        for resume in [false, true] {
+            std::fs::write(theirs.join(file), "mine").unwrap();
+            let mut args = vec![
+                "train",
+                "--data",
+                s(&train_data),
+                "--object",
+                "1",
+                "--out",
+                s(&theirs),
+                "--max-steps",
+                "1",
+                "--batch",
+                "2",
+            ];
+            if resume {
+                args.push("--resume");
+            }
+            fails_cleanly(&dpvl(&args), "no checkpoint goes with it");
+            assert_eq!(std::fs::read_to_string(theirs.join(file)).unwrap(), "mine");
+            std::fs::remove_file(theirs.join(file)).unwrap();
+        }
+    }
 }
 
 /// `export` writes the weights alone in fp16 (its default), about a quarter of the

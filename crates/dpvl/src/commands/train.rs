@@ -172,6 +172,11 @@ fn parse_jitter(s: &str) -> Result<[f32; 4], String> {
     super::common::parse_numbers(s, "brightness,contrast,saturation,hue")
 }
 
+/// What a run writes at its end besides its logs and checkpoint: the held-out segmentation
+/// report and the training curves.
+const VAL_REPORT: &str = "val.json";
+const CURVES: &str = "curves.png";
+
 pub fn run(a: Args, interrupt: &crate::interrupt::Interrupt) -> Result<()> {
     let size = parse_size(&a.size)?;
     let background_crops = a.background_crops.unwrap_or(match size {
@@ -280,6 +285,20 @@ pub fn run(a: Args, interrupt: &crate::interrupt::Interrupt) -> Result<()> {
         },
         device
     );
+    // Written at a run's end, after its checkpoint: beside no checkpoint they are no run's
+    // of this folder, and a fresh run would write over them.
+    if !ckpt.is_file() {
+        if let Some(theirs) = [VAL_REPORT, CURVES]
+            .map(|f| a.out.join(f))
+            .into_iter()
+            .find(|p| p.exists())
+        {
+            bail!(
+                "{} exists but no checkpoint goes with it (someone else's file); remove it or choose another --out",
+                theirs.display()
+            );
+        }
+    }
     let pb = bar(0, "train");
     let start = Instant::now();
     let mut last = None;
@@ -322,7 +341,7 @@ pub fn run(a: Args, interrupt: &crate::interrupt::Interrupt) -> Result<()> {
             "data": a.val,
         });
         std::fs::write(
-            a.out.join("val.json"),
+            a.out.join(VAL_REPORT),
             serde_json::to_string_pretty(&report)?,
         )?;
         println!("held-out segmentation IoU {iou:.3} on {val_count} whole images");
@@ -330,10 +349,8 @@ pub fn run(a: Args, interrupt: &crate::interrupt::Interrupt) -> Result<()> {
             println!("held-out segmentation IoU {c:.3} on {val_count} {h}x{w} crops around the object (as in training, unaugmented)");
         }
     }
-    let plot = crate::plot::plot_training_log(
-        &dpvl_net::train::log_path(&a.out),
-        &a.out.join("curves.png"),
-    );
+    let plot =
+        crate::plot::plot_training_log(&dpvl_net::train::log_path(&a.out), &a.out.join(CURVES));
     match last {
         Some(r) => println!(
             "trained to step {} in {:.1} min: seg {:.4}, vector {:.4}, proxy voting {:.3} ({:.2} px); checkpoint {}{}",
