@@ -316,6 +316,9 @@ pub fn render_gt(
             );
         }
     }
+    if let Some(dir) = overlays {
+        claim_overlays(dir)?;
+    }
     let pb = progress_bar(images, "render-gt");
     let summary = render_gt_masks(&ds, &out, |done| pb.set_position(done as u64))?;
     pb.finish_and_clear();
@@ -365,6 +368,27 @@ fn existing_masks(ds: &BopDataset, out: &Path) -> Option<std::path::PathBuf> {
                 .find(|p| p.extension().is_some_and(|e| e == "png"))
         })
     })
+}
+
+/// In a folder of render-gt's overlays: a rerun may replace them, and only them.
+const OVERLAYS_MARKER: &str = ".dpvl-render-gt-overlays";
+
+/// Takes `dir` for overlays, before any mask is rendered: a new or empty folder, or one an
+/// earlier render-gt wrote overlays into. Any other folder may hold files of the same names
+/// (`SSSSSS_IIIIII.jpg`), which writing would replace.
+fn claim_overlays(dir: &Path) -> Result<()> {
+    if !dir.join(OVERLAYS_MARKER).is_file() && crate::commands::common::holds_files(dir)? {
+        bail!(
+            "--overlays {}: the folder holds files that dpvl render-gt did not write; nothing was written. Choose a new or empty folder",
+            dir.display()
+        );
+    }
+    std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+    std::fs::write(
+        dir.join(OVERLAYS_MARKER),
+        "overlays written by dpvl render-gt\n",
+    )
+    .with_context(|| format!("cannot write into {}", dir.display()))
 }
 
 /// The rendered full (green) and visible (yellow) outlines on each photo, as JPEG.

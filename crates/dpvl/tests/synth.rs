@@ -297,6 +297,41 @@ fn render_gt_takes_the_image_size_from_the_images_without_a_camera_json() {
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
+/// `render-gt --overlays` into a folder of someone else's files is refused before any mask is
+/// rendered, where it wrote over the files of its names (`SSSSSS_IIIIII.jpg`); a new folder,
+/// and a rerun into its own, write them.
+#[test]
+fn render_gt_overlays_replace_only_their_own() {
+    let dir = tmp("gt-overlays");
+    let data = dir.join("data");
+    synth(&data, &[]);
+    let (out, overlays) = (dir.join("gt"), dir.join("overlays"));
+    let run = || {
+        dpvl(&[
+            "render-gt",
+            "--dataset",
+            data.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+            "--overlays",
+            overlays.to_str().unwrap(),
+        ])
+    };
+    let theirs = overlays.join("000000_000000.jpg");
+    std::fs::create_dir_all(&overlays).unwrap();
+    std::fs::write(&theirs, "mine").unwrap();
+    fails_cleanly(&run(), "did not write; nothing was written");
+    assert_eq!(std::fs::read_to_string(&theirs).unwrap(), "mine");
+    assert!(!out.exists(), "masks rendered before the refusal");
+    std::fs::remove_file(&theirs).unwrap();
+    for _ in 0..2 {
+        let o = run();
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        assert!(dpvl::image::open(&theirs).is_ok());
+    }
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
 /// An image with more instances than render-gt holds (each keeps two masks in memory, and the
 /// renderer's instance buffer is 16-bit) is refused before anything is rendered.
 #[test]
