@@ -75,16 +75,22 @@ train() {
         --val drill_held_upright --val-count 50 "${schedule[@]}" --resume
 }
 
+# `cp` and `mv`: a copy killed part way leaves a .part, never a torn file at the name that
+# says "done".
+copy() { cp "$1" "$2.part" && mv "$2.part" "$2"; }
+# A one-line file written whole or not at all.
+write_line() { echo "$2" > "$1.part" && mv "$1.part" "$1"; }
+
 # One set, scored as scripts/score_models.sh scores the shipped files.
 score() { # weights, out, sets, then eval flags
     local w=$1 out=$2 sets=$3
     shift 3
     # Scored, or failed once (its log says why; remove $out.failed to try again).
     [ -f "$out/summary.txt" ] || [ -f "$out.failed" ] && return 0
-    rm -rf "$out.part" # a killed scoring's
     mkdir -p "$(dirname "$out")"
+    # --resume: a scoring killed part way (a session's end) goes on from its eval journals.
     if SETS=$sets DRILLER=$w DPVL=$ROOT/dpvl nice "$REPO/scripts/score_models.sh" \
-        "$ROOT/data" "$out.part" "$@"; then
+        "$ROOT/data" "$out.part" "$@" --resume; then
         rm -rf "$out" && mv "$out.part" "$out"
     else
         echo "long_run.sh: scoring $w into $out failed (logs in $out.part)" >&2
@@ -115,10 +121,11 @@ watch() {
             score "$snap" "$RUN/snapscore/step${s%.safetensors}" drill_held
         done
         if [ "$step" -ge $STEPS ] && ! running "$ROOT/dpvl train"; then
-            [ -f "$RUN/driller_fp16.safetensors" ] || "$ROOT/dpvl" export --checkpoint "$ck" \
-                --out "$RUN/driller_fp16.safetensors"
+            [ -f "$RUN/driller_fp16.safetensors" ] || { "$ROOT/dpvl" export --checkpoint "$ck" \
+                --out "$RUN/driller_fp16.part.safetensors" --overwrite \
+                && mv "$RUN/driller_fp16.part.safetensors" "$RUN/driller_fp16.safetensors"; }
             [ -f "$RUN/shipped_driller.safetensors" ] \
-                || cp "$REPO/models/driller.safetensors" "$RUN/shipped_driller.safetensors"
+                || copy "$REPO/models/driller.safetensors" "$RUN/shipped_driller.safetensors"
             score "$RUN/driller_fp16.safetensors" "$RUN/score" \
                 "drill_held drill_proc drill_val drill_val_proc drill_lmo"
             score "$RUN/shipped_driller.safetensors" "$RUN/score_ensemble" \
@@ -134,7 +141,7 @@ case $CMD in
 start)
     running "$ROOT/dpvl train" && { echo "long_run.sh: the run is already running" >&2; exit 1; }
     mkdir -p "$ROOT/data" "$RUN"
-    [ -x "$ROOT/dpvl" ] || cp "${DPVL:-$REPO/target/release/dpvl}" "$ROOT/dpvl"
+    [ -x "$ROOT/dpvl" ] || copy "${DPVL:-$REPO/target/release/dpvl}" "$ROOT/dpvl"
     DPVL=$ROOT/dpvl "$REPO/scripts/make_data.sh" driller "$ROOT/data" upright \
         train train_proc train_occ train_occ_proc held
     here=$OFFSET
@@ -153,7 +160,7 @@ start)
                 "kept as $RUN.older.$n"
         fi
         read -r OFFSET LR < "$SAVED/resume.txt"
-        echo "$OFFSET $LR" > "$RUN/offset"
+        write_line "$RUN/offset" "$OFFSET $LR"
         echo "long_run.sh: going on from the resume point at step $OFFSET (rate $LR)"
     elif [ -f "$RUN/checkpoint.safetensors" ]; then
         echo "long_run.sh: resuming from step $here"
@@ -161,7 +168,7 @@ start)
     if [ "$OFFSET" -ge $STEPS ]; then
         # The whole cosine was run: its weights are the resume point; the watcher scores them.
         [ -f "$RUN/driller_fp16.safetensors" ] \
-            || cp "$SAVED/resume.safetensors" "$RUN/driller_fp16.safetensors"
+            || copy "$SAVED/resume.safetensors" "$RUN/driller_fp16.safetensors"
     else
         nohup "$0" _train "$ROOT" >> "$RUN/train.out" 2>&1 < /dev/null &
     fi
@@ -189,8 +196,11 @@ status)
     running "$WATCHER" && echo "watcher: running" || echo "watcher: not running"
     ;;
 save)
-    ck=$RUN/checkpoint.safetensors
-    [ -f "$ck" ] || { echo "long_run.sh: no checkpoint in $RUN" >&2; exit 1; }
+    [ -f "$RUN/checkpoint.safetensors" ] || { echo "long_run.sh: no checkpoint in $RUN" >&2; exit 1; }
+    # Step and weights from one copy: the trainer, if running, renames a new checkpoint in
+    # every 200 steps, which would pair one step's number with the next one's weights.
+    ck=$RUN/save.safetensors
+    copy "$RUN/checkpoint.safetensors" "$ck"
     local_step=$(step_of "$ck")
     # Within the warm-up the logged rate is a fraction of the cosine's: not one to go on at.
     warmup=200
@@ -205,8 +215,13 @@ save)
     lr=$(awk -F, -v s="$local_step" '$1 == s - 1 { l = $3 } END { print l }' "$RUN/log.csv")
     [ -n "$lr" ] || { echo "long_run.sh: no rate for step $local_step in log.csv" >&2; exit 1; }
     mkdir -p "$SAVED"
-    "$ROOT/dpvl" export --checkpoint "$ck" --out "$SAVED/resume.safetensors" --overwrite
-    echo "$((local_step + OFFSET)) $lr" > "$SAVED/resume.txt"
+    # Both renamed in at the end, one after the other: a kill before them leaves the last
+    # resume point whole.
+    "$ROOT/dpvl" export --checkpoint "$ck" --out "$SAVED/.resume.part.safetensors" --overwrite
+    echo "$((local_step + OFFSET)) $lr" > "$SAVED/.resume.txt.part"
+    mv "$SAVED/.resume.part.safetensors" "$SAVED/resume.safetensors"
+    mv "$SAVED/.resume.txt.part" "$SAVED/resume.txt"
+    rm -f "$ck"
     echo "long_run.sh: saved step $((local_step + OFFSET)) (rate $lr) in $SAVED: commit it"
     ;;
 _train) train ;;
