@@ -88,7 +88,19 @@ pub fn save(path: &Path, meta: &Meta, named: &[(String, Tensor)]) -> Result<()> 
     }
     Tensor::write_safetensors(&all, &tmp)
         .with_context(|| format!("cannot write {}", tmp.display()))?;
+    // On the disk before the rename: after a power loss the name then holds the new file or
+    // the old one, where a rename that reached the disk before the data left an empty file
+    // and no checkpoint at all.
+    std::fs::File::open(&tmp)
+        .and_then(|f| f.sync_all())
+        .with_context(|| format!("cannot write {}", tmp.display()))?;
     std::fs::rename(&tmp, path).with_context(|| format!("cannot write {}", path.display()))?;
+    // And the rename itself (best effort: a folder cannot be opened on every system).
+    let folder = match path.parent() {
+        Some(p) if !p.as_os_str().is_empty() => p,
+        _ => Path::new("."),
+    };
+    let _ = std::fs::File::open(folder).and_then(|d| d.sync_all());
     Ok(())
 }
 

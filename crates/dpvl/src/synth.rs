@@ -84,16 +84,7 @@ fn clear_output(out: &Path, overwrite: bool) -> Result<()> {
             out.display()
         );
     }
-    for e in &entries {
-        let p = out.join(e);
-        if p.is_dir() {
-            std::fs::remove_dir_all(&p)
-        } else {
-            std::fs::remove_file(&p)
-        }
-        .with_context(|| format!("cannot remove {}", p.display()))?;
-    }
-    Ok(())
+    crate::commands::common::clear_all_but(out, SYNTH_MARKER)
 }
 
 /// The BOP object id in a model's file name (`obj_000005.ply` is 5).

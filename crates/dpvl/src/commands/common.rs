@@ -459,6 +459,40 @@ pub fn holds_files(dir: &Path) -> Result<bool> {
     Ok(entries.next().is_some())
 }
 
+/// Writes `text` to `path` whole or not at all (a temporary file, then a rename): a stamp or
+/// marker torn by a kill would read as another command's, or other settings'.
+pub fn write_whole(path: &Path, text: &str) -> Result<()> {
+    let mut tmp = path.as_os_str().to_owned();
+    tmp.push(".tmp");
+    let tmp = PathBuf::from(tmp);
+    std::fs::write(&tmp, text)
+        .and_then(|()| std::fs::rename(&tmp, path))
+        .with_context(|| format!("cannot write {}", path.display()))
+}
+
+/// Removes everything in `dir` but its `marker`, the file that says the folder is a
+/// command's own: a kill part way leaves the marker, so that the rerun still takes the
+/// folder for its own and clears the rest, where it refused a folder of files and no marker.
+pub fn clear_all_but(dir: &Path, marker: &str) -> Result<()> {
+    let entries =
+        std::fs::read_dir(dir).with_context(|| format!("cannot read {}", dir.display()))?;
+    for e in entries {
+        let e = e.with_context(|| format!("cannot read {}", dir.display()))?;
+        if e.file_name() == marker {
+            continue;
+        }
+        let p = e.path();
+        // Not following a link: removing one removes the link, never what it points to.
+        if e.file_type().is_ok_and(|t| t.is_dir()) {
+            std::fs::remove_dir_all(&p)
+        } else {
+            std::fs::remove_file(&p)
+        }
+        .with_context(|| format!("cannot remove {}", p.display()))?;
+    }
+    Ok(())
+}
+
 /// Writes a synthetic set unless `dir` already holds a finished one made with the same
 /// settings (a marker written last records them).
 pub fn synth_once(dir: &Path, job: &SynthJob, what: &str, settings: &str) -> Result<()> {
@@ -486,18 +520,17 @@ pub fn synth_once(dir: &Path, job: &SynthJob, what: &str, settings: &str) -> Res
     // What writing would refuse, refused before the old set is removed: an absurd count must
     // not cost the set there is. (The room is counted with the old set still on the disk.)
     dpvl_render::dataset::check_job(dir, job)?;
-    if dir.exists() {
-        std::fs::remove_dir_all(dir).with_context(|| format!("cannot clear {}", dir.display()))?;
-    }
     std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
-    std::fs::write(&marker, "unfinished\n")
-        .with_context(|| format!("cannot write {}", marker.display()))?;
+    // Unfinished first, then cleared around the stamp: a kill part way leaves a set that is
+    // ours and unfinished, neither a finished one with half its files nor a folder of files
+    // without a stamp, which would be refused.
+    write_whole(&marker, "unfinished\n")?;
+    clear_all_but(dir, SYNTH_STAMP)?;
     let pb = bar(job.count, what);
     write_synthetic_dataset(dir, job, |d| pb.set_position(d as u64))
         .with_context(|| format!("writing {}", dir.display()))?;
     pb.finish_and_clear();
-    std::fs::write(&marker, stamp)?;
-    Ok(())
+    write_whole(&marker, &stamp)
 }
 
 /// The background photos split 5:1 into training and held-out ones.
@@ -537,6 +570,45 @@ mod tests {
             distractors: &[],
             backgrounds: &Backgrounds::Procedural,
         }
+    }
+
+    /// Clearing a folder of a command's own keeps its marker to the end, so that a kill part
+    /// way leaves a folder still marked as the command's (its rerun clears the rest); a link
+    /// inside goes as a link, and what it points to is kept.
+    #[test]
+    fn clearing_keeps_the_marker_and_follows_no_link() {
+        let dir = std::env::temp_dir().join(format!("dpvl-clear-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        let (own, outside) = (dir.join("own"), dir.join("outside"));
+        std::fs::create_dir_all(own.join("train/000000/rgb")).unwrap();
+        std::fs::create_dir_all(&outside).unwrap();
+        std::fs::write(outside.join("keep.txt"), "theirs").unwrap();
+        std::fs::write(own.join("train/000000/rgb/000000.png"), "x").unwrap();
+        std::fs::write(own.join("camera.json"), "{}").unwrap();
+        std::fs::write(own.join(".marker"), "ours").unwrap();
+        std::os::unix::fs::symlink(&outside, own.join("link")).unwrap();
+        clear_all_but(&own, ".marker").unwrap();
+        let left: Vec<_> = std::fs::read_dir(&own)
+            .unwrap()
+            .map(|e| e.unwrap().file_name())
+            .collect();
+        assert_eq!(left, [".marker"]);
+        assert_eq!(
+            std::fs::read_to_string(own.join(".marker")).unwrap(),
+            "ours"
+        );
+        assert_eq!(
+            std::fs::read_to_string(outside.join("keep.txt")).unwrap(),
+            "theirs"
+        );
+        // A stamp is replaced whole, its temporary file renamed away.
+        write_whole(&own.join(".marker"), "new\n").unwrap();
+        assert_eq!(
+            std::fs::read_to_string(own.join(".marker")).unwrap(),
+            "new\n"
+        );
+        assert!(!own.join(".marker.tmp").exists());
+        std::fs::remove_dir_all(&dir).unwrap();
     }
 
     /// A count that writing would refuse is refused before the old set is removed.

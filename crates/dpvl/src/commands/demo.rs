@@ -336,7 +336,7 @@ fn prepare_folder(out: &Path) -> Result<()> {
             }
         }
         for p in subs.iter().filter(|p| p.exists()) {
-            std::fs::remove_dir_all(p).with_context(|| format!("cannot clear {}", p.display()))?;
+            super::common::clear_all_but(p, MARKER)?;
         }
     }
     for dir in std::iter::once(out.to_path_buf()).chain(SUBFOLDERS.iter().map(|s| out.join(s))) {

@@ -364,19 +364,19 @@ fn claim_folder(a: &AblationArgs) -> Result<()> {
     let out = &a.out;
     let marker = out.join(MARKER);
     let stamp = settings_stamp(a);
-    match std::fs::read_to_string(&marker) {
+    let ours = match std::fs::read_to_string(&marker) {
         Ok(old) if old != stamp => bail!(
             "{} holds an ablation made with other settings (models, distractors, batch, size, images, backgrounds, real images, validation crops, augmentation or schedule; they are in {}); rerun with those, or choose another --out",
             out.display(),
             marker.display()
         ),
-        Ok(_) => {}
+        Ok(_) => true,
         Err(_) if super::common::holds_files(out)? => bail!(
             "{} is not empty and was not written by dpvl experiment ablation (or by one older than its {MARKER}); choose another --out",
             out.display()
         ),
-        Err(_) => {}
-    }
+        Err(_) => false,
+    };
     std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
     let inputs: Vec<(&str, &Path)> = [
         ("--models", &a.models),
@@ -387,7 +387,11 @@ fn claim_folder(a: &AblationArgs) -> Result<()> {
     .filter_map(|(flag, p)| p.as_deref().map(|p| (flag, p)))
     .collect();
     crate::synth::refuse_inputs_inside(out, &inputs, "the ablation writes")?;
-    std::fs::write(&marker, stamp).with_context(|| format!("cannot write into {}", out.display()))
+    // Written once, and whole: a marker torn by a kill would read as other settings.
+    match ours {
+        true => Ok(()),
+        false => super::common::write_whole(&marker, &stamp),
+    }
 }
 
 /// Runs (or continues) the whole experiment and writes `ablation.md`, `ablation.json` and

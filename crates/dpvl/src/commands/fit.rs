@@ -9,7 +9,7 @@
 
 use super::common::{
     bar, minutes_budget, object_spec, parse_size, split_backgrounds, synth_once, synth_stamp,
-    RunFlags,
+    write_whole, RunFlags,
 };
 use crate::evaluate::{evaluate_checkpoints_in_modes, EvalArgs, Resume};
 use crate::predict::{PnpMode, PredictOptions};
@@ -188,10 +188,7 @@ pub fn run(a: Args, interrupt: &crate::interrupt::Interrupt) -> Result<()> {
     // Written only when new, and whole or not at all: a torn stamp beside a checkpoint would
     // make the run refuse its own rerun.
     if std::fs::read_to_string(&run_stamp).ok().as_deref() != Some(data_stamp.as_str()) {
-        let tmp = run_stamp.with_extension("tmp");
-        std::fs::write(&tmp, &data_stamp)
-            .and_then(|()| std::fs::rename(&tmp, &run_stamp))
-            .with_context(|| format!("cannot write {}", run_stamp.display()))?;
+        write_whole(&run_stamp, &data_stamp)?;
     }
 
     let on_stop = "training stopped by a signal (rerun the same command to go on)";
@@ -435,8 +432,7 @@ fn fit_network(
                     .to_string()
             });
             let at = l.run.join(INIT);
-            std::fs::write(&at, format!("{from}\n"))
-                .with_context(|| format!("cannot write {}", at.display()))?;
+            write_whole(&at, &format!("{from}\n"))?;
             init
         }
     };
@@ -476,8 +472,7 @@ fn fit_network(
     trained?;
     // It ended at its budget (a deadline may end it before its cosine's last step): a rerun
     // keeps it.
-    std::fs::write(&finished, format!("{steps}\n"))
-        .with_context(|| format!("cannot write {}", finished.display()))?;
+    write_whole(&finished, &format!("{steps}\n"))?;
     Ok(steps)
 }
 
