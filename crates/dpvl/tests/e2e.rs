@@ -175,6 +175,20 @@ fn batch_predict_writes_one_json_per_image_and_a_summary() {
         2
     );
     assert_eq!(summary["failed"].as_array().unwrap().len(), 1);
+    // The images' own folder as --out is refused before anything is written there: a rerun
+    // would take its overlays for images (and refuse to write over them).
+    let before = std::fs::read_dir(&images).unwrap().count();
+    let o = dpvl(&[
+        "predict",
+        "--checkpoint",
+        s(&f.checkpoint),
+        "--images",
+        s(&images),
+        "--out",
+        &format!("{}/.", s(&images)),
+    ]);
+    fails_cleanly(&o, "is the --images folder");
+    assert_eq!(std::fs::read_dir(&images).unwrap().count(), before);
     // A folder of nothing but broken images is a failure (exit 1), its summary still written.
     let broken = f.dir.join("batch_broken");
     std::fs::create_dir_all(&broken).unwrap();

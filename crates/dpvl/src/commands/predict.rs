@@ -368,8 +368,20 @@ fn predict_folder(
         .out
         .clone()
         .unwrap_or_else(|| dir.join("dpvl_predictions"));
-    // A folder an earlier `predict` wrote may be written again; in any other (the images'
-    // own, say) an existing file is the user's, such as their own a.json beside a.png.
+    // Its overlays would be images to the next run there, and each a file that run's
+    // outputs may not replace: the rerun of this same command would be refused.
+    if out
+        .canonicalize()
+        .is_ok_and(|o| dir.canonicalize().is_ok_and(|d| o == d))
+    {
+        bail!(
+            "--out {} is the --images folder: the overlays written there would be taken for images by a rerun; choose another --out (the default is {})",
+            out.display(),
+            dir.join("dpvl_predictions").display()
+        );
+    }
+    // A folder an earlier `predict` wrote may be written again; in any other an existing file
+    // is the user's, such as their own a.json.
     let ours = out.join(PREDICTIONS_MARKER).is_file();
     std::fs::create_dir_all(&out).with_context(|| format!("cannot create {}", out.display()))?;
     let predictor = load_predictor(a, device, precision)?;
