@@ -808,18 +808,27 @@ fn careless_use_loses_no_file_and_makes_up_no_number() {
     ] {
         assert!(out.join(name).is_file(), "{name} missing");
     }
-    // Predicting into the images' own folder, which holds the user's a.json: refused, and
-    // a.json is untouched.
+    // Predicting into the images' own folder, which holds the user's a.json: refused (any
+    // images' folder is), and a.json is untouched.
     let own = f.dir.join("own-json");
     std::fs::create_dir_all(&own).unwrap();
     std::fs::copy(&image, own.join("a.png")).unwrap();
     std::fs::write(own.join("a.json"), "{\"mine\": true}").unwrap();
+    fails_cleanly(&predict_images(&own, &own, &[]), "is the --images folder");
+    assert_eq!(
+        std::fs::read_to_string(own.join("a.json")).unwrap(),
+        "{\"mine\": true}"
+    );
+    // And into another folder that holds a file of an output's name.
+    let other = f.dir.join("their-out");
+    std::fs::create_dir_all(&other).unwrap();
+    std::fs::write(other.join("a_png.json"), "{\"mine\": true}").unwrap();
     fails_cleanly(
-        &predict_images(&own, &own, &[]),
+        &predict_images(&dir, &other, &[]),
         "was not written by `dpvl predict`",
     );
     assert_eq!(
-        std::fs::read_to_string(own.join("a.json")).unwrap(),
+        std::fs::read_to_string(other.join("a_png.json")).unwrap(),
         "{\"mine\": true}"
     );
     // A rerun into predict's own folder replaces its outputs.
@@ -878,15 +887,24 @@ fn careless_use_loses_no_file_and_makes_up_no_number() {
         "no ground-truth instance of object 99",
     );
     // A run folder holding a log.csv but no checkpoint: a fresh run would start the log
-    // anew, so it is refused and the file is kept.
+    // anew, so it is refused and the file is kept. The same for the report and curves a run
+    // writes at its end, which it wrote over, with --resume (which starts afresh without a
+    // checkpoint, setting only a log aside) or without.
     let theirs = f.dir.join("their-run");
     std::fs::create_dir_all(&theirs).unwrap();
-    std::fs::write(theirs.join("log.csv"), "my notes").unwrap();
-    fails_cleanly(
-        &dpvl(&[
+    let train_data = f.dir.join("train");
+    for (file, resume) in [
+        ("log.csv", false),
+        ("val.json", false),
+        ("val.json", true),
+        ("curves.png", false),
+        ("curves.png", true),
+    ] {
+        std::fs::write(theirs.join(file), "my notes").unwrap();
+        let mut args = vec![
             "train",
             "--data",
-            s(&f.dir.join("train")),
+            s(&train_data),
             "--object",
             "1",
             "--out",
@@ -895,40 +913,16 @@ fn careless_use_loses_no_file_and_makes_up_no_number() {
             "1",
             "--batch",
             "2",
-        ]),
-        "no checkpoint goes with it",
-    );
-    assert_eq!(
-        std::fs::read_to_string(theirs.join("log.csv")).unwrap(),
-        "my notes"
-    );
-    // The same for the report and curves a run writes at its end, which it wrote over, with
-    // --resume (which starts afresh without a checkpoint) or without.
-    std::fs::remove_file(theirs.join("log.csv")).unwrap();
-    let train_data = f.dir.join("train");
-    for file in ["val.json", "curves.png"] {
-        for resume in [false, true] {
-            std::fs::write(theirs.join(file), "mine").unwrap();
-            let mut args = vec![
-                "train",
-                "--data",
-                s(&train_data),
-                "--object",
-                "1",
-                "--out",
-                s(&theirs),
-                "--max-steps",
-                "1",
-                "--batch",
-                "2",
-            ];
-            if resume {
-                args.push("--resume");
-            }
-            fails_cleanly(&dpvl(&args), "no checkpoint goes with it");
-            assert_eq!(std::fs::read_to_string(theirs.join(file)).unwrap(), "mine");
-            std::fs::remove_file(theirs.join(file)).unwrap();
+        ];
+        if resume {
+            args.push("--resume");
         }
+        fails_cleanly(&dpvl(&args), "no checkpoint goes with it");
+        assert_eq!(
+            std::fs::read_to_string(theirs.join(file)).unwrap(),
+            "my notes"
+        );
+        std::fs::remove_file(theirs.join(file)).unwrap();
     }
 }
 

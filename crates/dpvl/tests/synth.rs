@@ -252,15 +252,17 @@ fn a_stopped_synth_is_named_unfinished_and_made_again_with_overwrite() {
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
-/// `dpvl render-gt` of the dataset `data` into `out`.
-fn render_gt_into(data: &Path, out: &Path) -> std::process::Output {
-    dpvl(&[
+/// `dpvl render-gt` of the dataset `data` into `out`, with `extra` flags.
+fn render_gt_into(data: &Path, out: &Path, extra: &[&str]) -> std::process::Output {
+    let mut args = vec![
         "render-gt",
         "--dataset",
         data.to_str().unwrap(),
         "--out",
         out.to_str().unwrap(),
-    ])
+    ];
+    args.extend_from_slice(extra);
+    dpvl(&args)
 }
 
 /// A dataset without camera.json (T-LESS ships camera_primesense.json): its images' own size,
@@ -285,7 +287,7 @@ fn render_gt_takes_the_image_size_from_the_images_without_a_camera_json() {
         Some((320, 240))
     );
     let out = dir.join("gt");
-    let o = render_gt_into(&data, &out);
+    let o = render_gt_into(&data, &out, &[]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let mask = out.join("000000/mask_visib/000000_000000.png");
     assert_eq!(
@@ -306,17 +308,7 @@ fn render_gt_overlays_replace_only_their_own() {
     let data = dir.join("data");
     synth(&data, &[]);
     let (out, overlays) = (dir.join("gt"), dir.join("overlays"));
-    let run = || {
-        dpvl(&[
-            "render-gt",
-            "--dataset",
-            data.to_str().unwrap(),
-            "--out",
-            out.to_str().unwrap(),
-            "--overlays",
-            overlays.to_str().unwrap(),
-        ])
-    };
+    let run = || render_gt_into(&data, &out, &["--overlays", overlays.to_str().unwrap()]);
     let theirs = overlays.join("000000_000000.jpg");
     std::fs::create_dir_all(&overlays).unwrap();
     std::fs::write(&theirs, "mine").unwrap();
@@ -348,7 +340,7 @@ fn render_gt_refuses_an_image_with_absurdly_many_instances() {
     let many = serde_json::json!({ "0": vec![first; 1001] });
     std::fs::write(scene.join("scene_gt.json"), many.to_string()).unwrap();
     let out = dir.join("gt");
-    let o = render_gt_into(&data, &out);
+    let o = render_gt_into(&data, &out, &[]);
     fails_cleanly(&o, "image 0 has 1001 instances");
     assert!(
         !out.join("000000").exists(),
@@ -371,7 +363,7 @@ fn render_gt_warns_of_objects_reaching_the_camera() {
         serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
     gt["0"][0]["cam_t_m2c"] = serde_json::json!([0.0, 0.0, 40.0]);
     std::fs::write(&path, gt.to_string()).unwrap();
-    let o = render_gt_into(&data, &dir.join("gt"));
+    let o = render_gt_into(&data, &dir.join("gt"), &[]);
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(o.status.success(), "{err}");
     assert!(
