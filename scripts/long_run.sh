@@ -85,7 +85,8 @@ write_line() { echo "$2" > "$1.part" && mv "$1.part" "$1"; }
 score() { # weights, out, sets, then eval flags
     local w=$1 out=$2 sets=$3
     shift 3
-    # Scored, or failed once (its log says why; remove $out.failed to try again).
+    # Scored, or failed once (its logs say why, in $out.failed.logs; remove $out.failed to
+    # try again, from the start).
     [ -f "$out/summary.txt" ] || [ -f "$out.failed" ] && return 0
     mkdir -p "$(dirname "$out")"
     # --resume: a scoring killed part way (a session's end) goes on from its eval journals.
@@ -93,7 +94,10 @@ score() { # weights, out, sets, then eval flags
         "$ROOT/data" "$out.part" "$@" --resume; then
         rm -rf "$out" && mv "$out.part" "$out"
     else
-        echo "long_run.sh: scoring $w into $out failed (logs in $out.part)" >&2
+        # Moved out of the way: a retry (after a fix: a new binary, a set made again) would
+        # meet journals its eval refuses as made with other settings.
+        rm -rf "$out.failed.logs" && mv "$out.part" "$out.failed.logs"
+        echo "long_run.sh: scoring $w into $out failed (logs in $out.failed.logs)" >&2
         touch "$out.failed"
     fi
 }
@@ -179,7 +183,7 @@ start)
     ;;
 stop)
     pkill -f "$WATCHER" || true
-    # A snapshot being scored: scored again from the start by the next `start`.
+    # A snapshot being scored: the next `start` goes on with it (eval --resume).
     pkill -f "score_models.sh $ROOT/data" || true
     pkill -f "$ROOT/dpvl (eval|export)" || true
     pkill -TERM -f "$ROOT/dpvl train" || true
@@ -200,6 +204,7 @@ save)
     # Step and weights from one copy: the trainer, if running, renames a new checkpoint in
     # every 200 steps, which would pair one step's number with the next one's weights.
     ck=$RUN/save.safetensors
+    trap 'rm -f "$ck" "$ck.part"' EXIT
     copy "$RUN/checkpoint.safetensors" "$ck"
     local_step=$(step_of "$ck")
     # Within the warm-up the logged rate is a fraction of the cosine's: not one to go on at.
@@ -221,7 +226,6 @@ save)
     echo "$((local_step + OFFSET)) $lr" > "$SAVED/.resume.txt.part"
     mv "$SAVED/.resume.part.safetensors" "$SAVED/resume.safetensors"
     mv "$SAVED/.resume.txt.part" "$SAVED/resume.txt"
-    rm -f "$ck"
     echo "long_run.sh: saved step $((local_step + OFFSET)) (rate $lr) in $SAVED: commit it"
     ;;
 _train) train ;;

@@ -76,6 +76,7 @@ impl TrainingSet {
     pub fn open(dirs: &[PathBuf], obj_id: u32, keypoints_3d: Keypoints3d) -> Result<TrainingSet> {
         let mut samples = vec![];
         let mut image_size: Option<((u32, u32), PathBuf)> = None;
+        let mut mismatched: Vec<String> = vec![];
         for dir in dirs {
             let ds = BopDataset::open(dir)?;
             for (scene, im, gt_idx, g) in ds.instances() {
@@ -109,19 +110,24 @@ impl TrainingSet {
                     ),
                     _ => {}
                 }
-                // Checked here as well as at each load: a bad mask found by a batch hours in
-                // fails the run at the same step on every resume (the picks are the seed's).
-                let mask_size = read_image_size(&mask_visib)?;
-                if mask_size != size {
-                    bail!(
-                        "{} is {}x{} but its image {} is {}x{} (images resized after their masks were made?)",
-                        mask_visib.display(),
-                        mask_size.0,
-                        mask_size.1,
-                        rgb.display(),
-                        size.0,
-                        size.1
-                    );
+                // Skipped when loaded (`load_or_next`); counted here so that a set of them
+                // all (photos resized after their masks were made) is refused by name now,
+                // not at the first batch with "8 unreadable samples in a row", and some are
+                // said up front.
+                match read_image_size(&mask_visib) {
+                    Ok(s) if s == size => {}
+                    Ok(s) => {
+                        mismatched.push(format!(
+                            "{} is {}x{} but its image {} is {}x{}",
+                            mask_visib.display(),
+                            s.0,
+                            s.1,
+                            rgb.display(),
+                            size.0,
+                            size.1
+                        ));
+                    }
+                    Err(e) => mismatched.push(format!("{e:#}")),
                 }
                 let camera = ds.camera(im)?;
                 // A keypoint behind the camera has no projection, so no vector target: it would
@@ -159,6 +165,18 @@ impl TrainingSet {
                     .join(", ")
             );
         };
+        match mismatched.len() {
+            0 => {}
+            n if n == samples.len() => bail!(
+                "no visible mask of object {obj_id} can be trained on: each is unreadable or of another size than its image (images resized after their masks were made?); the first: {}",
+                mismatched[0]
+            ),
+            n => eprintln!(
+                "warning: {n} of {} visible masks are unreadable or of another size than their image, and those samples are skipped (the first: {})",
+                samples.len(),
+                mismatched[0]
+            ),
+        }
         Ok(TrainingSet {
             samples,
             keypoints_3d,

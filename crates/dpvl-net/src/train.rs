@@ -637,7 +637,7 @@ pub fn validation_losses(model: &Model, v: &Validation, size: BatchSize) -> Resu
 /// Moves a log that a fresh start under `--resume` would write over (no checkpoint goes with
 /// it: it was moved away, or the run was killed before its first) to a name of its own, so
 /// that no step's record is lost, and says where.
-fn set_aside(path: &Path) -> Result<()> {
+pub fn set_aside(path: &Path) -> Result<()> {
     if !path.exists() {
         return Ok(());
     }

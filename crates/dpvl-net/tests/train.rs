@@ -322,19 +322,26 @@ fn a_pipe_in_a_training_set_is_refused_not_read() {
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
-/// A visible mask of another size than its image (photos resized after `render-gt` made the
-/// masks) is refused as the set opens, naming both, where it failed the run only at the first
-/// batch that drew it, hours in and at that step on every resume.
+/// Visible masks of another size than their images (photos resized after `render-gt` made the
+/// masks): one is skipped when loaded, as an unreadable one is; a set of nothing else is
+/// refused as it opens, naming one, where it failed at the first batch with "unreadable
+/// samples in a row".
 #[test]
-fn a_mask_of_another_size_than_its_image_is_refused_as_the_set_opens() {
+fn masks_of_another_size_than_their_images_are_skipped_or_refused() {
     let dir = tmp("mask-size");
     let data = dataset(&dir, 3, Mode::Paste);
-    let mask = data.join("train/000000/mask_visib/000002_000000.png");
-    image::GrayImage::new(320, 240).save(&mask).unwrap();
+    let mask = |i: usize| data.join(format!("train/000000/mask_visib/{i:06}_000000.png"));
+    image::GrayImage::new(320, 240).save(mask(2)).unwrap();
+    let set = training_set(&data, 1).unwrap();
+    let e = format!("{:#}", set.load(2).err().unwrap());
+    assert!(e.contains("000002_000000.png"), "{e}");
+    assert!(set.load(1).is_ok());
+    for i in 0..2 {
+        image::GrayImage::new(320, 240).save(mask(i)).unwrap();
+    }
     let e = format!("{:#}", training_set(&data, 1).err().unwrap());
     assert!(
-        e.contains("000002_000000.png is 320x240 but its image")
-            && e.contains("000002.png is 640x480"),
+        e.contains("_000000.png is 320x240 but its image") && e.contains(".png is 640x480"),
         "{e}"
     );
     std::fs::remove_dir_all(&dir).unwrap();

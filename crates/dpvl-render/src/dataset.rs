@@ -39,7 +39,12 @@ pub fn first_foreign_file(out: &Path, marker: &str) -> Result<Option<PathBuf>, D
         rd.map(|e| {
             let e = e.map_err(|e| DataError::new(dir, e.to_string()))?;
             let name = e.file_name().to_string_lossy().into_owned();
-            let name = name.strip_suffix(".tmp").unwrap_or(&name).to_string();
+            // A file's write cut short; a folder named so is no folder of ours.
+            let is_file = e.file_type().is_ok_and(|t| t.is_file());
+            let name = match name.strip_suffix(".tmp") {
+                Some(n) if is_file => n.to_string(),
+                _ => name,
+            };
             Ok((e.path(), name))
         })
         .collect()
@@ -83,7 +88,10 @@ pub fn first_foreign_file(out: &Path, marker: &str) -> Result<Option<PathBuf>, D
                     }
                     Some(())
                 }
-                "scene_gt.json" | "scene_camera.json" | "scene_gt_info.json" => file(&p, true),
+                // render-gt's marker: it may have rendered masks into the set.
+                "scene_gt.json" | "scene_camera.json" | "scene_gt_info.json" | RENDER_GT_MARKER => {
+                    file(&p, true)
+                }
                 _ => None,
             };
             if ours.is_none() {

@@ -888,19 +888,12 @@ fn careless_use_loses_no_file_and_makes_up_no_number() {
     );
     // A run folder holding a log.csv but no checkpoint: a fresh run would start the log
     // anew, so it is refused and the file is kept. The same for the report and curves a run
-    // writes at its end, which it wrote over, with --resume (which starts afresh without a
-    // checkpoint, setting only a log aside) or without.
+    // writes at its end, which it wrote over; --resume (which starts afresh without a
+    // checkpoint) keeps each aside, as it keeps the logs.
     let theirs = f.dir.join("their-run");
     std::fs::create_dir_all(&theirs).unwrap();
     let train_data = f.dir.join("train");
-    for (file, resume) in [
-        ("log.csv", false),
-        ("val.json", false),
-        ("val.json", true),
-        ("curves.png", false),
-        ("curves.png", true),
-    ] {
-        std::fs::write(theirs.join(file), "my notes").unwrap();
+    let train = |resume: bool| {
         let mut args = vec![
             "train",
             "--data",
@@ -917,13 +910,29 @@ fn careless_use_loses_no_file_and_makes_up_no_number() {
         if resume {
             args.push("--resume");
         }
-        fails_cleanly(&dpvl(&args), "no checkpoint goes with it");
+        dpvl(&args)
+    };
+    for file in ["log.csv", "val.json", "curves.png"] {
+        std::fs::write(theirs.join(file), "my notes").unwrap();
+        fails_cleanly(&train(false), "no checkpoint goes with it");
         assert_eq!(
             std::fs::read_to_string(theirs.join(file)).unwrap(),
             "my notes"
         );
-        std::fs::remove_file(theirs.join(file)).unwrap();
     }
+    ok(&train(true));
+    for file in ["log.csv", "val.json", "curves.png"] {
+        let aside = theirs.join(format!("{file}.orphaned"));
+        assert_eq!(
+            std::fs::read_to_string(&aside).unwrap(),
+            "my notes",
+            "{file}"
+        );
+    }
+    assert!(
+        image::open(theirs.join("curves.png")).is_ok(),
+        "the run's own curves"
+    );
 }
 
 /// `export` writes the weights alone in fp16 (its default), about a quarter of the

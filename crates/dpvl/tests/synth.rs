@@ -558,6 +558,8 @@ fn synth_into_an_existing_folder_destroys_nothing_it_did_not_write() {
         ("models/run1/log.csv", "run1"),
         ("train/000000/rgb/notes.txt", "notes.txt"),
         ("train/000000/mask/000000_000000.jpg", "000000_000000.jpg"),
+        // A folder named like a torn file is no file of ours.
+        ("train.tmp/notes.txt", "train.tmp"),
     ] {
         let theirs = out.join(theirs);
         std::fs::create_dir_all(theirs.parent().unwrap()).unwrap();
@@ -580,6 +582,14 @@ fn synth_into_an_existing_folder_destroys_nothing_it_did_not_write() {
             std::fs::remove_dir(theirs.parent().unwrap()).unwrap();
         }
     }
+    // render-gt's marker in the scene (it rendered masks into the set) is dpvl's own.
+    std::fs::write(
+        out.join("train/000000")
+            .join(dpvl_render::dataset::RENDER_GT_MARKER),
+        "",
+    )
+    .unwrap();
+    common::ok(&args(&["--seed", "3", "--overwrite"]));
     // Backgrounds inside --out (here the earlier dataset's own images): --overwrite would
     // clear them halfway through, so it is refused and they are kept.
     let rgb = out.join("train/000000/rgb");

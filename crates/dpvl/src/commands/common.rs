@@ -451,12 +451,21 @@ fn made_with(dir: &Path, job: &SynthJob, settings: &str) -> Option<bool> {
 
 /// Whether `dir` exists and holds anything: a folder a command may not take for its own.
 pub fn holds_files(dir: &Path) -> Result<bool> {
+    holds_files_besides(dir, None)
+}
+
+/// [`holds_files`], not counting the temporary file of `marker` that [`write_whole`] leaves
+/// when killed before its rename: the folder's first write, so it holds nothing else.
+pub fn holds_files_besides(dir: &Path, marker: Option<&str>) -> Result<bool> {
     if !dir.exists() {
         return Ok(false);
     }
-    let mut entries =
+    let entries =
         std::fs::read_dir(dir).with_context(|| format!("cannot read {}", dir.display()))?;
-    Ok(entries.next().is_some())
+    let torn = marker.map(|m| format!("{m}.tmp"));
+    Ok(entries
+        .filter_map(|e| e.ok())
+        .any(|e| torn.as_deref() != Some(&*e.file_name().to_string_lossy())))
 }
 
 /// Writes `text` to `path` whole or not at all (a temporary file, then a rename): a stamp or
@@ -474,6 +483,19 @@ pub fn write_whole(path: &Path, text: &str) -> Result<()> {
 /// command's own: a kill part way leaves the marker, so that the rerun still takes the
 /// folder for its own and clears the rest, where it refused a folder of files and no marker.
 pub fn clear_all_but(dir: &Path, marker: &str) -> Result<()> {
+    // A link is replaced by a folder of its own with the marker, as removing the folder did:
+    // what it points to is not ours to empty.
+    if std::fs::symlink_metadata(dir).is_ok_and(|m| m.file_type().is_symlink()) {
+        let kept = std::fs::read(dir.join(marker)).ok();
+        std::fs::remove_file(dir)
+            .and_then(|()| std::fs::create_dir(dir))
+            .with_context(|| format!("cannot replace the link {}", dir.display()))?;
+        if let Some(bytes) = kept {
+            std::fs::write(dir.join(marker), bytes)
+                .with_context(|| format!("cannot write in {}", dir.display()))?;
+        }
+        return Ok(());
+    }
     let entries =
         std::fs::read_dir(dir).with_context(|| format!("cannot read {}", dir.display()))?;
     for e in entries {
@@ -503,7 +525,7 @@ pub fn synth_once(dir: &Path, job: &SynthJob, what: &str, settings: &str) -> Res
     let stamp = synth_stamp(job, settings);
     // Only a set this function began may be removed: its stamp is written before the first
     // image (and replaced once the set is finished), so a folder without one is not ours.
-    if !marker.is_file() && holds_files(dir)? {
+    if !marker.is_file() && holds_files_besides(dir, Some(SYNTH_STAMP))? {
         bail!(
             "{} holds files but no {SYNTH_STAMP}: dpvl did not write it (or an older dpvl was stopped while writing it); nothing was removed: remove it yourself, or choose another --out",
             dir.display()
@@ -573,8 +595,8 @@ mod tests {
     }
 
     /// Clearing a folder of a command's own keeps its marker to the end, so that a kill part
-    /// way leaves a folder still marked as the command's (its rerun clears the rest); a link
-    /// inside goes as a link, and what it points to is kept.
+    /// way leaves a folder still marked as the command's (its rerun clears the rest); a link,
+    /// inside it or the folder itself, goes as a link, and what it points to is kept.
     #[test]
     fn clearing_keeps_the_marker_and_follows_no_link() {
         let dir = std::env::temp_dir().join(format!("dpvl-clear-{}", std::process::id()));
@@ -597,6 +619,25 @@ mod tests {
             std::fs::read_to_string(own.join(".marker")).unwrap(),
             "ours"
         );
+        assert_eq!(
+            std::fs::read_to_string(outside.join("keep.txt")).unwrap(),
+            "theirs"
+        );
+        // A folder that is itself a link: replaced by a folder of its own, with the marker;
+        // the folder it pointed to keeps everything.
+        let linked = dir.join("linked");
+        std::fs::write(outside.join(".marker"), "ours").unwrap();
+        std::os::unix::fs::symlink(&outside, &linked).unwrap();
+        clear_all_but(&linked, ".marker").unwrap();
+        assert!(!std::fs::symlink_metadata(&linked)
+            .unwrap()
+            .file_type()
+            .is_symlink());
+        let left: Vec<_> = std::fs::read_dir(&linked)
+            .unwrap()
+            .map(|e| e.unwrap().file_name())
+            .collect();
+        assert_eq!(left, [".marker"]);
         assert_eq!(
             std::fs::read_to_string(outside.join("keep.txt")).unwrap(),
             "theirs"

@@ -371,7 +371,7 @@ fn claim_folder(a: &AblationArgs) -> Result<()> {
             marker.display()
         ),
         Ok(_) => true,
-        Err(_) if super::common::holds_files(out)? => bail!(
+        Err(_) if super::common::holds_files_besides(out, Some(MARKER))? => bail!(
             "{} is not empty and was not written by dpvl experiment ablation (or by one older than its {MARKER}); choose another --out",
             out.display()
         ),

@@ -221,6 +221,22 @@ pub fn run(a: Args, interrupt: &crate::interrupt::Interrupt) -> Result<()> {
         .minutes
         .map(|m| minutes_budget("--minutes", m))
         .transpose()?;
+    // Written at a run's end, after its checkpoint, and written over by a fresh one: beside no
+    // checkpoint they are someone else's, or a run's whose checkpoint was moved away. As the
+    // logs are, refused by a fresh start and set aside by --resume.
+    let ckpt = dpvl_net::train::checkpoint_path(&a.out);
+    if !ckpt.is_file() {
+        for p in [VAL_REPORT, CURVES].map(|f| a.out.join(f)) {
+            match (a.resume, p.exists()) {
+                (_, false) => {}
+                (true, true) => dpvl_net::train::set_aside(&p)?,
+                (false, true) => bail!(
+                    "{} exists but no checkpoint goes with it (someone else's file, or a run's whose checkpoint was moved away); remove it, pass --resume to keep it aside and start afresh, or choose another --out",
+                    p.display()
+                ),
+            }
+        }
+    }
     let (mesh, object) = resolve_object(&a.object, &a.data)?;
     let kps = object_keypoints(&mesh.vertices_f64()).map_err(anyhow::Error::msg)?;
     let whole = |set: TrainingSet| match a.amodal {
@@ -268,7 +284,6 @@ pub fn run(a: Args, interrupt: &crate::interrupt::Interrupt) -> Result<()> {
         channels_last: true,
         stop: None,
     };
-    let ckpt = dpvl_net::train::checkpoint_path(&a.out);
     eprintln!(
         "training object {} on {} instances ({}x{} images), {} on {:?}",
         object.obj_id,
@@ -285,20 +300,6 @@ pub fn run(a: Args, interrupt: &crate::interrupt::Interrupt) -> Result<()> {
         },
         device
     );
-    // Written at a run's end, after its checkpoint: beside no checkpoint they are no run's
-    // of this folder, and a fresh run would write over them.
-    if !ckpt.is_file() {
-        if let Some(theirs) = [VAL_REPORT, CURVES]
-            .map(|f| a.out.join(f))
-            .into_iter()
-            .find(|p| p.exists())
-        {
-            bail!(
-                "{} exists but no checkpoint goes with it (someone else's file); remove it or choose another --out",
-                theirs.display()
-            );
-        }
-    }
     let pb = bar(0, "train");
     let start = Instant::now();
     let mut last = None;
