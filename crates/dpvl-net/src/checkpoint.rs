@@ -48,6 +48,11 @@ pub struct Meta {
     pub zoom_input: Option<u32>,
 }
 
+/// Whether every value of `t` is finite: what a checkpoint must hold to be written or loaded.
+pub fn all_finite(t: &Tensor) -> bool {
+    bool::try_from(t.isfinite().all()).unwrap_or(false)
+}
+
 /// Writes `path` atomically: `named` tensors plus the meta. Refuses a meta that [`load`]
 /// would refuse, and tensors that are not finite (a step that diverged, which a resume, a
 /// warm start and predict all refuse), so that no file is written that cannot be read back
@@ -59,10 +64,7 @@ pub fn save(path: &Path, meta: &Meta, named: &[(String, Tensor)]) -> Result<()> 
             path.display()
         )
     })?;
-    if let Some((name, _)) = named
-        .iter()
-        .find(|(_, t)| !bool::try_from(t.isfinite().all()).unwrap_or(false))
-    {
+    if let Some((name, _)) = named.iter().find(|(_, t)| !all_finite(t)) {
         bail!(
             "{}: not written, {name} holds NaN or infinite values (the run diverged); the file there is kept",
             path.display()

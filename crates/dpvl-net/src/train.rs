@@ -372,7 +372,7 @@ impl Model {
                         src.kind()
                     );
                 }
-                if !bool::try_from(src.isfinite().all()).unwrap_or(false) {
+                if !checkpoint::all_finite(src) {
                     bail!(
                         "{}: {name} holds NaN or infinite values (a run that diverged?)",
                         source.display()

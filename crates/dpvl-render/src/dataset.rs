@@ -49,21 +49,19 @@ pub fn first_foreign_file(out: &Path, marker: &str) -> Result<Option<PathBuf>, D
         })
         .collect()
     };
-    let file = |p: &Path, ours: bool| (ours && p.is_file()).then_some(());
-    let dir = |p: &Path, ours: bool| (ours && p.is_dir()).then_some(());
     for (p, n) in entries(out)? {
         let ours = match n.as_str() {
-            "train" | "models" => dir(&p, true),
-            "camera.json" => file(&p, true),
-            _ => file(&p, n == marker),
+            "train" | "models" => p.is_dir(),
+            "camera.json" => p.is_file(),
+            _ => n == marker && p.is_file(),
         };
-        if ours.is_none() {
+        if !ours {
             return Ok(Some(p));
         }
     }
     for (p, n) in entries(&out.join("models"))? {
         let ours = n == "models_info.json" || (n.starts_with("obj_") && n.ends_with(".ply"));
-        if file(&p, ours).is_none() {
+        if !(ours && p.is_file()) {
             return Ok(Some(p));
         }
     }
@@ -73,29 +71,28 @@ pub fn first_foreign_file(out: &Path, marker: &str) -> Result<Option<PathBuf>, D
             .is_some_and(|s| !s.is_empty() && s.chars().all(|c| c.is_ascii_digit() || c == '_'))
     };
     for (scene, n) in entries(&out.join("train"))? {
-        if dir(&scene, n == "000000").is_none() {
+        if !(n == "000000" && scene.is_dir()) {
             return Ok(Some(scene));
         }
         for (p, n) in entries(&scene)? {
             let ours = match n.as_str() {
-                "rgb" | "depth" | "mask" | "mask_visib" if p.is_dir() => {
-                    let inside = entries(&p)?;
-                    if let Some((f, _)) = inside
-                        .into_iter()
-                        .find(|(f, n)| file(f, numbered(n)).is_none())
-                    {
-                        return Ok(Some(f));
-                    }
-                    Some(())
-                }
+                "rgb" | "depth" | "mask" | "mask_visib" => p.is_dir(),
                 // render-gt's marker: it may have rendered masks into the set.
                 "scene_gt.json" | "scene_camera.json" | "scene_gt_info.json" | RENDER_GT_MARKER => {
-                    file(&p, true)
+                    p.is_file()
                 }
-                _ => None,
+                _ => false,
             };
-            if ours.is_none() {
+            if !ours {
                 return Ok(Some(p));
+            }
+            if p.is_dir() {
+                if let Some((f, _)) = entries(&p)?
+                    .into_iter()
+                    .find(|(f, n)| !(numbered(n) && f.is_file()))
+                {
+                    return Ok(Some(f));
+                }
             }
         }
     }

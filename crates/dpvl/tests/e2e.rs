@@ -147,17 +147,20 @@ fn batch_predict_writes_one_json_per_image_and_a_summary() {
         let name = format!("{i:06}.png");
         std::fs::copy(f.test.join("rgb").join(&name), images.join(&name)).unwrap();
     }
+    let predict = |images: &Path, out: &Path| {
+        dpvl(&[
+            "predict",
+            "--checkpoint",
+            s(&f.checkpoint),
+            "--images",
+            s(images),
+            "--out",
+            s(out),
+        ])
+    };
     // One unreadable file does not stop the others.
     std::fs::write(images.join("broken.png"), b"not a png").unwrap();
-    let stdout = ok(&dpvl(&[
-        "predict",
-        "--checkpoint",
-        s(&f.checkpoint),
-        "--images",
-        s(&images),
-        "--out",
-        s(&out),
-    ]));
+    let stdout = ok(&predict(&images, &out));
     assert!(stdout.contains("3 images"), "{stdout}");
     for i in 0..2 {
         let j: Value = serde_json::from_str(
@@ -178,34 +181,17 @@ fn batch_predict_writes_one_json_per_image_and_a_summary() {
     // The images' own folder as --out is refused before anything is written there: a rerun
     // would take its overlays for images (and refuse to write over them).
     let before = std::fs::read_dir(&images).unwrap().count();
-    let o = dpvl(&[
-        "predict",
-        "--checkpoint",
-        s(&f.checkpoint),
-        "--images",
-        s(&images),
-        "--out",
-        &format!("{}/.", s(&images)),
-    ]);
-    fails_cleanly(&o, "is the --images folder");
+    fails_cleanly(
+        &predict(&images, &images.join(".")),
+        "is the --images folder",
+    );
     assert_eq!(std::fs::read_dir(&images).unwrap().count(), before);
     // A folder of nothing but broken images is a failure (exit 1), its summary still written.
     let broken = f.dir.join("batch_broken");
     std::fs::create_dir_all(&broken).unwrap();
     std::fs::write(broken.join("a.png"), b"not a png").unwrap();
     let out = f.dir.join("batch_broken_out");
-    fails_cleanly(
-        &dpvl(&[
-            "predict",
-            "--checkpoint",
-            s(&f.checkpoint),
-            "--images",
-            s(&broken),
-            "--out",
-            s(&out),
-        ]),
-        "none of the 1 images",
-    );
+    fails_cleanly(&predict(&broken, &out), "none of the 1 images");
     assert!(out.join("summary.json").is_file());
 }
 

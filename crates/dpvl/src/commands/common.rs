@@ -462,18 +462,23 @@ pub fn holds_files_besides(dir: &Path, marker: Option<&str>) -> Result<bool> {
     }
     let entries =
         std::fs::read_dir(dir).with_context(|| format!("cannot read {}", dir.display()))?;
-    let torn = marker.map(|m| format!("{m}.tmp"));
+    let torn = marker.map(|m| whole_tmp(&dir.join(m)));
     Ok(entries
         .filter_map(|e| e.ok())
-        .any(|e| torn.as_deref() != Some(&*e.file_name().to_string_lossy())))
+        .any(|e| torn.as_ref() != Some(&e.path())))
+}
+
+/// Where [`write_whole`] writes `path` before its rename.
+fn whole_tmp(path: &Path) -> PathBuf {
+    let mut tmp = path.as_os_str().to_owned();
+    tmp.push(".tmp");
+    PathBuf::from(tmp)
 }
 
 /// Writes `text` to `path` whole or not at all (a temporary file, then a rename): a stamp or
 /// marker torn by a kill would read as another command's, or other settings'.
 pub fn write_whole(path: &Path, text: &str) -> Result<()> {
-    let mut tmp = path.as_os_str().to_owned();
-    tmp.push(".tmp");
-    let tmp = PathBuf::from(tmp);
+    let tmp = whole_tmp(path);
     std::fs::write(&tmp, text)
         .and_then(|()| std::fs::rename(&tmp, path))
         .with_context(|| format!("cannot write {}", path.display()))
@@ -610,11 +615,13 @@ mod tests {
         std::fs::write(own.join(".marker"), "ours").unwrap();
         std::os::unix::fs::symlink(&outside, own.join("link")).unwrap();
         clear_all_but(&own, ".marker").unwrap();
-        let left: Vec<_> = std::fs::read_dir(&own)
-            .unwrap()
-            .map(|e| e.unwrap().file_name())
-            .collect();
-        assert_eq!(left, [".marker"]);
+        let names = |d: &Path| -> Vec<_> {
+            std::fs::read_dir(d)
+                .unwrap()
+                .map(|e| e.unwrap().file_name())
+                .collect()
+        };
+        assert_eq!(names(&own), [".marker"]);
         assert_eq!(
             std::fs::read_to_string(own.join(".marker")).unwrap(),
             "ours"
@@ -633,11 +640,7 @@ mod tests {
             .unwrap()
             .file_type()
             .is_symlink());
-        let left: Vec<_> = std::fs::read_dir(&linked)
-            .unwrap()
-            .map(|e| e.unwrap().file_name())
-            .collect();
-        assert_eq!(left, [".marker"]);
+        assert_eq!(names(&linked), [".marker"]);
         assert_eq!(
             std::fs::read_to_string(outside.join("keep.txt")).unwrap(),
             "theirs"
